@@ -1,0 +1,121 @@
+"""MjSpec helpers shared by the mechanism builders: rotor joints, couplings, ideal transmissions."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+
+from bruce_rl.mechanisms.backlash import ConstraintSoftness
+
+#: Mass and inertia of a mechanism link whose own mass the published model does not give
+#: (rotor hubs, cranks, couplers). Small enough to keep the robot's total mass within 1 g of the
+#: serial model's, large enough to keep the constraint Jacobians well conditioned.
+LINK_MASS_KG = 2e-3
+LINK_INERTIA = (2e-7, 2e-7, 2e-7)
+
+
+@dataclasses.dataclass(frozen=True)
+class JointDynamics:
+    """Passive joint/motor properties: reflected rotor inertia, viscous damping, dry friction."""
+
+    armature: float = 0.0
+    damping: float = 0.0
+    frictionloss: float = 0.0
+
+
+#: Passive joints of a closed chain: a little armature and damping keep the light links from
+#: ringing inside a backlash deadband (numerical regularisation, not a published value).
+PASSIVE_JOINT = JointDynamics(armature=1e-5, damping=1e-3, frictionloss=0.0)
+
+
+def add_link_body(parent: mujoco.MjsBody, name: str, pos: Sequence[float],
+                  mass: float = LINK_MASS_KG, inertia: Sequence[float] = LINK_INERTIA) -> mujoco.MjsBody:
+    body = parent.add_body(name=name, pos=list(map(float, pos)))
+    body.mass = mass
+    body.inertia = list(inertia)
+    body.explicitinertial = True
+    return body
+
+
+def add_hinge(body: mujoco.MjsBody, name: str, axis: Sequence[float], dyn: JointDynamics,
+              range_rad: tuple[float, float] | None = None, ref: float = 0.0) -> mujoco.MjsJoint:
+    joint = body.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=list(map(float, axis)))
+    joint.armature = dyn.armature
+    joint.damping = [dyn.damping, 0.0, 0.0]
+    joint.frictionloss = dyn.frictionloss
+    joint.ref = ref
+    if range_rad is not None:
+        joint.range = list(range_rad)
+        joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+    else:
+        joint.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+    return joint
+
+
+def add_fixed_tendon(spec: mujoco.MjSpec, name: str, coefs: dict[str, float],
+                     dyn: JointDynamics | None = None) -> mujoco.MjsTendon:
+    tendon = spec.add_tendon(name=name)
+    for joint_name, coef in coefs.items():
+        tendon.wrap_joint(joint_name, float(coef))
+    if dyn is not None:
+        tendon.armature = dyn.armature
+        tendon.damping = [dyn.damping, 0.0, 0.0]
+        tendon.frictionloss = dyn.frictionloss
+    return tendon
+
+
+def _apply_softness(eq: mujoco.MjsEquality, softness: ConstraintSoftness) -> None:
+    eq.solref = softness.solref
+    eq.solimp = softness.solimp
+
+
+def add_tendon_equality(spec: mujoco.MjSpec, name: str, tendon: str,
+                        softness: ConstraintSoftness) -> mujoco.MjsEquality:
+    """Hold a (residual) tendon at its length at qpos0: a linear coupling of joints."""
+    eq = spec.add_equality(name=name, type=mujoco.mjtEq.mjEQ_TENDON, objtype=mujoco.mjtObj.mjOBJ_TENDON)
+    eq.name1 = tendon
+    eq.data[:5] = np.zeros(5)
+    _apply_softness(eq, softness)
+    return eq
+
+
+def add_joint_polynomial(spec: mujoco.MjSpec, name: str, joint_out: str, joint_in: str,
+                         coefs: Sequence[float], softness: ConstraintSoftness) -> mujoco.MjsEquality:
+    """``q_out - q_out0 = sum_i a_i (q_in - q_in0)^i`` (paper eq. 6; MuJoCo's polycoef, i <= 4)."""
+    if len(coefs) > 5:
+        raise ValueError(f"MuJoCo's polycoef takes at most 5 coefficients (degree 4), got {len(coefs)}")
+    eq = spec.add_equality(name=name, type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT)
+    eq.name1 = joint_out
+    eq.name2 = joint_in
+    data = np.zeros(5)
+    data[: len(coefs)] = coefs
+    eq.data[:5] = data
+    _apply_softness(eq, softness)
+    return eq
+
+
+def add_connect(spec: mujoco.MjSpec, name: str, site1: str, site2: str,
+                softness: ConstraintSoftness) -> mujoco.MjsEquality:
+    """Point coincidence of two sites (paper eq. 4: p~_C = p~_D)."""
+    eq = spec.add_equality(name=name, type=mujoco.mjtEq.mjEQ_CONNECT, objtype=mujoco.mjtObj.mjOBJ_SITE)
+    eq.name1 = site1
+    eq.name2 = site2
+    _apply_softness(eq, softness)
+    return eq
+
+
+@dataclasses.dataclass(frozen=True)
+class MotorTransmission:
+    """Where a motor's position actuator acts in a given model variant.
+
+    ``kind = "joint"``: on its own rotor/motor joint (closed chain, or a direct drive);
+    ``kind = "tendon"``: on a fixed tendon over output joints that expresses the motor angle as a
+    linear function of them (the ideal serial mapping of an open mechanism).
+    """
+
+    motor: str
+    kind: str
+    target: str
