@@ -46,8 +46,11 @@ class BruceParams:
     # --- physics options [og]: timestep 0.005 there; 0.002 here so that 10 substeps make the
     # paper's 20 ms policy step and the stiff closed-chain constraints stay stable.
     timestep_s: float = 0.002
-    solver_iterations: int = 3          # [og] iterations 3, ls_iterations 5, impratio 10
-    solver_ls_iterations: int = 5
+    # [og] iterations 3, ls_iterations 5, impratio 10. Newton needs more than 3 iterations to
+    # converge when a backlash deadband engages (measured: 3 diverges within 0.2 s of standing with
+    # 0.5 deg of play; 10 is stable and averages ~4.5 iterations per step, as Newton stops early).
+    solver_iterations: int = 10
+    solver_ls_iterations: int = 10
     impratio: float = 10.0
 
     # --- base [og]
