@@ -12,24 +12,31 @@ with the impedance ``D(r)`` a polynomial sigmoid of the violation ``r`` set by
     D(r) = d0 + y(x) (d_width - d0),
 
 and ``solref = (timeconst, dampratio)`` giving ``b_v = 2 / (d_width timeconst)`` and
-``k_v = D(r) / (d_width^2 timeconst^2 dampratio^2)``.  In static equilibrium eq. (9) gives the
+``k_v = D(r) / (d_width^2 timeconst^2 dampratio^2)`` (the D(r) there is why ``D^2`` appears below).  In static equilibrium eq. (9) gives the
 violation under a load ``f`` carried by the constraint (``A`` its inverse inertia):
 
-    r = (1 - D) A f d_width^2 timeconst^2 dampratio^2 / D^2,
+    r = (1 - D) A f timeconst^2 dampratio^2 / D^2
 
-so a constraint with ``D ~ d0 ~ 0`` carries (almost) no load: that is free play.
+(the ``D^2``: MuJoCo scales the reference stiffness by the impedance once more, as measured), so
+a constraint with ``D ~ d0 ~ 0`` carries (almost) no load: that is free play.
 
-**Deadband -> solimp.** For a deadband ``eps`` (rad for joint/tendon couplings, m for point
-constraints) we keep ``D`` at its floor ``d0 = 1e-4`` (MuJoCo's minimum impedance) inside the
-band, and place the sigmoid's midpoint, where ``D`` is half-way to ``d_width``, at ``|r| = eps``:
+**Deadband -> solimp.** MuJoCo's constraint stiffness is normalised by the constraint's inverse
+inertia ``A`` (its diagonal approximation), so the same ``solimp`` gives a heavy output (the hip
+differential, behind 18 g m^2 of rotor armature) and a light one (the 25 g foot) very different
+play. We therefore derive ``solimp`` from the deadband ``eps`` *and* a reference load ``f_ref``
+that the constraint carries (the reference output torque, in the constraint's force units), so
+that the static equilibrium of eq. (9) under ``f_ref`` sits exactly at ``|r| = eps``:
 
-    width = eps / midpoint.
+    (1 - D*) / D*^2 = eps / (A f_ref timeconst^2 dampratio^2),
+    y* = (D* - d0) / (d_width - d0),        width = eps / y^-1(y*),
 
-With ``midpoint = 0.9`` and ``power = 6`` the impedance is below 5 % of ``d_width`` for
-``|r| < 0.6 eps`` and reaches ``d_width`` at ``|r| = 1.11 eps``, so the static stiffness (which
-scales with ``D^2 / (1 - D)``) rises by four orders of magnitude between ``0.6 eps`` and ``1.1 eps``:
-under any load from a few percent to the full motor torque the measured play is ``eps`` within
-about 10 % (``bruce-rl model check`` measures it).
+with ``y^-1`` the inverse of the sigmoid above. The shape is fixed at ``d0 = 1e-3``,
+``d_width = 0.99`` (raised towards 0.9999 only when ``D*`` needs it), ``midpoint = 0.5``,
+``power = 2`` and ``timeconst = 2 * timestep``: steeper
+shapes or ``d_width`` closer to 1 make the incremental stiffness at the equilibrium exceed what
+MuJoCo's explicit impedance can integrate at a 2 ms step and the linkages chatter (measured).
+Inside the band the constraint carries well under 1 % of its engaged stiffness; beyond it the play
+keeps growing slowly with load (``bruce-rl model check`` measures both).
 
 Without backlash the constraint is made as stiff as MuJoCo allows at the model's timestep:
 ``d0 = d_width = 0.9999`` (no deadband), ``timeconst = 2 * timestep`` (the smallest value
@@ -42,14 +49,14 @@ import dataclasses
 
 import numpy as np
 
-#: MuJoCo's lower clamp on constraint impedance (mjMINIMP).
-MIN_IMPEDANCE = 1e-4
-#: Impedance of an engaged constraint; MuJoCo's upper clamp is 0.9999 (mjMAXIMP).
-ENGAGED_IMPEDANCE = 0.9999
-DEADBAND_MIDPOINT = 0.9
-DEADBAND_POWER = 6.0
-#: Width of the (flat) impedance curve of a backlash-free constraint.
+#: Impedance of a rigid (backlash-free) constraint; MuJoCo's upper clamp is 0.9999 (mjMAXIMP).
+RIGID_IMPEDANCE = 0.9999
 RIGID_WIDTH = 1e-3
+#: Sigmoid of a constraint with backlash (see the module docstring).
+DEADBAND_D0 = 1e-3
+DEADBAND_DWIDTH = 0.99
+DEADBAND_MIDPOINT = 0.5
+DEADBAND_POWER = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +81,11 @@ class ConstraintSoftness:
 
     @property
     def deadband(self) -> float:
-        """Half-impedance violation: the configured play (0 for a rigid constraint)."""
+        """Violation at the sigmoid midpoint (``midpoint * width``): the configured play (0 if rigid).
+
+        There ``y = midpoint``, so ``D`` is ``midpoint`` of the way from ``d0`` to ``d_width`` (half-way
+        only for ``midpoint = 0.5``).
+        """
         if self.d0 >= self.d_width:
             return 0.0
         return self.midpoint * self.width
@@ -90,19 +101,43 @@ class ConstraintSoftness:
         return self.d0 + y * (self.d_width - self.d0)
 
 
-def softness_for_deadband(deadband: float, timestep_s: float, dampratio: float = 1.0) -> ConstraintSoftness:
-    """Constraint parameters realising a deadband (rad or m; 0 = no backlash).
+def _sigmoid_inverse(y: float, m: float, p: float) -> float:
+    """x in [0, 1] with MuJoCo's sigmoid y(x) = y (see the module docstring)."""
+    if y <= m:  # the lower branch ends at y(m) = m
+        return float((y * m ** (p - 1.0)) ** (1.0 / p))
+    return float(1.0 - ((1.0 - y) * (1.0 - m) ** (p - 1.0)) ** (1.0 / p))
 
-    ``deadband`` is the one-sided play: the constraint is free for ``|r| < deadband`` and engaged
-    beyond it (see the module docstring for the formula).
+
+def rigid_softness(timestep_s: float, dampratio: float = 1.0) -> ConstraintSoftness:
+    return ConstraintSoftness(2.0 * timestep_s, dampratio, RIGID_IMPEDANCE, RIGID_IMPEDANCE, RIGID_WIDTH, 0.5, 2.0)
+
+
+def softness_for_deadband(deadband: float, timestep_s: float, inv_weight: float | None = None,
+                          load: float | None = None, dampratio: float = 1.0) -> ConstraintSoftness:
+    """Constraint parameters realising a one-sided deadband ``deadband`` (rad or m; 0 = no backlash).
+
+    ``inv_weight`` is MuJoCo's diagonal approximation of the constraint's inverse inertia and
+    ``load`` the reference load the constraint carries (N or N m); see the module docstring.
     """
     if not np.isfinite(deadband) or deadband < 0.0:
         raise ValueError(f"backlash deadband must be a finite number >= 0, got {deadband!r}")
     if timestep_s <= 0.0:
         raise ValueError(f"timestep must be > 0 s, got {timestep_s!r}")
-    timeconst = 2.0 * timestep_s
     if deadband == 0.0:
-        return ConstraintSoftness(timeconst, dampratio, ENGAGED_IMPEDANCE, ENGAGED_IMPEDANCE,
-                                  RIGID_WIDTH, 0.5, 2.0)
-    return ConstraintSoftness(timeconst, dampratio, MIN_IMPEDANCE, ENGAGED_IMPEDANCE,
-                              deadband / DEADBAND_MIDPOINT, DEADBAND_MIDPOINT, DEADBAND_POWER)
+        return rigid_softness(timestep_s, dampratio)
+    if inv_weight is None or load is None or inv_weight <= 0.0 or load <= 0.0:
+        raise ValueError("a backlash deadband needs the constraint's inverse weight and a reference load > 0")
+    timeconst = 2.0 * timestep_s
+    d0, dw, m, p = DEADBAND_D0, DEADBAND_DWIDTH, DEADBAND_MIDPOINT, DEADBAND_POWER
+    c = deadband / (inv_weight * load * timeconst**2 * dampratio**2)  # k eps / (A f) with k = 1/(tau zeta)^2
+    d_star = (np.sqrt(1.0 + 4.0 * c) - 1.0) / (2.0 * c)  # root of (1 - D) / D^2 = c
+    if d_star > 1.0 - 0.5 * (1.0 - dw):
+        # A light link under a heavy load: the band must end higher up the sigmoid.
+        dw = min(RIGID_IMPEDANCE, 1.0 - 0.5 * (1.0 - d_star))
+    y_star = (d_star - d0) / (dw - d0)
+    if not 0.0 < y_star < 1.0:
+        raise ValueError(f"backlash deadband {deadband:.3g} cannot hold the reference load {load:.3g} "
+                         f"(needs impedance {d_star:.5f} > {RIGID_IMPEDANCE}): use a larger deadband or a "
+                         f"smaller reference load")
+    width = deadband / _sigmoid_inverse(y_star, m, p)
+    return ConstraintSoftness(timeconst, dampratio, d0, dw, width, m, p)

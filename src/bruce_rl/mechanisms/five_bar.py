@@ -238,7 +238,8 @@ def add_closed(spec: mujoco.MjSpec, params: FiveBarParams, names: FiveBarNames, 
     nominal pose). Both bodies are in the frame orientation of the mechanism plane at q = 0.
     """
     pts = nominal_points(params)
-    coupler = mjcf.add_link_body(crank_body, names.coupler, planar.plane_to_body(pts["P4"] - pts["F"]))
+    coupler = mjcf.add_rod_body(crank_body, names.coupler, planar.plane_to_body(pts["P4"] - pts["F"]),
+                                planar.plane_to_body(pts["D"] - pts["P4"]))
     mjcf.add_hinge(coupler, names.coupler, (0, 1, 0), mjcf.PASSIVE_JOINT)
     coupler.add_site(name=names.coupler_tip_site, pos=list(planar.plane_to_body(pts["D"] - pts["P4"])))
     distal_body.add_site(name=names.attachment_site,

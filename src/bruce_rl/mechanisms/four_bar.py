@@ -266,7 +266,7 @@ def add_closed(spec: mujoco.MjSpec, params: FourBarParams, names: FourBarNames, 
     rotor = mjcf.add_link_body(ground_body, names.motor, pts["A"])
     mjcf.add_hinge(rotor, names.motor, (0, 1, 0), motor_dyn, motor_range)
     if representation == "loop":
-        coupler = mjcf.add_link_body(rotor, names.coupler, pts["B"] - pts["A"])
+        coupler = mjcf.add_rod_body(rotor, names.coupler, pts["B"] - pts["A"], pts["C"] - pts["B"])
         mjcf.add_hinge(coupler, names.coupler, (0, 1, 0), mjcf.PASSIVE_JOINT)
         coupler.add_site(name=names.coupler_tip_site, pos=list(pts["C"] - pts["B"]))
         output_body.add_site(name=names.rocker_tip_site, pos=list(pts["C"] - pts["D"]))

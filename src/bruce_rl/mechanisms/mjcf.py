@@ -10,11 +10,14 @@ import numpy as np
 
 from bruce_rl.mechanisms.backlash import ConstraintSoftness
 
-#: Mass and inertia of a mechanism link whose own mass the published model does not give
-#: (rotor hubs, cranks, couplers). Small enough to keep the robot's total mass within 1 g of the
-#: serial model's, large enough to keep the constraint Jacobians well conditioned.
+#: Mass of a rotor hub or crank whose mass the published model does not give (ASSUMED). The
+#: builder takes every mechanism link's mass out of the body that carries it, so all variants
+#: weigh the same.
 LINK_MASS_KG = 2e-3
 LINK_INERTIA = (2e-7, 2e-7, 2e-7)
+#: ASSUMED mass of a coupler rod (a 17-20 cm aluminium rod weighs 10-15 g). MuJoCo's constraint
+#: stiffness is mass-normalised, so a realistic rod mass also keeps the point constraints stiff.
+ROD_MASS_KG = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +41,34 @@ def add_link_body(parent: mujoco.MjsBody, name: str, pos: Sequence[float],
     body.inertia = list(inertia)
     body.explicitinertial = True
     return body
+
+
+def add_rod_body(parent: mujoco.MjsBody, name: str, pos: Sequence[float], rod: Sequence[float],
+                 mass: float = ROD_MASS_KG) -> mujoco.MjsBody:
+    """A slender rod from the body origin along ``rod`` (body frame): COM at its middle, I = m L^2 / 12."""
+    rod = np.asarray(rod, dtype=float)
+    length = float(np.linalg.norm(rod))
+    i_perp = mass * length**2 / 12.0
+    body = parent.add_body(name=name, pos=list(map(float, pos)))
+    body.mass = mass
+    body.ipos = list(0.5 * rod)
+    # Principal axes: along the rod (small) and across it; the rods here lie in the x-z plane.
+    axis = rod / length
+    body.iquat = list(_quat_x_to(axis))
+    body.inertia = [max(1e-3 * i_perp, 1e-9), i_perp, i_perp]
+    body.explicitinertial = True
+    return body
+
+
+def _quat_x_to(axis: np.ndarray) -> np.ndarray:
+    """Quaternion rotating +x onto ``axis``."""
+    x = np.array([1.0, 0.0, 0.0])
+    c = float(np.dot(x, axis))
+    if c < -1.0 + 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    v = np.cross(x, axis)
+    q = np.array([1.0 + c, *v])
+    return q / np.linalg.norm(q)
 
 
 def add_hinge(body: mujoco.MjsBody, name: str, axis: Sequence[float], dyn: JointDynamics,

@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.mechanisms import differential, five_bar, four_bar, mjcf, planar
-from bruce_rl.mechanisms.backlash import ConstraintSoftness, softness_for_deadband
+from bruce_rl.mechanisms.backlash import ConstraintSoftness, rigid_softness, softness_for_deadband
 from bruce_rl.model.params import OG_BRUCE, BruceParams, mirror
 
 MECHANISMS = ("differential", "five_bar", "four_bar")
@@ -164,6 +164,24 @@ class LegKinematics:
             branch=-1)
         self.four_bar_ratio_nominal = self.four_bar.ratio_at_motor(0.0)
 
+    def deadband_levers(self) -> dict[str, float]:
+        """Metres of point-constraint gap per radian of output play, at the standing pose ``home``.
+
+        A point constraint's gap grows only along the link it closes: for an output rotation δ it
+        is ``lever * |sin(angle between lever and closing link)| * δ``. Converting a deadband in
+        degrees of output with this factor makes the configured play the play at the pose.
+        """
+        home = dict(self.p.home)
+        knee, ankle = home.get("knee_pitch", 0.0), home.get("ankle_pitch", 0.0)
+        crank = self.five_bar.inverse(knee, ankle)[1]
+        _, t2, t3, _ = self.five_bar._angles(knee, crank)
+        fb = self.four_bar
+        x = fb.input_nominal_rad + fb.motor_from_output(crank)
+        y = fb.forward(x)
+        t1 = fb.coupler_angle(x, y)
+        return {"five_bar": self.five_bar.l2 * planar.sin_between(t3, t2),
+                "four_bar": fb.rocker_m * planar.sin_between(t1, y)}
+
     # Motor <-> output maps of one leg (exact closed forms). Outputs: hip_roll, hip_pitch, knee, ankle.
     def motors_from_outputs(self, roll: float, pitch: float, knee: float, ankle: float,
                             exact_five_bar: bool = True) -> dict[str, float]:
@@ -226,6 +244,8 @@ class _Builder:
         self.p = params
         self.o = options
         self.kin = LegKinematics(params)
+        self.levers = self.kin.deadband_levers()
+        self.backlash_targets: dict[str, tuple[float, float]] = {}  # equality -> (deadband, load)
         self.spec = mujoco.MjSpec()
         self.spec.modelname = f"bruce_{options.variant}"
         self.mechanisms: list[MechanismInstance] = []
@@ -235,12 +255,34 @@ class _Builder:
     def deadband_deg(self, mechanism: str) -> float:
         return float(self.o.backlash_deg.get(mechanism, 0.0))
 
-    def softness(self, mechanism: str, lever_m: float | None = None) -> ConstraintSoftness:
-        """Constraint softness for a deadband in degrees of output, in the constraint's units."""
-        eps = np.deg2rad(self.deadband_deg(mechanism))
-        if lever_m is not None:
-            eps *= lever_m
-        return softness_for_deadband(eps, self.p.timestep_s)
+    def softness(self, mechanism: str, lever_m: float | None = None, equality: str | None = None) -> ConstraintSoftness:
+        """Rigid constraint parameters; a deadband is set after the first compile (:meth:`_tune_backlash`).
+
+        ``lever_m`` converts the deadband (degrees of output) and the reference torque into the
+        units of a point constraint (m, N); ``equality`` names the constraint to tune.
+        """
+        if self.deadband_deg(mechanism) > 0.0 and equality is not None:
+            lever = 1.0 if lever_m is None else lever_m
+            self.backlash_targets[equality] = (np.deg2rad(self.deadband_deg(mechanism)) * lever,
+                                               self.p.backlash_reference_torque_nm / lever)
+        return rigid_softness(self.p.timestep_s)
+
+    def _tune_backlash(self, model: mujoco.MjModel) -> None:
+        """Derive each loose constraint's solimp from its deadband, inverse weight and reference load."""
+        if not self.backlash_targets:
+            return
+        data = mujoco.MjData(model)
+        mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+        mujoco.mj_forward(model, data)
+        for name, (eps, load) in self.backlash_targets.items():
+            eid = model.equality(name).id
+            row = int(np.flatnonzero((data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (data.efc_id == eid))[0])
+            imp = data.efc_KBIP[row, 2]
+            inv_weight = float(data.efc_R[row] * imp / (1.0 - imp))  # R = (1 - d) / d * diagApprox
+            soft = softness_for_deadband(eps, self.p.timestep_s, inv_weight, load)
+            eq = self.spec.equality(name)
+            eq.solref = soft.solref
+            eq.solimp = soft.solimp
 
     # -- top level
     def build(self) -> BruceModel:
@@ -263,6 +305,9 @@ class _Builder:
         model = spec.compile()
         q_nom = self._keyframes(model)
         model = spec.compile()
+        if self.backlash_targets:
+            self._tune_backlash(model)
+            model = spec.compile()
         return BruceModel(spec, model, self.o, p, self.mechanisms, self.kin, q_nom)
 
     def _world(self) -> None:
@@ -354,8 +399,9 @@ class _Builder:
             motor_l=f"hip_motor1_{s}", motor_r=f"hip_motor2_{s}", roll=f"hip_roll_{s}", pitch=f"hip_pitch_{s}",
             eq_roll=f"differential_roll_{s}", eq_pitch=f"differential_pitch_{s}")
         if diff_closed:
-            differential.add_closed(self.spec, p.differential, dnames, yaw, np.zeros(3), (0, 1, 0), bear,
-                                    self.softness("differential"))
+            soft = self.softness("differential", equality=dnames.eq_roll)
+            self.softness("differential", equality=dnames.eq_pitch)
+            differential.add_closed(self.spec, p.differential, dnames, yaw, np.zeros(3), (0, 1, 0), bear, soft)
             for m in (dnames.motor_l, dnames.motor_r):
                 self.transmissions[m] = ("joint", m)
         else:
@@ -374,7 +420,7 @@ class _Builder:
         rho4 = self.kin.four_bar_ratio_nominal           # motor = rho4 * crank (ρ_4 = θ̇_in / θ̇_out)
         crank = None
         if fb_closed or fourb_closed:
-            crank = mjcf.add_link_body(thigh, crank_name, knee_pos)
+            crank = mjcf.add_link_body(thigh, crank_name, knee_pos, mass=mjcf.ROD_MASS_KG, inertia=(2e-6, 2e-6, 2e-6))
             mjcf.add_hinge(crank, crank_name, (0, 1, 0), passive)
             _capsule(crank, (0, 0, 0), (-p.five_bar_crank_m, 0, 0), 0.006, rgba=(0.9, 0.6, 0.2, 1))
 
@@ -384,7 +430,7 @@ class _Builder:
                                        attachment_site=f"ankle_attachment_{s}", equality=f"five_bar_{s}")
         if fb_closed:
             five_bar.add_closed(self.spec, fb, fnames, crank, foot, planar.body_to_plane(p.ankle_pos),
-                                self.softness("five_bar", p.five_bar_lever_m))
+                                self.softness("five_bar", self.levers["five_bar"], fnames.equality))
             pts = five_bar.nominal_points(fb)
             coupler_body = self.spec.body(fnames.coupler)
             _capsule(coupler_body, (0, 0, 0), planar.plane_to_body(pts["D"] - pts["P4"]), 0.004, rgba=(0.9, 0.6, 0.2, 1))
@@ -394,7 +440,8 @@ class _Builder:
             tendon = f"five_bar_ideal_residual_{s}"
             mjcf.add_fixed_tendon(self.spec, tendon, {crank_name: 1.0, f"knee_pitch_{s}": -g_five[0],
                                                       f"ankle_pitch_{s}": -g_five[1]})
-            mjcf.add_tendon_equality(self.spec, f"five_bar_ideal_{s}", tendon, self.softness("five_bar"))
+            mjcf.add_tendon_equality(self.spec, f"five_bar_ideal_{s}", tendon,
+                                     self.softness("five_bar", equality=f"five_bar_ideal_{s}"))
             fb_equalities = []
         else:
             fb_equalities = []
@@ -411,10 +458,10 @@ class _Builder:
                                        rocker_tip_site=f"ankle_4bar_rocker_tip_{s}", equality=f"four_bar_{s}")
         motor = f"ankle_motor_{s}"
         if fourb_closed:
-            lever = p.four_bar_rocker_m if o.four_bar == "loop" else None
+            lever = self.levers["four_bar"] if o.four_bar == "loop" else None
             placement = self.kin.four_bar_placement
-            four_bar.add_closed(self.spec, fourb, rnames, placement, thigh, crank, bear, self.softness("four_bar", lever),
-                                o.four_bar)
+            four_bar.add_closed(self.spec, fourb, rnames, placement, thigh, crank, bear,
+                                self.softness("four_bar", lever, rnames.equality), o.four_bar)
             self._four_bar_visuals(s, placement)
             self.transmissions[motor] = ("joint", motor)
         elif fb_closed:
@@ -461,7 +508,7 @@ class _Builder:
         _capsule(crank, (0, 0, 0), pts["C"] - pts["D"], 0.006, rgba=(0.2, 0.6, 0.9, 1))
 
     def _record(self, kind, side, closed, actuators, outputs, passive, equalities, unit, parameters) -> None:
-        lever = {"five_bar": self.p.five_bar_lever_m, "four_bar": self.p.four_bar_rocker_m}.get(kind, 1.0)
+        lever = self.levers.get(kind, 1.0)
         deadband = np.deg2rad(self.deadband_deg(kind)) * (lever if unit == "m" else 1.0) if closed else 0.0
         parameters = dict(parameters, backlash_deg=self.deadband_deg(kind) if closed else 0.0)
         self.mechanisms.append(MechanismInstance(kind, side, closed, actuators, outputs, passive, equalities,

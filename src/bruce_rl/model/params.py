@@ -129,6 +129,9 @@ class BruceParams:
 
     #: ASSUMED backlash of each mechanism when "backlash on" is asked for without a value (deg of
     #: output): the cable differential is nearly free of play [paper]; the linkages' bearings less so.
+    #: Output torque at which a configured backlash deadband is exact (the static play under this
+    #: load equals the deadband; see mechanisms/backlash.py): about the ankle torque of standing.
+    backlash_reference_torque_nm: float = 1.0
     default_backlash_deg: tuple[tuple[str, float], ...] = (("differential", 0.1), ("five_bar", 0.5),
                                                            ("four_bar", 0.5))
 
