@@ -15,7 +15,7 @@ and ``solref = (timeconst, dampratio)`` giving ``b_v = 2 / (d_width timeconst)``
 ``k_v = D(r) / (d_width^2 timeconst^2 dampratio^2)`` (the D(r) there is why ``D^2`` appears below).  In static equilibrium eq. (9) gives the
 violation under a load ``f`` carried by the constraint (``A`` its inverse inertia):
 
-    r = (1 - D) A f timeconst^2 dampratio^2 / D^2
+    r = (1 - D) A f d_width^2 timeconst^2 dampratio^2 / D^2
 
 (the ``D^2``: MuJoCo scales the reference stiffness by the impedance once more, as measured), so
 a constraint with ``D ~ d0 ~ 0`` carries (almost) no load: that is free play.
@@ -27,7 +27,7 @@ play. We therefore derive ``solimp`` from the deadband ``eps`` *and* a reference
 that the constraint carries (the reference output torque, in the constraint's force units), so
 that the static equilibrium of eq. (9) under ``f_ref`` sits exactly at ``|r| = eps``:
 
-    (1 - D*) / D*^2 = eps / (A f_ref timeconst^2 dampratio^2),
+    (1 - D*) / D*^2 = eps / (A f_ref d_width^2 timeconst^2 dampratio^2),
     y* = (D* - d0) / (d_width - d0),        width = eps / y^-1(y*),
 
 with ``y^-1`` the inverse of the sigmoid above. The shape is fixed at ``d0 = 1e-3``,
@@ -79,17 +79,6 @@ class ConstraintSoftness:
     def solimp(self) -> list[float]:
         return [self.d0, self.d_width, self.width, self.midpoint, self.power]
 
-    @property
-    def deadband(self) -> float:
-        """Violation at the sigmoid midpoint (``midpoint * width``): the configured play (0 if rigid).
-
-        There ``y = midpoint``, so ``D`` is ``midpoint`` of the way from ``d0`` to ``d_width`` (half-way
-        only for ``midpoint = 0.5``).
-        """
-        if self.d0 >= self.d_width:
-            return 0.0
-        return self.midpoint * self.width
-
     def impedance(self, r: float | np.ndarray) -> np.ndarray:
         """``D(r)`` of paper eq. (9), MuJoCo's polynomial sigmoid (see module docstring)."""
         x = np.clip(np.abs(np.asarray(r, dtype=float)) / self.width, 0.0, 1.0)
@@ -129,11 +118,16 @@ def softness_for_deadband(deadband: float, timestep_s: float, inv_weight: float 
         raise ValueError("a backlash deadband needs the constraint's inverse weight and a reference load > 0")
     timeconst = 2.0 * timestep_s
     d0, dw, m, p = DEADBAND_D0, DEADBAND_DWIDTH, DEADBAND_MIDPOINT, DEADBAND_POWER
-    c = deadband / (inv_weight * load * timeconst**2 * dampratio**2)  # k eps / (A f) with k = 1/(tau zeta)^2
-    d_star = (np.sqrt(1.0 + 4.0 * c) - 1.0) / (2.0 * c)  # root of (1 - D) / D^2 = c
+
+    def engaged_impedance(d_width: float) -> float:
+        c = deadband / (inv_weight * load * (d_width * timeconst * dampratio) ** 2)  # k_v eps / (A f)
+        return float(2.0 / (1.0 + np.sqrt(1.0 + 4.0 * c)))  # the root of (1 - D) / D^2 = c, stable form
+
+    d_star = engaged_impedance(dw)
     if d_star > 1.0 - 0.5 * (1.0 - dw):
         # A light link under a heavy load: the band must end higher up the sigmoid.
         dw = min(RIGID_IMPEDANCE, 1.0 - 0.5 * (1.0 - d_star))
+        d_star = engaged_impedance(dw)
     y_star = (d_star - d0) / (dw - d0)
     if not 0.0 < y_star < 1.0:
         raise ValueError(f"backlash deadband {deadband:.3g} cannot hold the reference load {load:.3g} "

@@ -38,6 +38,8 @@ def add_link_body(parent: mujoco.MjsBody, name: str, pos: Sequence[float],
                   mass: float = LINK_MASS_KG, inertia: Sequence[float] = LINK_INERTIA) -> mujoco.MjsBody:
     body = parent.add_body(name=name, pos=list(map(float, pos)))
     body.mass = mass
+    body.ipos = [0.0, 0.0, 0.0]  # set explicitly, or MjSpec.to_xml() leaves the <inertial> out
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
     body.inertia = list(inertia)
     body.explicitinertial = True
     return body

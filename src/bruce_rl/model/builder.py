@@ -339,6 +339,7 @@ class _Builder:
         _inertial(base, p.base, "r")
         payload = base.add_body(name="payload", pos=list(p.payload.com))
         payload.mass = p.payload.mass
+        payload.ipos = [0.0, 0.0, 0.0]
         payload.inertia = list(p.payload.diaginertia)
         payload.explicitinertial = True
         _add_geom(payload, mujoco.mjtGeom.mjGEOM_BOX, [0.03, 0.03, 0.02], rgba=(0.8, 0.3, 0.2, 0.3), **_VISUAL)
@@ -408,7 +409,7 @@ class _Builder:
             for m, tendon in differential.add_ideal(self.spec, p.differential, dnames, bear).items():
                 self.transmissions[m] = ("tendon", tendon)
         self._record("differential", s, diff_closed, [dnames.motor_l, dnames.motor_r], [dnames.roll, dnames.pitch],
-                     [dnames.motor_l, dnames.motor_r] if diff_closed else [],
+                     [dnames.roll, dnames.pitch] if diff_closed else [],
                      [dnames.eq_roll, dnames.eq_pitch] if diff_closed else [], "rad",
                      {"rho_l": p.differential.rho_l, "rho_r": p.differential.rho_r,
                       "jacobian": differential.jacobian(p.differential).tolist()})

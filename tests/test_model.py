@@ -1,0 +1,155 @@
+"""The BRUCE builder: every variant is one well-formed robot; the closed chains match the closed forms."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from bruce_rl.model import ACTUATORS, MECHANISMS, BuildOptions, build, parse_mechanisms
+from bruce_rl.model import check
+from bruce_rl.model.params import OG_BRUCE
+
+SUBSETS = [frozenset(c) for n in range(4) for c in itertools.combinations(MECHANISMS, n)]
+
+
+@pytest.fixture(scope="module")
+def models():
+    return {s: build(BuildOptions(mechanisms=s)) for s in SUBSETS}
+
+
+def _equality_gap(m, d) -> float:
+    rows = d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+    return float(np.abs(d.efc_pos[rows]).max()) if rows.any() else 0.0
+
+
+@pytest.mark.parametrize("subset", SUBSETS, ids=lambda s: "+".join(sorted(s)) or "serial")
+def test_every_subset_is_one_robot(models, subset):
+    bm = models[subset]
+    m = bm.model
+    assert [m.actuator(i).name for i in range(m.nu)] == list(ACTUATORS)
+    # Same mass in every variant: the mechanism links' mass is taken out of their carriers.
+    assert m.body_subtreemass[0] == pytest.approx(OG_BRUCE.total_mass(), abs=1e-9)
+    # Sum of the published masses (bruce-facts: 5.235 kg total, to rounding).
+    assert m.body_subtreemass[0] == pytest.approx(5.235, abs=0.01)
+    # Output joints keep the OG names.
+    for side in "rl":
+        for j in ("hip_yaw", "hip_pitch", "hip_roll", "knee_pitch", "ankle_pitch", "shoulder_pitch",
+                  "shoulder_roll", "elbow_pitch"):
+            m.joint(f"{j}_{side}")
+    # The standing keyframe satisfies every constraint at t = 0 and the feet touch the floor.
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    mujoco.mj_forward(m, d)
+    assert _equality_gap(m, d) < 1e-9
+    for side in "rl":
+        assert d.site(f"foot_{side}").xpos[2] == pytest.approx(0.0, abs=1e-9)
+    assert m.neq == 2 * (2 * ("differential" in subset) + ("five_bar" in subset) + ("four_bar" in subset)
+                         + ("four_bar" in subset and "five_bar" not in subset))
+
+
+def test_standing_pose_matches_the_published_stance(models):
+    """home_st (knee 0.4, ankle -0.4): the sole is 0.407 m below the base (bruce-facts)."""
+    m = models[frozenset(MECHANISMS)].model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home_st").id)
+    mujoco.mj_forward(m, d)
+    drop = d.body("base_link").xpos[2] - d.site("foot_r").xpos[2]
+    assert drop == pytest.approx(0.407, abs=0.002)
+
+
+@pytest.mark.parametrize("variant,backlash", [("all", 0.0), ("none", 0.0), ("all", 0.5)])
+def test_holds_the_standing_keyframe_for_5_s(variant, backlash):
+    bm = build(BuildOptions(mechanisms=variant, backlash_deg={k: backlash for k in parse_mechanisms(variant)}))
+    m = bm.model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    z0 = d.qpos[2]
+    deadband = {mi.equalities[0]: mi.deadband for mi in bm.mechanisms if mi.equalities}
+    worst_beyond = 0.0
+    for _ in range(int(5.0 / m.opt.timestep)):
+        mujoco.mj_step(m, d)
+        for name, eps in deadband.items():
+            if bm.mechanisms and name.startswith(("five_bar", "four_bar")):
+                eid = m.equality(name).id
+                rows = (d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id == eid)
+                worst_beyond = max(worst_beyond, float(np.linalg.norm(d.efc_pos[rows])) - eps)
+    assert np.all(np.isfinite(d.qpos))
+    assert abs(d.qpos[2] - z0) < 0.02
+    assert worst_beyond < 0.5e-3  # closure gap outside the deadband, metres
+
+
+def test_closed_differential_matches_eq1_for_equal_and_unequal_ratios():
+    import dataclasses
+
+    from bruce_rl.mechanisms.differential import DifferentialParams
+
+    for params in (OG_BRUCE, dataclasses.replace(OG_BRUCE, differential=DifferentialParams(1.0, 1.5))):
+        report = check.check_differential(params)
+        assert report.max_position_error_rad < 1e-4
+        assert report.torque_rel_error < 0.01
+        assert report.backlash_error < 0.10
+
+
+def test_closed_linkages_match_the_closed_forms():
+    five, four = check.check_linkages(OG_BRUCE, "loop")
+    assert five.max_position_error_rad < 1e-3
+    assert four.max_position_error_rad < 1e-3
+    assert five.torque_rel_error < 0.01 and four.torque_rel_error < 0.01
+    assert five.backlash_error < 0.10 and four.backlash_error < 0.10
+    assert five.singularities_in_range == 0 and four.singularities_in_range == 0
+
+
+def test_poly_four_bar_error_equals_its_fit_error():
+    _, four = check.check_linkages(OG_BRUCE, "poly")
+    _, fit_max, _ = build().kinematics.four_bar.fit_polynomial()
+    assert four.max_position_error_rad == pytest.approx(fit_max, rel=0.05)
+
+
+def test_ideal_mapping_transmits_motor_torques_as_j_transpose():
+    """Serial model: a motor torque on the differential tendon appears as J^-T tau on the outputs."""
+    from bruce_rl.mechanisms import differential
+
+    m = build(BuildOptions(mechanisms="none", fixed_base=True)).model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    m.actuator_gainprm[:, 0] = 1.0   # turn the servos into torque motors: force = ctrl
+    m.actuator_biasprm[:, :] = 0.0
+    m.actuator_ctrlrange[:] = [-10, 10]
+    d.ctrl[:] = 0.0
+    d.ctrl[m.actuator("hip_motor1_r").id] = 0.7
+    d.ctrl[m.actuator("hip_motor2_r").id] = -0.2
+    mujoco.mj_forward(m, d)
+    tau_out = differential.output_torques(OG_BRUCE.differential, np.array([0.7, -0.2]))
+    got = [d.qfrc_actuator[m.joint("hip_roll_r").dofadr[0]], d.qfrc_actuator[m.joint("hip_pitch_r").dofadr[0]]]
+    np.testing.assert_allclose(got, tau_out, rtol=1e-9)
+
+
+def test_rough_terrain_builds_and_stands_on_it():
+    bm = build(BuildOptions(terrain="rough"))
+    assert bm.model.nhfield == 1
+    assert bm.model.hfield_size[0][2] == pytest.approx(0.02)
+
+
+@pytest.mark.parametrize("kwargs,needle", [
+    (dict(mechanisms="hip,five_bar"), "unknown mechanism 'hip'"),
+    (dict(four_bar="spline"), "four-bar representation"),
+    (dict(terrain="moon"), "terrain"),
+    (dict(backlash_deg={"five_bar": -1.0}), "backlash of five_bar"),
+])
+def test_bad_options_are_refused(kwargs, needle):
+    with pytest.raises(ValueError, match=needle):
+        BuildOptions(**kwargs)
+
+
+def test_a_four_bar_that_cannot_close_is_refused():
+    import dataclasses
+
+    with pytest.raises(ValueError, match="coupler_m"):
+        build(params=dataclasses.replace(OG_BRUCE, four_bar_coupler_m=0.1))
+    with pytest.raises(ValueError, match="crank_m"):
+        build(params=dataclasses.replace(OG_BRUCE, four_bar_crank_m=-0.01))
+    assert math.isfinite(build().kinematics.four_bar_ratio_nominal)
