@@ -160,6 +160,8 @@ def check_differential(params: BruceParams = OG_BRUCE, seed: int = 0) -> Mechani
             expect = differential.forward(dp, np.array([rig.q(m1), rig.q(m2)]))
             pos_err = max(pos_err, float(np.max(np.abs(expect - [rig.q(roll), rig.q(pitch)]))))
             gap = max(gap, rig.eq_gap(eqs))
+        start = differential.inverse(dp, np.array([0.0, 0.4]))  # where the sinusoidal drive begins
+        rig.move_to({m1: start[0], m2: start[1]})
         t0 = rig.d.time
 
         def sample():
@@ -282,6 +284,7 @@ def check_linkages(params: BruceParams = OG_BRUCE, four_bar_rep: str = "loop", s
             stats["four_bar"]["gap"] = max(stats["four_bar"]["gap"], rig.eq_gap(eq4))
             stats["four_bar"]["meas"] = min(stats["four_bar"]["meas"],
                                             kin.four_bar.singularity_measure(kin.four_bar.input_nominal_rad + rig.q(motor)))
+        rig.move_to({f"knee_motor_{s}": 1.0, f"ankle_motor_{s}": kin.four_bar.motor_from_output(0.3)})
         t0 = rig.d.time
 
         def sample():

@@ -49,8 +49,11 @@ class BruceParams:
     # [og] iterations 3, ls_iterations 5, impratio 10. Newton needs more than 3 iterations to
     # converge when a backlash deadband engages (measured: 3 diverges within 0.2 s of standing with
     # 0.5 deg of play; 10 is stable and averages ~4.5 iterations per step, as Newton stops early).
+    # With 10 line-search iterations an unconverged step can leave a light coupler spinning and the
+    # next step shows a 0.25-5 mm closure gap; 20 keeps it under 0.05 mm (measured, 5 s of noisy
+    # standing; both stop early when converged).
     solver_iterations: int = 10
-    solver_ls_iterations: int = 10
+    solver_ls_iterations: int = 20
     impratio: float = 10.0
 
     # --- base [og]

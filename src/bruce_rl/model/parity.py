@@ -97,9 +97,9 @@ def _quat_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return 2.0 * np.arccos(dot)
 
 
-def _violation_summary(per_eq: np.ndarray, eq_rows: np.ndarray, model: mujoco.MjModel) -> dict:
+def _violation_summary(per_eq: np.ndarray, eq_norm: np.ndarray, model: mujoco.MjModel) -> dict:
     """Max equality violation over the rollout: all rows together, and per constraint type."""
-    out: dict = {"efc_pos_norm_max": float(np.max(np.linalg.norm(eq_rows, axis=1))) if eq_rows.size else 0.0}
+    out: dict = {"efc_pos_norm_max": float(np.max(eq_norm)) if eq_norm.size else 0.0}
     names = {mujoco.mjtEq.mjEQ_CONNECT: ("connect", "_m"), mujoco.mjtEq.mjEQ_WELD: ("weld", ""),
              mujoco.mjtEq.mjEQ_JOINT: ("joint", ""), mujoco.mjtEq.mjEQ_TENDON: ("tendon", "")}
     for eq_type, (name, unit) in names.items():
@@ -193,7 +193,7 @@ def _rollout_mjx(model: mujoco.MjModel, key: int, ctrl: np.ndarray) -> dict:
     if dx._impl.ne != ne:
         raise RuntimeError(f"MJX has {dx._impl.ne} equality rows, expected {ne} from the model's equalities")
     per_eq = _per_equality_norm(efc, eq_rows, model.neq)
-    return {"qpos": qpos, "actuator_length": act, "per_eq": per_eq, "eq_rows": efc,
+    return {"qpos": qpos, "actuator_length": act, "per_eq": per_eq,
             "eq_norm": np.linalg.norm(efc, axis=1) if ne else np.zeros(len(act)),
             "wall_s": wall, "compile_s": compile_s, "dtype": str(ftype),
             "finite": bool(np.all(np.isfinite(qpos)) and np.all(np.isfinite(act)) and np.all(np.isfinite(efc)))}
@@ -265,10 +265,8 @@ def mjx_vs_mujoco(model: mujoco.MjModel, seconds: float = 1.0, key: int = 0, ctr
         at[f"{t:g}"].update({f"{name}_max_diff_so_far{unit}": _finite_or_none(np.max(gaps[name][:k + 1]))
                              for name, unit in (("qpos", ""), ("base_pos", "_m")) if name in gaps})
     report["at_s"] = at
-    c_rows = {"efc_pos_norm_max": float(np.max(c["eq_norm"]))}
-    report["eq_violation_c"] = {**_violation_summary(c["per_eq"], np.zeros((0, 0)), model), **c_rows}
-    report["eq_violation_mjx"] = _violation_summary(x["per_eq"], x["eq_rows"], model) if model.neq else \
-        {"efc_pos_norm_max": 0.0}
+    report["eq_violation_c"] = _violation_summary(c["per_eq"], c["eq_norm"], model)
+    report["eq_violation_mjx"] = _violation_summary(x["per_eq"], x["eq_norm"], model)
     for side in ("eq_violation_c", "eq_violation_mjx"):
         report[side] = {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in report[side].items()}
     report["mjx_compile_s"] = x["compile_s"]
