@@ -141,8 +141,8 @@ def cmd_model_plot(args: argparse.Namespace) -> int:
 def cmd_model_bench(args: argparse.Namespace) -> int:
     from bruce_rl.model.bench import run_benchmark
 
-    rows = run_benchmark(variants=tuple(args.variants.split(",")), nsims=args.sims, nthreads=args.threads,
-                         steps=args.steps)
+    rows = run_benchmark(variants=tuple(v.replace("+", ",") for v in args.variants.split(",")), nsims=args.sims,
+                         nthreads=args.threads, steps=args.steps, repeats=args.repeats)
     if args.json:
         _atomic_write(Path(args.json), json.dumps(rows, indent=2))
         print(f"wrote {args.json}")
@@ -155,7 +155,7 @@ def cmd_model_parity(args: argparse.Namespace) -> int:
 
     bm = build(_options(args))
     print(f"rolling out {args.seconds} s in MuJoCo C and MJX (MJX compiles first, ~30-60 s on a CPU) ...", flush=True)
-    result = mjx_vs_mujoco(bm.model, seconds=args.seconds)
+    result = mjx_vs_mujoco(bm.model, seconds=args.seconds, x64=args.x64)
     print(json.dumps(result, indent=2))
     if args.json:
         _atomic_write(Path(args.json), json.dumps(result, indent=2))
@@ -193,12 +193,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sims", type=int, default=256)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--repeats", type=int, default=3, help="time each variant this many times, keep the fastest")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=cmd_model_bench)
 
     p = sub.add_parser("parity", help="roll out the same model in MuJoCo C and MJX and report the gap")
     _add_build_args(p)
     p.add_argument("--seconds", type=float, default=1.0)
+    p.add_argument("--x64", action="store_true", help="run MJX in float64")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=cmd_model_parity)
     return parser

@@ -148,24 +148,3 @@ def run_benchmark(variants: Sequence[str] = ("none", "all"), nsims: int = 256, n
         print(_line(r), flush=True)
         results.append(r)
     return results
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(description="MuJoCo C batch stepping throughput of BRUCE variants.")
-    parser.add_argument("--variants", nargs="+", default=["none", "all"],
-                        help="model variants, each a BuildOptions mechanisms value: none, all, five_bar,four_bar, ...")
-    parser.add_argument("--nsims", type=int, default=256)
-    parser.add_argument("--nthreads", type=int, default=2)
-    parser.add_argument("--steps", type=int, default=500)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--repeats", type=int, default=1, help="time each variant this many times, keep the fastest")
-    parser.add_argument("--api", default="auto", choices=("auto", "batch", "rollout"))
-    args = parser.parse_args(argv)
-    run_benchmark(args.variants, args.nsims, args.nthreads, args.steps, seed=args.seed, repeats=args.repeats, api=args.api)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

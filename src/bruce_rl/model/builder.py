@@ -352,7 +352,7 @@ class _Builder:
 
     # -- legs
     def _leg(self, base: mujoco.MjsBody, s: str) -> None:
-        p, o, kin = self.p, self.o, self.kin
+        p, o = self.p, self.o
         flip = -1.0 if s == "l" else 1.0  # mirrored conventions: roll and yaw axes flip
         bear, passive = p.bear.joint, mjcf.PASSIVE_JOINT
         diff_closed, fb_closed, fourb_closed = (o.closed(m) for m in MECHANISMS)

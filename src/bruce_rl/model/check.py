@@ -306,8 +306,8 @@ def check_linkages(params: BruceParams = OG_BRUCE, four_bar_rep: str = "loop", s
             rig.set_ctrl({f"knee_motor_{s}": k, f"ankle_motor_{s}": kin.four_bar.motor_from_output(c)})
             rig.step(rig.m.opt.timestep, sample)
     t5, t4 = _linkage_torque(bm)
-    conf5, meas5 = _backlash_linkage(params, "five_bar", f"ankle_pitch_r", four_bar_rep)
-    conf4, meas4 = _backlash_linkage(params, "four_bar", f"ankle_crank_r", four_bar_rep)
+    conf5, meas5 = _backlash_linkage(params, "five_bar", "ankle_pitch_r", four_bar_rep)
+    conf4, meas4 = _backlash_linkage(params, "four_bar", "ankle_crank_r", four_bar_rep)
     variant = "all mechanisms closed"
     fb_sing = len(kin.five_bar.singularities(21))
     fo_sing = len(kin.four_bar.singularities())
@@ -334,7 +334,7 @@ def _linkage_torque(bm: BruceModel) -> tuple[float, float]:
     err5 = err4 = 0.0
     for s in SIDES:
         knee, ankle, crank, motor = f"knee_pitch_{s}", f"ankle_pitch_{s}", f"ankle_crank_{s}", f"ankle_motor_{s}"
-        eq5, eq4 = _mech(bm, "five_bar", s).equalities, _mech(bm, "four_bar", s).equalities
+        eq5 = _mech(bm, "five_bar", s).equalities
         rig.step(SETTLE_S)
         base_knee = rig.act_force(f"knee_motor_{s}")
         base_crank = -rig.eq_generalized_force(eq5, crank)

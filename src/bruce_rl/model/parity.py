@@ -16,7 +16,6 @@ Run ``python -m bruce_rl.model.parity [--mechanisms all] [--seconds 1]`` to prin
 
 from __future__ import annotations
 
-import json
 import math
 import time
 
@@ -273,26 +272,3 @@ def mjx_vs_mujoco(model: mujoco.MjModel, seconds: float = 1.0, key: int = 0, ctr
     report["mjx_wall_s"] = x["wall_s"]
     report["c_wall_s"] = c["wall_s"]
     return report
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    from bruce_rl.model.builder import BuildOptions, build
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--mechanisms", default="all")
-    parser.add_argument("--seconds", type=float, default=1.0)
-    parser.add_argument("--key", type=int, default=0)
-    parser.add_argument("--ctrl-noise", type=float, default=0.05)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--x64", action="store_true", help="run MJX in float64")
-    args = parser.parse_args(argv)
-    model = build(BuildOptions(mechanisms=args.mechanisms)).model
-    report = mjx_vs_mujoco(model, args.seconds, args.key, args.ctrl_noise, args.seed, x64=args.x64)
-    print(json.dumps(report, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
