@@ -103,10 +103,14 @@ def test_closed_linkages_match_the_closed_forms():
     assert five.singularities_in_range == 0 and four.singularities_in_range == 0
 
 
-def test_poly_four_bar_error_equals_its_fit_error():
-    _, four = check.check_linkages(OG_BRUCE, "poly")
-    _, fit_max, _ = build().kinematics.four_bar.fit_polynomial()
-    assert four.max_position_error_rad == pytest.approx(fit_max, rel=0.05)
+def test_poly_linkage_errors_equal_their_fit_errors():
+    five, four = check.check_linkages(OG_BRUCE, "poly")
+    kin = build().kinematics
+    assert four.max_position_error_rad == pytest.approx(kin.four_bar.fit_polynomial(inverse=True)[1], rel=0.1)
+    assert five.max_position_error_rad <= kin.five_bar.fit_polynomial()[1] * 1.1
+    assert five.max_position_error_rad < 1e-3
+    # Backlash is calibrated for the point constraints only (docs/model.md): here it is approximate.
+    assert five.backlash_error < 0.5 and four.backlash_error < 0.5
 
 
 def test_ideal_mapping_transmits_motor_torques_as_j_transpose():

@@ -4,31 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
-
-class UserError(Exception):
-    """A problem with the user's input: printed without a traceback, exit status 2."""
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder: never a partial file."""
-    path = Path(path)
-    if path.exists() and path.is_dir():
-        raise UserError(f"{path} is a directory: give a file name, e.g. {path / 'bruce.xml'}")
-    if not path.parent.exists():
-        raise UserError(f"folder {path.parent} does not exist: create it first or choose another path")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+from bruce_rl.files import UserError, atomic_write
 
 
 # ---------------------------------------------------------------------- model
@@ -37,6 +16,8 @@ def _add_build_args(p: argparse.ArgumentParser) -> None:
                    help="closed chains: all, none (the serial model), or a comma list of differential,five_bar,four_bar")
     p.add_argument("--four-bar", default="loop", choices=["loop", "poly"],
                    help="four-bar representation: point constraint (loop) or polynomial coupling, eq. 6 (poly)")
+    p.add_argument("--five-bar", default="loop", choices=["loop", "poly"],
+                   help="five-bar representation: point constraint, eq. 4 (loop) or polynomial tendon coupling (poly)")
     p.add_argument("--backlash-deg", default="0",
                    help="backlash of every closed mechanism, degrees of output (0 = none; 'default' = the "
                         "assumed values of params.py)")
@@ -57,8 +38,8 @@ def _options(args: argparse.Namespace):
         except ValueError:
             raise UserError(f"--backlash-deg must be a number of degrees or 'default', got {args.backlash_deg!r}")
         backlash = {k: value for k in mechanisms}
-    return BuildOptions(mechanisms=mechanisms, four_bar=args.four_bar, backlash_deg=backlash, terrain=args.terrain,
-                        terrain_seed=args.terrain_seed)
+    return BuildOptions(mechanisms=mechanisms, four_bar=args.four_bar, five_bar=args.five_bar, backlash_deg=backlash,
+                        terrain=args.terrain, terrain_seed=args.terrain_seed)
 
 
 def cmd_model_export(args: argparse.Namespace) -> int:
@@ -69,7 +50,7 @@ def cmd_model_export(args: argparse.Namespace) -> int:
     bm = build(_options(args))
     xml = bm.to_xml()
     mujoco.MjModel.from_xml_string(xml)  # refuse to write a file that does not load back
-    _atomic_write(Path(args.output), xml)
+    atomic_write(Path(args.output), xml)
     m = bm.model
     print(f"wrote {args.output}: variant {bm.options.variant}, {m.nu} actuators, {m.njnt} joints, {m.neq} equality "
           f"constraints, {m.ntendon} tendons, total mass {m.body_subtreemass[0]:.4f} kg")
@@ -114,11 +95,11 @@ def cmd_model_info(args: argparse.Namespace) -> int:
 def cmd_model_check(args: argparse.Namespace) -> int:
     from bruce_rl.model import check
 
-    reps = tuple(r.strip() for r in args.four_bar.split(",") if r.strip())
+    reps = tuple(r.strip() for r in args.representation.split(",") if r.strip())
     bad = [r for r in reps if r not in ("loop", "poly")]
     if bad or not reps:
-        raise UserError(f"--four-bar takes loop, poly or loop,poly; got {args.four_bar!r}")
-    reports = check.run_checks(four_bar_reps=reps, progress=lambda msg: print(msg, flush=True))
+        raise UserError(f"--representation takes loop, poly or loop,poly; got {args.representation!r}")
+    reports = check.run_checks(representations=reps, progress=lambda msg: print(msg, flush=True))
     print(check.format_table(reports))
     if args.json:
         check.write_json(reports, args.json)
@@ -138,14 +119,34 @@ def cmd_model_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_model_bench(args: argparse.Namespace) -> int:
-    from bruce_rl.model.bench import run_benchmark
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import sim
 
-    rows = run_benchmark(variants=tuple(v.replace("+", ",") for v in args.variants.split(",")), nsims=args.sims,
-                         nthreads=args.threads, steps=args.steps, repeats=args.repeats)
+    config = sim.SimBenchConfig(engine=args.engine, envs=args.envs, steps=args.steps, hold=args.hold,
+                                variants=sim.parse_variants(args.variants), repeats=args.repeats,
+                                model_xml=tuple(args.model_xml or ()), seed=args.seed, nthreads=args.threads,
+                                four_bar=args.four_bar)
+    result = sim.run(config, progress=lambda msg: print(msg, flush=True))
+    print()
+    print(sim.markdown(result))
+    sim.write_outputs(result, args.json, args.markdown)
+    for path in (args.json, args.markdown):
+        if path:
+            print(f"wrote {path}")
+    return 0
+
+
+def cmd_bench_formulations(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import formulations
+
+    rows = formulations.run(envs=args.envs, steps=args.steps, repeats=args.repeats, callgrind=args.callgrind,
+                            check=args.check, progress=lambda msg: print(msg, flush=True))
+    table = formulations.markdown(rows)
+    print(table)
     if args.json:
-        _atomic_write(Path(args.json), json.dumps(rows, indent=2))
-        print(f"wrote {args.json}")
+        atomic_write(args.json, json.dumps(rows, indent=2))
+    if args.markdown:
+        atomic_write(args.markdown, table + "\n")
     return 0
 
 
@@ -158,7 +159,7 @@ def cmd_model_parity(args: argparse.Namespace) -> int:
     result = mjx_vs_mujoco(bm.model, seconds=args.seconds, x64=args.x64)
     print(json.dumps(result, indent=2))
     if args.json:
-        _atomic_write(Path(args.json), json.dumps(result, indent=2))
+        atomic_write(Path(args.json), json.dumps(result, indent=2))
     return 0
 
 
@@ -180,7 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_model_info)
 
     p = sub.add_parser("check", help="drive every mechanism in MuJoCo C and compare with the closed forms")
-    p.add_argument("--four-bar", default="loop,poly", help="representations to check: loop, poly or loop,poly")
+    p.add_argument("--representation", default="loop,poly",
+                   help="linkage representations to check (five-bar and four-bar together): loop, poly or loop,poly")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=cmd_model_check)
 
@@ -188,21 +190,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="folder for the PNGs")
     p.set_defaults(func=cmd_model_plot)
 
-    p = sub.add_parser("bench", help="MuJoCo C physics steps per second (a benchmark: prints numbers)")
-    p.add_argument("--variants", default="none,all", help="comma list: none, all, or mechanism subsets joined by +")
-    p.add_argument("--sims", type=int, default=256)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--steps", type=int, default=500)
-    p.add_argument("--repeats", type=int, default=3, help="time each variant this many times, keep the fastest")
-    p.add_argument("--json", help="also write the results to this JSON file")
-    p.set_defaults(func=cmd_model_bench)
-
     p = sub.add_parser("parity", help="roll out the same model in MuJoCo C and MJX and report the gap")
     _add_build_args(p)
     p.add_argument("--seconds", type=float, default=1.0)
     p.add_argument("--x64", action="store_true", help="run MJX in float64")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=cmd_model_parity)
+
+    bench = groups.add_parser("bench", help="benchmarks: commands that print numbers")
+    bsub = bench.add_subparsers(dest="command", required=True)
+    p = bsub.add_parser("sim", help="the paper's simulation-overhead table on one physics engine")
+    p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx", "warp"])
+    p.add_argument("--envs", type=int, default=None,
+                   help="parallel simulations (default: 8192 on a GPU; 256 MuJoCo C / 64 MJX or Warp on a CPU)")
+    p.add_argument("--steps", type=int, default=400, help="physics steps per simulation (paper: 400)")
+    p.add_argument("--hold", type=int, default=10, help="steps between new servo targets (10 = 20 ms)")
+    p.add_argument("--variants", default="serial,four_bar,five_bar,differential,all")
+    p.add_argument("--four-bar", default="loop", choices=["loop", "poly"])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--model-xml", nargs="*", help="more MJCF files to step under the same protocol")
+    p.add_argument("--threads", type=int, default=0, help="MuJoCo C threads (0: every core)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="write the results (with the machine description) to this JSON file")
+    p.add_argument("--markdown", help="write the table to this markdown file")
+    p.set_defaults(func=cmd_bench_sim)
+
+    p = bsub.add_parser("formulations", help="cost of each closed-chain formulation on MuJoCo C")
+    p.add_argument("--envs", type=int, default=256)
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--callgrind", action="store_true", help="also count mj_step instructions with valgrind")
+    p.add_argument("--check", action="store_true", help="also run the model check's accuracy criteria")
+    p.add_argument("--json")
+    p.add_argument("--markdown")
+    p.set_defaults(func=cmd_bench_formulations)
     return parser
 
 

@@ -124,14 +124,18 @@ def softness_for_deadband(deadband: float, timestep_s: float, inv_weight: float 
         return float(2.0 / (1.0 + np.sqrt(1.0 + 4.0 * c)))  # the root of (1 - D) / D^2 = c, stable form
 
     d_star = engaged_impedance(dw)
-    if d_star > 1.0 - 0.5 * (1.0 - dw):
-        # A light link under a heavy load: the band must end higher up the sigmoid.
+    for _ in range(20):
+        # A light link under a heavy load: the band must end higher up the sigmoid, with the
+        # equilibrium at most half-way into the gap between d_width and 1 (measured: steeper
+        # placements chatter).
+        if (d_star <= 1.0 - 0.5 * (1.0 - dw) and d_star < dw) or dw >= RIGID_IMPEDANCE:
+            break
         dw = min(RIGID_IMPEDANCE, 1.0 - 0.5 * (1.0 - d_star))
         d_star = engaged_impedance(dw)
     y_star = (d_star - d0) / (dw - d0)
     if not 0.0 < y_star < 1.0:
-        raise ValueError(f"backlash deadband {deadband:.3g} cannot hold the reference load {load:.3g} "
-                         f"(needs impedance {d_star:.5f} > {RIGID_IMPEDANCE}): use a larger deadband or a "
-                         f"smaller reference load")
+        raise ValueError(f"backlash deadband {deadband:.3g} cannot hold the reference load {load:.3g}: the "
+                         f"engaged impedance would need to be {d_star:.5f}, above d_width {dw:.5f} (at most "
+                         f"{RIGID_IMPEDANCE}); use a larger deadband or a smaller reference load")
     width = deadband / _sigmoid_inverse(y_star, m, p)
     return ConstraintSoftness(timeconst, dampratio, d0, dw, width, m, p)

@@ -24,6 +24,13 @@ so ``J = d(q_1, q_2)/d(θ_1, θ_4) = [[1, 0], [dθ_2/dθ_1 - 1, dθ_2/dθ_4]]`` 
 (det J -> ∞, the closure cannot carry load along the coupler: "type II") and links 3 and 4
 collinear (det J -> 0, the crank loses control of the output: "type I"); the measure is
 ``min(|sin(θ_3 - θ_2)|, |sin(θ_3 - θ_4)|)``. Torque map: ``tau_motor = J^T tau_out``.
+
+Polynomial representation. With coaxial actuated pivots (``g = 0``, BRUCE's knee) the linkage
+seen from link 1 is a four-bar whose ground is link 1: the shape, hence ``q_2``, depends on the
+crank's angle relative to link 1 alone, ``q_2 = F(p_4 - q_1)``. A degree-4 polynomial of
+``p_4 - q_1`` (eqs. 6-8 applied to that four-bar) then closes the chain with one scalar coupling
+of two tendons instead of a coupler body and a 3-row point constraint; it cannot represent a
+singularity, so use it only where the range has none (BRUCE's has none).
 """
 
 from __future__ import annotations
@@ -200,6 +207,25 @@ class FiveBarParams:
         _, _, t3, t4 = self._angles(q1, p4)
         return float(planar.wrap((t3 - t4) - (self.coupler_reference - self.theta4_0)))
 
+    def relative_crank(self, q1: float, p4: float) -> float:
+        """``p_4 - q_1``: the crank angle relative to link 1, the only argument of ``q_2`` when ``g = 0``."""
+        return p4 - q1
+
+    @functools.lru_cache(maxsize=None)
+    def fit_polynomial(self, n: int = 401) -> tuple[np.ndarray, float, float]:
+        """Degree-4 least-squares fit ``q_2 ~ sum_i a_i (p_4 - q_1)^i`` over ``q2_range`` (coaxial only).
+
+        Returns ``(a, max_error_rad, rms_error_rad)``.
+        """
+        if np.any(self.f != 0.0):
+            raise ValueError("five_bar: the polynomial representation needs coaxial actuated pivots (ground = 0)")
+        q2 = np.linspace(*self.q2_range, n)
+        x = np.array([self.inverse(0.0, q)[1] for q in q2])
+        basis = np.vander(x, 5, increasing=True)
+        a, *_ = np.linalg.lstsq(basis, q2, rcond=None)
+        err = basis @ a - q2
+        return a, float(np.max(np.abs(err))), float(np.sqrt(np.mean(err**2)))
+
     def linear_inverse(self) -> np.ndarray:
         """``J^{-1}`` at the nominal pose: the ideal linear map outputs -> actuators."""
         return np.linalg.inv(self.jacobian(0.0, 0.0))
@@ -213,6 +239,8 @@ class FiveBarNames:
     coupler_tip_site: str
     attachment_site: str
     equality: str
+    link1_joint: str = ""   # poly representation: the chain-1 joints (knee, ankle)
+    link2_joint: str = ""
 
 
 def nominal_points(params: FiveBarParams) -> dict[str, np.ndarray]:
@@ -245,3 +273,14 @@ def add_closed(spec: mujoco.MjSpec, params: FiveBarParams, names: FiveBarNames, 
     distal_body.add_site(name=names.attachment_site,
                          pos=list(planar.plane_to_body(pts["C"] - np.asarray(distal_origin_uv))))
     mjcf.add_connect(spec, names.equality, names.coupler_tip_site, names.attachment_site, softness)
+
+
+def add_closed_poly(spec: mujoco.MjSpec, params: FiveBarParams, names: FiveBarNames,
+                    softness: ConstraintSoftness) -> None:
+    """Close the chain with ``q_2 = P(p_4 - q_1)`` on two fixed tendons (module docstring)."""
+    a, _, _ = params.fit_polynomial()
+    out = f"{names.equality}_output"
+    rel = f"{names.equality}_relative_crank"
+    mjcf.add_fixed_tendon(spec, out, {names.link2_joint: 1.0})
+    mjcf.add_fixed_tendon(spec, rel, {names.crank: 1.0, names.link1_joint: -1.0})
+    mjcf.add_tendon_polynomial(spec, names.equality, out, rel, a, softness)

@@ -132,9 +132,31 @@ class FourBarParams:
             xs[i] = x
         return ys, xs
 
+    @functools.cached_property
+    def _inverse_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """One continuation over the whole output range (sorted output angles, their inputs)."""
+        lo, hi = self.output_range_rad
+        y_lo, x_lo = self._sweep(self.output_nominal_rad + lo)
+        y_hi, x_hi = self._sweep(self.output_nominal_rad + hi)
+        ys = np.concatenate([y_lo[::-1], y_hi[1:]])
+        xs = np.concatenate([x_lo[::-1], x_hi[1:]])
+        keep = np.isfinite(xs)
+        return ys[keep], np.unwrap(xs[keep])
+
     def inverse(self, y: float) -> float:
-        """Input angle for output ``y``, on the branch reached continuously from the nominal pose."""
-        return float(self._sweep(y)[1][-1])
+        """Input angle for output ``y``, on the branch reached continuously from the nominal pose.
+
+        Exact: the continuation (tabulated once over the output range) only picks which of the
+        two closed-form solutions is the continuous one.
+        """
+        ys, xs = self._inverse_table
+        if not ys[0] <= y <= ys[-1]:
+            return float(self._sweep(y)[1][-1])
+        guess = float(np.interp(y, ys, xs))
+        cands = self.inverse_all(y)
+        if not np.all(np.isfinite(cands)):
+            return float("nan")
+        return float(guess + planar.wrap(cands[np.argmin(np.abs(planar.wrap(cands - guess)))] - guess))
 
     def velocity_ratio(self, x: float) -> float:
         """``ρ_4 = θ̇_0 / θ̇_2`` by eq. (5), ground angle ``θ_3 = π`` (D -> A)."""
@@ -170,6 +192,7 @@ class FourBarParams:
     def motor_from_output(self, q_out: float) -> float:
         return float(planar.wrap(self.inverse(self.output_nominal_rad + q_out) - self.input_nominal_rad))
 
+    @functools.lru_cache(maxsize=None)
     def motor_range(self) -> tuple[float, float]:
         """Motor joint range that moves the output over ``output_range_rad``."""
         lo, hi = self.output_range_rad
@@ -204,17 +227,37 @@ class FourBarParams:
                 "rocker": "Grashof rocker-crank (the output turns fully, the input rocks)",
                 "coupler": "Grashof double rocker (the coupler turns fully)"}[shortest]
 
-    def fit_polynomial(self, n: int = 401) -> tuple[np.ndarray, float, float]:
-        """Least-squares fit of eqs. (6)-(8) in joint coordinates over the motor range.
+    @functools.lru_cache(maxsize=None)
+    def fit_polynomial(self, n: int = 401, inverse: bool = False) -> tuple[np.ndarray, float, float]:
+        """Least-squares fit of eqs. (6)-(8) in joint coordinates, degree 4 (MuJoCo's ``polycoef``).
 
-        Returns ``(a, max_abs_error_rad, rms_error_rad)`` with ``q_out ~ sum_i a_i q_motor^i``.
+        ``inverse=False``: ``q_out ~ sum_i a_i q_motor^i`` over the motor range, eq. (6) as printed.
+        ``inverse=True``: ``q_motor ~ sum_i a_i q_out^i`` over the output range, eq. (6) with x and y
+        exchanged. Near a dead centre ``dq_out/dq_motor`` grows without bound, which a polynomial of
+        the motor angle cannot follow, while ``q_motor(q_out)`` stays smooth: the inverse fit errs
+        four times less on BRUCE's four-bar. Returns ``(a, max_error_rad, rms_error_rad)`` with the
+        errors in output radians either way (for the inverse fit: the output that solves
+        ``P(q_out) = q_motor`` against the closed form).
         """
-        qm = np.linspace(*self.motor_range(), n)
-        qo = np.array([self.output_from_motor(q) for q in qm])
-        basis = np.vander(qm, POLY_DEGREE + 1, increasing=True)  # φ(x - x0) of eq. (8)
-        a, *_ = np.linalg.lstsq(basis, qo, rcond=None)
-        err = basis @ a - qo
+        if not inverse:
+            qm = np.linspace(*self.motor_range(), n)
+            qo = np.array([self.output_from_motor(q) for q in qm])
+            basis = np.vander(qm, POLY_DEGREE + 1, increasing=True)  # φ(x - x0) of eq. (8)
+            a, *_ = np.linalg.lstsq(basis, qo, rcond=None)
+            err = basis @ a - qo
+            return a, float(np.max(np.abs(err))), float(np.sqrt(np.mean(err**2)))
+        qo = np.linspace(*self.output_range_rad, n)
+        qm = np.array([self.motor_from_output(q) for q in qo])
+        a, *_ = np.linalg.lstsq(np.vander(qo, POLY_DEGREE + 1, increasing=True), qm, rcond=None)
+        err = np.array([polynomial_solve(a, m, q) - q for q, m in zip(qo, qm)])
         return a, float(np.max(np.abs(err))), float(np.sqrt(np.mean(err**2)))
+
+
+def polynomial_solve(a: np.ndarray, value: float, guess: float) -> float:
+    """The real root of ``sum_i a_i q^i = value`` nearest ``guess``."""
+    roots = np.polynomial.Polynomial(np.asarray(a, dtype=float) - np.eye(len(a))[0] * value).roots()
+    real = roots[np.abs(roots.imag) < 1e-9].real
+    return float(real[np.argmin(np.abs(real - guess))]) if real.size else float("nan")
 
 
 # ---------------------------------------------------------------------- MuJoCo elements
@@ -258,7 +301,7 @@ def nominal_points(params: FourBarParams) -> dict[str, np.ndarray]:
 def add_closed(spec: mujoco.MjSpec, params: FourBarParams, names: FourBarNames, placement: FourBarPlacement,
                ground_body: mujoco.MjsBody, output_body: mujoco.MjsBody, motor_dyn: mjcf.JointDynamics,
                softness: ConstraintSoftness, representation: str, motor_range: tuple[float, float] | None = None) -> None:
-    """Add the motor rotor and close the loop (``loop``: coupler + point constraint; ``poly``: eq. 6).
+    """Add the motor rotor and close the loop (``loop``: coupler + point constraint; ``poly``: eq. 6, inverted).
 
     ``output_body`` carries the output joint ``names.output`` with its origin at D.
     """
@@ -272,7 +315,8 @@ def add_closed(spec: mujoco.MjSpec, params: FourBarParams, names: FourBarNames, 
         output_body.add_site(name=names.rocker_tip_site, pos=list(pts["C"] - pts["D"]))
         mjcf.add_connect(spec, names.equality, names.coupler_tip_site, names.rocker_tip_site, softness)
     elif representation == "poly":
-        a, _, _ = params.fit_polynomial()
-        mjcf.add_joint_polynomial(spec, names.equality, names.output, names.motor, a, softness)
+        # motor = P(output): the inverse fit (see FourBarParams.fit_polynomial).
+        a, _, _ = params.fit_polynomial(inverse=True)
+        mjcf.add_joint_polynomial(spec, names.equality, names.motor, names.output, a, softness)
     else:
         raise ValueError(f"four-bar representation must be 'poly' or 'loop', got {representation!r}")

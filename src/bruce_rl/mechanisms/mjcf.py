@@ -115,17 +115,32 @@ def add_tendon_equality(spec: mujoco.MjSpec, name: str, tendon: str,
     return eq
 
 
-def add_joint_polynomial(spec: mujoco.MjSpec, name: str, joint_out: str, joint_in: str,
-                         coefs: Sequence[float], softness: ConstraintSoftness) -> mujoco.MjsEquality:
-    """``q_out - q_out0 = sum_i a_i (q_in - q_in0)^i`` (paper eq. 6; MuJoCo's polycoef, i <= 4)."""
+def _polycoef(coefs: Sequence[float]) -> np.ndarray:
     if len(coefs) > 5:
         raise ValueError(f"MuJoCo's polycoef takes at most 5 coefficients (degree 4), got {len(coefs)}")
-    eq = spec.add_equality(name=name, type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT)
-    eq.name1 = joint_out
-    eq.name2 = joint_in
     data = np.zeros(5)
     data[: len(coefs)] = coefs
-    eq.data[:5] = data
+    return data
+
+
+def add_joint_polynomial(spec: mujoco.MjSpec, name: str, joint1: str, joint2: str,
+                         coefs: Sequence[float], softness: ConstraintSoftness) -> mujoco.MjsEquality:
+    """``y - y0 = sum_i a_i (x - x0)^i`` with y = ``joint1``, x = ``joint2`` (paper eq. 6; polycoef, i <= 4)."""
+    eq = spec.add_equality(name=name, type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT)
+    eq.name1 = joint1
+    eq.name2 = joint2
+    eq.data[:5] = _polycoef(coefs)
+    _apply_softness(eq, softness)
+    return eq
+
+
+def add_tendon_polynomial(spec: mujoco.MjSpec, name: str, tendon1: str, tendon2: str,
+                          coefs: Sequence[float], softness: ConstraintSoftness) -> mujoco.MjsEquality:
+    """``L1 - L1_0 = sum_i a_i (L2 - L2_0)^i`` for two (fixed) tendons: a polynomial joint coupling."""
+    eq = spec.add_equality(name=name, type=mujoco.mjtEq.mjEQ_TENDON, objtype=mujoco.mjtObj.mjOBJ_TENDON)
+    eq.name1 = tendon1
+    eq.name2 = tendon2
+    eq.data[:5] = _polycoef(coefs)
     _apply_softness(eq, softness)
     return eq
 

@@ -33,6 +33,7 @@ from bruce_rl.model.params import OG_BRUCE, BruceParams, mirror
 
 MECHANISMS = ("differential", "five_bar", "four_bar")
 FOUR_BAR_REPRESENTATIONS = ("loop", "poly")
+FIVE_BAR_REPRESENTATIONS = ("loop", "poly")
 TERRAINS = ("flat", "rough")
 SIDES = ("r", "l")
 LEG_MOTORS = ("hip_yaw", "hip_motor1", "hip_motor2", "knee_motor", "ankle_motor")
@@ -72,6 +73,7 @@ class BuildOptions:
 
     mechanisms: frozenset[str] = frozenset(MECHANISMS)
     four_bar: str = "loop"
+    five_bar: str = "loop"
     backlash_deg: Mapping[str, float] = dataclasses.field(default_factory=dict)
     terrain: str = "flat"
     terrain_seed: int = 0
@@ -82,6 +84,8 @@ class BuildOptions:
         object.__setattr__(self, "mechanisms", parse_mechanisms(self.mechanisms))
         if self.four_bar not in FOUR_BAR_REPRESENTATIONS:
             raise ValueError(f"four-bar representation must be one of {FOUR_BAR_REPRESENTATIONS}, got {self.four_bar!r}")
+        if self.five_bar not in FIVE_BAR_REPRESENTATIONS:
+            raise ValueError(f"five-bar representation must be one of {FIVE_BAR_REPRESENTATIONS}, got {self.five_bar!r}")
         if self.terrain not in TERRAINS:
             raise ValueError(f"terrain must be one of {TERRAINS}, got {self.terrain!r}")
         for name, value in self.backlash_deg.items():
@@ -180,19 +184,31 @@ class LegKinematics:
         y = fb.forward(x)
         t1 = fb.coupler_angle(x, y)
         return {"five_bar": self.five_bar.l2 * planar.sin_between(t3, t2),
-                "four_bar": fb.rocker_m * planar.sin_between(t1, y)}
+                "four_bar": fb.rocker_m * planar.sin_between(t1, y),
+                # the inverted polynomial coupling's residual is in motor radians: rho_4 per output radian
+                "four_bar_poly": fb.velocity_ratio(x)}
 
     # Motor <-> output maps of one leg (exact closed forms). Outputs: hip_roll, hip_pitch, knee, ankle.
     def motors_from_outputs(self, roll: float, pitch: float, knee: float, ankle: float,
-                            exact_five_bar: bool = True) -> dict[str, float]:
-        """Outputs -> motors; ``exact_five_bar=False`` uses the five-bar's ideal (nominal-Jacobian) map."""
+                            five_bar_map: str = "exact", four_bar_map: str = "exact") -> dict[str, float]:
+        """Outputs -> motors. ``five_bar_map``: ``exact`` (closed form), ``poly`` (the polynomial
+        coupling) or ``ideal`` (the open five-bar's nominal-Jacobian map); ``four_bar_map``: ``exact``
+        or ``poly`` (so that a keyframe satisfies whichever representation the model uses)."""
         m1, m2 = differential.inverse(self.differential, np.array([roll, pitch]))
-        if exact_five_bar:
-            crank = self.five_bar.inverse(knee, ankle)[1]
+        if five_bar_map == "exact":
+            crank = float(self.five_bar.inverse(knee, ankle)[1])
+        elif five_bar_map == "poly":
+            a, _, _ = self.five_bar.fit_polynomial()
+            crank = knee + four_bar.polynomial_solve(a, ankle, self.five_bar.inverse(knee, ankle)[1] - knee)
         else:
             crank = float(self.five_bar.linear_inverse()[1] @ np.array([knee, ankle]))
+        if four_bar_map == "poly":
+            a, _, _ = self.four_bar.fit_polynomial(inverse=True)
+            motor = float(np.polynomial.Polynomial(a)(crank))
+        else:
+            motor = self.four_bar.motor_from_output(crank)
         return {"hip_motor1": float(m1), "hip_motor2": float(m2), "knee_motor": knee,
-                "ankle_motor": self.four_bar.motor_from_output(crank), "ankle_crank": float(crank)}
+                "ankle_motor": motor, "ankle_crank": float(crank)}
 
     def outputs_from_motors(self, m1: float, m2: float, knee: float, ankle_motor: float) -> dict[str, float]:
         roll, pitch = differential.forward(self.differential, np.array([m1, m2]))
@@ -293,6 +309,12 @@ class _Builder:
         spec.option.iterations = p.solver_iterations
         spec.option.ls_iterations = p.solver_ls_iterations
         spec.option.impratio = p.impratio
+        spec.option.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG,
+                              "pgs": mujoco.mjtSolver.mjSOL_PGS}[p.solver]
+        spec.option.jacobian = {"auto": mujoco.mjtJacobian.mjJAC_AUTO, "dense": mujoco.mjtJacobian.mjJAC_DENSE,
+                                "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}[p.jacobian]
+        if not p.warmstart:
+            spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_WARMSTART
         spec.visual.global_.offwidth = 1280
         spec.visual.global_.offheight = 720
         self._world()
@@ -428,13 +450,18 @@ class _Builder:
         fb = self.kin.five_bar
         fnames = five_bar.FiveBarNames(crank=crank_name, coupler=f"ankle_5bar_coupler_{s}",
                                        coupler_tip_site=f"ankle_5bar_coupler_tip_{s}",
-                                       attachment_site=f"ankle_attachment_{s}", equality=f"five_bar_{s}")
-        if fb_closed:
+                                       attachment_site=f"ankle_attachment_{s}", equality=f"five_bar_{s}",
+                                       link1_joint=f"knee_pitch_{s}", link2_joint=f"ankle_pitch_{s}")
+        five_loop = o.five_bar == "loop"
+        if fb_closed and five_loop:
             five_bar.add_closed(self.spec, fb, fnames, crank, foot, planar.body_to_plane(p.ankle_pos),
                                 self.softness("five_bar", self.levers["five_bar"], fnames.equality))
             pts = five_bar.nominal_points(fb)
             coupler_body = self.spec.body(fnames.coupler)
             _capsule(coupler_body, (0, 0, 0), planar.plane_to_body(pts["D"] - pts["P4"]), 0.004, rgba=(0.9, 0.6, 0.2, 1))
+            fb_equalities = [fnames.equality]
+        elif fb_closed:
+            five_bar.add_closed_poly(self.spec, fb, fnames, self.softness("five_bar", equality=fnames.equality))
             fb_equalities = [fnames.equality]
         elif fourb_closed:
             # The four-bar drives the crank; the open five-bar maps it to the ankle ideally.
@@ -446,12 +473,15 @@ class _Builder:
             fb_equalities = []
         else:
             fb_equalities = []
+        a5, fit5_max, fit5_rms = fb.fit_polynomial()
         self._record("five_bar", s, fb_closed, [f"knee_motor_{s}", crank_name if crank is not None else f"ankle_motor_{s}"],
                      [f"knee_pitch_{s}", f"ankle_pitch_{s}"],
-                     [f"ankle_pitch_{s}", fnames.coupler] if fb_closed else [], fb_equalities, "m",
+                     ([f"ankle_pitch_{s}", fnames.coupler] if five_loop else [f"ankle_pitch_{s}"]) if fb_closed else [],
+                     fb_equalities, "m" if five_loop else "rad",
                      {"l1_shank_m": fb.l1, "l2_foot_lever_m": fb.l2, "l3_coupler_m": fb.l3, "l4_crank_m": fb.l4,
-                      "ground_m": list(fb.ground), "branch": fb.branch,
-                      "nominal_jacobian": fb.jacobian(0.0, 0.0).tolist()})
+                      "ground_m": list(fb.ground), "branch": fb.branch, "representation": o.five_bar,
+                      "nominal_jacobian": fb.jacobian(0.0, 0.0).tolist(), "polycoef": a5.tolist(),
+                      "poly_fit_max_error_rad": fit5_max, "poly_fit_rms_error_rad": fit5_rms})
 
         fourb = self.kin.four_bar
         rnames = four_bar.FourBarNames(motor=f"ankle_motor_{s}", output=crank_name,
@@ -459,7 +489,7 @@ class _Builder:
                                        rocker_tip_site=f"ankle_4bar_rocker_tip_{s}", equality=f"four_bar_{s}")
         motor = f"ankle_motor_{s}"
         if fourb_closed:
-            lever = self.levers["four_bar"] if o.four_bar == "loop" else None
+            lever = self.levers["four_bar"] if o.four_bar == "loop" else self.levers["four_bar_poly"]
             placement = self.kin.four_bar_placement
             four_bar.add_closed(self.spec, fourb, rnames, placement, thigh, crank, bear,
                                 self.softness("four_bar", lever, rnames.equality), o.four_bar)
@@ -474,11 +504,11 @@ class _Builder:
             mjcf.add_fixed_tendon(self.spec, tendon, {f"knee_pitch_{s}": rho4 * g_five[0],
                                                       f"ankle_pitch_{s}": rho4 * g_five[1]}, bear)
             self.transmissions[motor] = ("tendon", tendon)
-        a, fit_max, fit_rms = fourb.fit_polynomial()
+        a, fit_max, fit_rms = fourb.fit_polynomial(inverse=True)
         passive4 = ([crank_name, rnames.coupler] if o.four_bar == "loop" else [crank_name]) if fourb_closed else []
         self._record("four_bar", s, fourb_closed, [motor], [crank_name if crank is not None else f"ankle_pitch_{s}"],
                      passive4, [rnames.equality] if fourb_closed else [],
-                     "m" if o.four_bar == "loop" else "rad",
+                     "m" if o.four_bar == "loop" else "rad of motor",
                      {"crank_m": fourb.crank_m, "coupler_m": fourb.coupler_m, "rocker_m": fourb.rocker_m,
                       "ground_m": fourb.ground_m, "representation": o.four_bar, "grashof": fourb.grashof_class(),
                       "ratio_nominal": rho4, "motor_range_rad": list(fourb.motor_range()),
@@ -509,8 +539,9 @@ class _Builder:
         _capsule(crank, (0, 0, 0), pts["C"] - pts["D"], 0.006, rgba=(0.2, 0.6, 0.9, 1))
 
     def _record(self, kind, side, closed, actuators, outputs, passive, equalities, unit, parameters) -> None:
-        lever = self.levers.get(kind, 1.0)
-        deadband = np.deg2rad(self.deadband_deg(kind)) * (lever if unit == "m" else 1.0) if closed else 0.0
+        # constraint units per radian of output: metres (point constraints), motor radians (inverted poly)
+        lever = {"m": self.levers.get(kind), "rad of motor": self.levers["four_bar_poly"]}.get(unit) or 1.0
+        deadband = np.deg2rad(self.deadband_deg(kind)) * lever if closed else 0.0
         parameters = dict(parameters, backlash_deg=self.deadband_deg(kind) if closed else 0.0)
         self.mechanisms.append(MechanismInstance(kind, side, closed, actuators, outputs, passive, equalities,
                                                  float(deadband), unit, parameters))
@@ -598,8 +629,10 @@ class _Builder:
         values: dict[str, float] = {}
         for s in SIDES:
             out = {k: pose.get(k, 0.0) for k in ("hip_yaw", "hip_roll", "hip_pitch", "knee_pitch", "ankle_pitch")}
+            five_map = (self.o.five_bar if self.o.five_bar == "poly" else "exact") if self.o.closed("five_bar") else "ideal"
+            four_map = self.o.four_bar if self.o.closed("four_bar") else "exact"
             motors = self.kin.motors_from_outputs(out["hip_roll"], out["hip_pitch"], out["knee_pitch"],
-                                                  out["ankle_pitch"], exact_five_bar=self.o.closed("five_bar"))
+                                                  out["ankle_pitch"], five_map, four_map)
             passive = self.kin.passive_angles(out["knee_pitch"], motors["ankle_crank"], motors["ankle_motor"])
             for k, v in {**out, **motors, **passive}.items():
                 values[f"{k}_{s}"] = v

@@ -251,10 +251,13 @@ def _linkage_targets(bm: BruceModel, rng: np.random.Generator, n: int) -> list[d
     return out
 
 
-def check_linkages(params: BruceParams = OG_BRUCE, four_bar_rep: str = "loop", seed: int = 0) -> list[MechanismReport]:
-    """Five-bar (knee, crank -> knee, ankle) and four-bar (motor -> crank) on the all-closed leg."""
+def check_linkages(params: BruceParams = OG_BRUCE, rep: str = "loop", seed: int = 0) -> list[MechanismReport]:
+    """Five-bar (knee, crank -> knee, ankle) and four-bar (motor -> crank) on the all-closed leg.
+
+    ``rep``: both linkages as point constraints (``loop``) or as polynomial couplings (``poly``).
+    """
     rng = np.random.default_rng(seed)
-    bm = build(BuildOptions(mechanisms="all", four_bar=four_bar_rep, fixed_base=True), params)
+    bm = build(BuildOptions(mechanisms="all", four_bar=rep, five_bar=rep, fixed_base=True), params)
     kin = bm.kinematics
     rig = _Rig(bm)
     stats = {k: dict(pos=0.0, vn=0.0, vd=0.0, gap=0.0, meas=1.0) for k in ("five_bar", "four_bar")}
@@ -306,22 +309,25 @@ def check_linkages(params: BruceParams = OG_BRUCE, four_bar_rep: str = "loop", s
             rig.set_ctrl({f"knee_motor_{s}": k, f"ankle_motor_{s}": kin.four_bar.motor_from_output(c)})
             rig.step(rig.m.opt.timestep, sample)
     t5, t4 = _linkage_torque(bm)
-    conf5, meas5 = _backlash_linkage(params, "five_bar", "ankle_pitch_r", four_bar_rep)
-    conf4, meas4 = _backlash_linkage(params, "four_bar", "ankle_crank_r", four_bar_rep)
+    conf5, meas5 = _backlash_linkage(params, "five_bar", "ankle_pitch_r", rep)
+    conf4, meas4 = _backlash_linkage(params, "four_bar", "ankle_crank_r", rep)
     variant = "all mechanisms closed"
     fb_sing = len(kin.five_bar.singularities(21))
     fo_sing = len(kin.four_bar.singularities())
-    note4 = ""
-    if four_bar_rep == "poly":
-        _, fit_max, _ = kin.four_bar.fit_polynomial()
-        note4 = f"poly representation: fit error reported {fit_max:.2e} rad"
+    note5 = note4 = ""
+    if rep == "poly":
+        caveat = "; backlash on a polynomial coupling is approximate (see docs/model.md)"
+        note5 = f"poly representation: fit error reported {kin.five_bar.fit_polynomial()[1]:.2e} rad{caveat}"
+        note4 = f"poly representation: fit error reported {kin.four_bar.fit_polynomial(inverse=True)[1]:.2e} rad{caveat}"
+    units = {"five_bar": "m" if rep == "loop" else "rad", "four_bar": "m" if rep == "loop" else "rad (motor)"}
     return [
-        MechanismReport("five_bar", variant, stats["five_bar"]["pos"],
+        MechanismReport(f"five_bar ({rep})", variant, stats["five_bar"]["pos"],
                         math.sqrt(stats["five_bar"]["vn"] / max(stats["five_bar"]["vd"], 1e-30)), t5,
-                        stats["five_bar"]["gap"], "m", conf5, meas5, fb_sing, stats["five_bar"]["meas"]),
-        MechanismReport(f"four_bar ({four_bar_rep})", variant, stats["four_bar"]["pos"],
+                        stats["five_bar"]["gap"], units["five_bar"], conf5, meas5, fb_sing, stats["five_bar"]["meas"],
+                        note5),
+        MechanismReport(f"four_bar ({rep})", variant, stats["four_bar"]["pos"],
                         math.sqrt(stats["four_bar"]["vn"] / max(stats["four_bar"]["vd"], 1e-30)), t4,
-                        stats["four_bar"]["gap"], "m" if four_bar_rep == "loop" else "rad", conf4, meas4, fo_sing,
+                        stats["four_bar"]["gap"], units["four_bar"], conf4, meas4, fo_sing,
                         stats["four_bar"]["meas"], note4),
     ]
 
@@ -359,22 +365,23 @@ def _linkage_torque(bm: BruceModel) -> tuple[float, float]:
 
 def _backlash_linkage(params: BruceParams, mech: str, joint: str, rep: str) -> tuple[float, float]:
     deg = CHECK_BACKLASH_DEG
-    loose = build(BuildOptions(mechanisms="all", four_bar=rep, fixed_base=True, backlash_deg={mech: deg}), params)
-    rigid = build(BuildOptions(mechanisms="all", four_bar=rep, fixed_base=True), params)
+    loose = build(BuildOptions(mechanisms="all", four_bar=rep, five_bar=rep, fixed_base=True,
+                               backlash_deg={mech: deg}), params)
+    rigid = build(BuildOptions(mechanisms="all", four_bar=rep, five_bar=rep, fixed_base=True), params)
     load = params.backlash_reference_torque_nm
     measured = _play(loose, joint, load) - _play(rigid, joint, load)
     return math.radians(deg), measured
 
 
 # ---------------------------------------------------------------------- driver
-def run_checks(params: BruceParams = OG_BRUCE, four_bar_reps: tuple[str, ...] = ("loop", "poly"),
+def run_checks(params: BruceParams = OG_BRUCE, representations: tuple[str, ...] = ("loop", "poly"),
                unequal_rho: float = 1.5, progress=print) -> list[MechanismReport]:
     reports = []
     progress("checking the differential (rho_L = rho_R) ...")
     reports.append(check_differential(params))
     progress(f"checking the differential (rho_R = {unequal_rho}) ...")
     reports.append(check_differential(dataclasses.replace(params, differential=DifferentialParams(1.0, unequal_rho))))
-    for rep in four_bar_reps:
+    for rep in representations:
         progress(f"checking the five-bar and the four-bar ({rep}) ...")
         reports.extend(check_linkages(params, rep))
     return reports
@@ -382,14 +389,14 @@ def run_checks(params: BruceParams = OG_BRUCE, four_bar_reps: tuple[str, ...] = 
 
 def format_table(reports: list[MechanismReport]) -> str:
     head = (f"{'mechanism':<18} {'variant':<24} {'pos err':>9} {'vel err':>8} {'torque err':>10} "
-            f"{'closure gap':>13} {'play cfg':>9} {'play meas':>9} {'sing.':>5} {'min meas':>8}")
+            f"{'closure gap':<22} {'play cfg':>9} {'play meas':>9} {'sing.':>5} {'min meas':>8}")
     lines = [head, "-" * len(head)]
     for r in reports:
         cfg = f"{math.degrees(r.backlash_configured_rad):.3f}°" if r.backlash_configured_rad else "-"
         meas = f"{math.degrees(r.backlash_measured_rad):.3f}°" if r.backlash_measured_rad is not None else "-"
         minm = f"{r.min_singularity_measure_sim:.3f}" if r.min_singularity_measure_sim is not None else "-"
         lines.append(f"{r.mechanism:<18} {r.variant:<24} {r.max_position_error_rad:9.2e} {r.velocity_rel_error:8.2%} "
-                     f"{r.torque_rel_error:10.2%} {r.max_closure_gap:10.2e} {r.closure_gap_unit:<2} {cfg:>9} "
+                     f"{r.torque_rel_error:10.2%} {r.max_closure_gap:10.2e} {r.closure_gap_unit:<11} {cfg:>9} "
                      f"{meas:>9} {r.singularities_in_range:5d} {minm:>8}")
         if r.notes:
             lines.append(f"    {r.notes}")
@@ -397,9 +404,8 @@ def format_table(reports: list[MechanismReport]) -> str:
 
 
 def write_json(reports: list[MechanismReport], path: str | Path) -> None:
-    """Write atomically: a temporary file renamed into place, so no partial file is left behind."""
-    path = Path(path)
+    """Write atomically (a temporary file renamed into place): no partial file is left behind."""
+    from bruce_rl.files import atomic_write
+
     rows = [dict(dataclasses.asdict(r), backlash_rel_error=r.backlash_error) for r in reports]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({"mechanisms": rows, "singularity_threshold": planar.SINGULARITY_THRESHOLD}, indent=2))
-    tmp.replace(path)
+    atomic_write(path, json.dumps({"mechanisms": rows, "singularity_threshold": planar.SINGULARITY_THRESHOLD}, indent=2))

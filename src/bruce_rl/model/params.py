@@ -54,6 +54,9 @@ class BruceParams:
     # standing; both stop early when converged).
     solver_iterations: int = 10
     solver_ls_iterations: int = 20
+    solver: str = "newton"       # newton | cg | pgs
+    jacobian: str = "auto"       # auto | dense | sparse (auto: dense below 60 dofs)
+    warmstart: bool = True
     impratio: float = 10.0
 
     # --- base [og]

@@ -1,0 +1,169 @@
+"""``bruce-rl bench formulations``: what closing BRUCE's chains costs on MuJoCo C, option by option.
+
+Each formulation is the all-mechanism model with one choice changed (constraint representation,
+Jacobian storage, warm start, solver, iterations), stepped under the ``bench sim`` protocol on
+MuJoCo C. Two costs are reported: wall time per env step (median of interleaved repeats, noisy on a
+shared machine) and, with ``--callgrind``, the instructions ``mj_step`` executes for one simulation
+(valgrind counts instructions, which repeat exactly whatever else the machine does). ``--check``
+also runs ``bruce-rl model check``'s accuracy criteria on each formulation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+from collections.abc import Callable
+
+from bruce_rl.benchmarks import sim
+from bruce_rl.model import BuildOptions, build
+from bruce_rl.model.params import OG_BRUCE, BruceParams
+
+
+@dataclasses.dataclass(frozen=True)
+class Formulation:
+    name: str
+    mechanisms: str = "all"
+    five_bar: str = "loop"
+    four_bar: str = "loop"
+    params: dict = dataclasses.field(default_factory=dict)
+    note: str = ""
+
+    def bruce_params(self) -> BruceParams:
+        return dataclasses.replace(OG_BRUCE, **self.params)
+
+    def model(self):
+        return build(BuildOptions(mechanisms=self.mechanisms, five_bar=self.five_bar, four_bar=self.four_bar),
+                     self.bruce_params()).model
+
+
+FORMULATIONS = (
+    Formulation("serial", mechanisms="none", note="baseline: kinematic joint space"),
+    Formulation("all: point constraints", note="default: connect for both linkages, tendon couplings for the differential"),
+    Formulation("all: five-bar poly", five_bar="poly", note="five-bar as q2 = P(p4 - q1) on two tendons"),
+    Formulation("all: four-bar poly", four_bar="poly", note="four-bar as motor = P(crank), eq. 6 inverted"),
+    Formulation("all: both poly", five_bar="poly", four_bar="poly", note="both linkages as polynomial couplings"),
+    Formulation("all: sparse Jacobian", params={"jacobian": "sparse"}),
+    Formulation("all: dense Jacobian", params={"jacobian": "dense"}),
+    Formulation("all: no warm start", params={"warmstart": False}),
+    Formulation("all: Newton 5/10 iterations", params={"solver_iterations": 5, "solver_ls_iterations": 10}),
+    Formulation("all: CG solver", params={"solver": "cg"}),
+)
+
+
+def _by_name(name: str) -> Formulation:
+    for f in FORMULATIONS:
+        if f.name == name:
+            return f
+    raise ValueError(f"unknown formulation {name!r}")
+
+
+def step_once(name: str, steps: int = 400, hold: int = 10, seed: int = 0) -> None:
+    """One simulation under the protocol: what ``--callgrind`` counts (entry point of the subprocess)."""
+    import mujoco
+
+    m = _by_name(name).model()
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    for a in sim.protocol_actions(m, steps, hold, 1, seed):
+        d.ctrl[:] = a[0]
+        for _ in range(hold):
+            mujoco.mj_step(m, d)
+
+
+def instructions(name: str, steps: int = 400) -> int:
+    """Instructions executed inside ``mj_step`` for ``steps`` steps of one simulation (valgrind)."""
+    if shutil.which("valgrind") is None:
+        raise ValueError("--callgrind needs valgrind: apt-get install valgrind")
+    cmd = ["valgrind", "--tool=callgrind", "--toggle-collect=mj_step", "--callgrind-out-file=/dev/null",
+           sys.executable, "-c", f"from bruce_rl.benchmarks.formulations import step_once; step_once({name!r}, {steps})"]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    match = re.search(r"Collected\s*:\s*(\d+)", out.stderr)
+    if not match:
+        raise RuntimeError(f"valgrind printed no instruction count for {name}: {out.stderr[-500:]}")
+    return int(match.group(1))
+
+
+def passes_check(f: Formulation) -> dict:
+    """``model check``'s accuracy criteria (no backlash) on this formulation."""
+    from bruce_rl.model import check
+
+    params = f.bruce_params()
+    if f.mechanisms == "none":
+        return {"passes": True, "note": "serial: no closed chain"}
+    diff = check.check_differential(params)
+    rep = "poly" if "poly" in (f.five_bar, f.four_bar) else "loop"
+    if f.five_bar != f.four_bar:
+        return {"passes": None, "note": "mixed representations: run check on each linkage's own formulation"}
+    five, four = check.check_linkages(params, rep)
+    errs = {"differential_pos_rad": diff.max_position_error_rad, "five_bar_pos_rad": five.max_position_error_rad,
+            "four_bar_pos_rad": four.max_position_error_rad, "torque_rel": max(diff.torque_rel_error,
+                                                                                five.torque_rel_error,
+                                                                                four.torque_rel_error)}
+    ok = (errs["differential_pos_rad"] < 1e-4 and errs["five_bar_pos_rad"] < 1e-3 and errs["torque_rel"] < 0.01
+          and (errs["four_bar_pos_rad"] < 1e-3 or rep == "poly"))
+    return {"passes": bool(ok), **errs}
+
+
+def run(envs: int = 256, steps: int = 400, repeats: int = 5, callgrind: bool = False, check: bool = False,
+        progress: Callable[[str], None] = print) -> list[dict]:
+    """Interleave the formulations ``repeats`` times (so drift in machine load hits all alike)."""
+    models = {f.name: f.model() for f in FORMULATIONS}
+    walls: dict[str, list[float]] = {f.name: [] for f in FORMULATIONS}
+    unstable = dict.fromkeys(walls, 0)
+    for rep in range(repeats):
+        progress(f"round {rep + 1}/{repeats} ...")
+        for f in FORMULATIONS:
+            m = models[f.name]
+            res = sim.run_mujoco(m, sim.protocol_actions(m, steps, 10, envs, 0), 10, 1)
+            walls[f.name] += [w / (steps * envs) * 1e6 for w in res.walls_s]
+            unstable[f.name] += res.unstable
+    rows = []
+    base = statistics.median(walls["serial"])
+    base_ir = None
+    for f in FORMULATIONS:
+        m = models[f.name]
+        med = statistics.median(walls[f.name])
+        row = {"formulation": f.name, "note": f.note, "nv": m.nv, "neq": m.neq, "us_per_step": med,
+               "us_min": min(walls[f.name]), "us_max": max(walls[f.name]), "time_change_pct": 100 * (med / base - 1),
+               "unstable": unstable[f.name]}
+        if callgrind:
+            progress(f"counting instructions: {f.name} ...")
+            row["instructions_per_step"] = instructions(f.name, steps) / steps
+            base_ir = base_ir or row["instructions_per_step"]
+            row["instructions_change_pct"] = 100 * (row["instructions_per_step"] / base_ir - 1)
+        if check:
+            progress(f"model check: {f.name} ...")
+            row["check"] = passes_check(f)
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    has_ir = "instructions_per_step" in rows[0]
+    has_check = "check" in rows[0]
+    head = "| formulation | nv | neq | us/step (median [min-max]) | vs serial |"
+    sep = "|---|---|---|---|---|"
+    if has_ir:
+        head += " instr./step | vs serial |"
+        sep += "---|---|"
+    if has_check:
+        head += " passes check |"
+        sep += "---|"
+    head += " unstable |"
+    sep += "---|"
+    lines = [head, sep]
+    for r in rows:
+        line = (f"| {r['formulation']} | {r['nv']} | {r['neq']} | {r['us_per_step']:.2f} [{r['us_min']:.2f}-"
+                f"{r['us_max']:.2f}] | {r['time_change_pct']:+.1f}% |")
+        if has_ir:
+            line += f" {r['instructions_per_step']:,.0f} | {r['instructions_change_pct']:+.1f}% |"
+        if has_check:
+            c = r["check"]["passes"]
+            line += f" {'yes' if c else ('-' if c is None else 'no')} |"
+        line += f" {r['unstable']} |"
+        lines.append(line)
+    return "\n".join(lines)

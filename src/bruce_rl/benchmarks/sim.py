@@ -1,0 +1,308 @@
+"""``bruce-rl bench sim``: the paper's simulation-overhead table (§V-A) on every physics engine.
+
+Protocol (the same for every variant and engine): ``envs`` simulations start from the standing
+keyframe ``home`` and are driven for ``steps`` physics steps by their position servos, whose
+targets are the keyframe's motor targets plus a fixed random perturbation sequence (N(0, 0.1 rad),
+a new sample every ``hold`` steps, i.e. every 20 ms policy step), drawn once from ``seed`` with
+the shape ``[steps / hold, envs, nu]`` and reused for every variant; so contacts and constraints
+are exercised, not a robot lying still. Reported per variant: wall time per env step (wall /
+(steps x envs)), env steps per second, the compile (JIT) time of the rollout for MJX and Warp, and
+the change relative to the serial ("simplified") model; median with min/max over the repeats.
+
+Engines: ``mujoco`` (MuJoCo C, ``mujoco.batch.Batch`` on all cores), ``mjx`` (MJX, JAX
+implementation) and ``warp`` (MuJoCo Warp through MJX's ``impl="warp"``), the latter two as one
+jitted ``lax.scan`` of a vmapped ``mjx.step``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+ENGINES = ("mujoco", "mjx", "warp")
+PAPER_VARIANTS = ("serial", "four_bar", "five_bar", "differential", "all")
+#: The paper's row (MJX, 8,192 envs x 400 steps, RTX 4090): serial 0.52 us/step and 1,907,040
+#: steps/s, JIT 16.07 s; relative to it four-bar 0 %, five-bar +1.2 %, differential +2.3 %,
+#: all +3.4 % per step; JIT 0 / +4.3 / +6.9 / +10.5 %.
+PAPER = {"serial": (0.52, 16.07), "four_bar": (0.0, 0.0), "five_bar": (1.2, 4.3), "differential": (2.3, 6.9),
+         "all": (3.4, 10.5)}
+NOISE_RAD = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class SimBenchConfig:
+    engine: str = "mujoco"
+    envs: int | None = None          # None: 8,192 on a GPU, 256 (MuJoCo C) or 64 (MJX/Warp) on a CPU
+    steps: int = 400
+    hold: int = 10
+    variants: tuple[str, ...] = PAPER_VARIANTS
+    repeats: int = 3
+    model_xml: tuple[str, ...] = ()
+    seed: int = 0
+    nthreads: int = 0                # MuJoCo C threads; 0: every core
+    four_bar: str = "loop"
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.steps < 1 or self.hold < 1 or self.steps % self.hold:
+            raise ValueError(f"--steps ({self.steps}) must be a positive multiple of the hold ({self.hold} steps)")
+        if self.repeats < 1:
+            raise ValueError(f"--repeats must be >= 1, got {self.repeats}")
+        if self.envs is not None and self.envs < 1:
+            raise ValueError(f"--envs must be >= 1, got {self.envs}")
+        for v in self.variants:
+            if v not in PAPER_VARIANTS:
+                raise ValueError(f"unknown variant {v!r}: choose from {', '.join(PAPER_VARIANTS)}")
+        for path in self.model_xml:
+            if not Path(path).is_file():
+                raise ValueError(f"--model-xml {path}: no such file")
+
+
+# ---------------------------------------------------------------------- models and actions
+def variant_model(variant: str, four_bar: str = "loop", params=None) -> mujoco.MjModel:
+    from bruce_rl.model import BuildOptions, build
+    from bruce_rl.model.params import OG_BRUCE
+
+    mechanisms = "none" if variant == "serial" else variant
+    return build(BuildOptions(mechanisms=mechanisms, four_bar=four_bar), params or OG_BRUCE).model
+
+
+def _keyframe(model: mujoco.MjModel) -> int:
+    for i in range(model.nkey):
+        if model.key(i).name == "home":
+            return i
+    return 0 if model.nkey else -1
+
+
+def protocol_actions(model: mujoco.MjModel, steps: int, hold: int, envs: int, seed: int) -> np.ndarray:
+    """Servo targets ``[steps / hold, envs, nu]``: the keyframe's ctrl plus the fixed perturbation.
+
+    The perturbation depends only on ``seed`` and the shape, so every model with the same number
+    of actuators gets exactly the same sequence.
+    """
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(0.0, NOISE_RAD, size=(steps // hold, envs, model.nu))
+    key = _keyframe(model)
+    base = model.key_ctrl[key] if key >= 0 else np.zeros(model.nu)
+    actions = base[None, None, :] + noise
+    limited = model.actuator_ctrllimited.astype(bool)
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    actions[..., limited] = np.clip(actions[..., limited], lo[limited], hi[limited])
+    return actions
+
+
+# ---------------------------------------------------------------------- engine runners
+@dataclasses.dataclass
+class RunResult:
+    walls_s: list[float]
+    compile_s: float | None
+    #: MuJoCo C: instability warnings (each resets that simulation); MJX/Warp: envs whose state
+    #: ended non-finite. A row with unstable > 0 times a different, broken simulation.
+    unstable: int
+
+
+def run_mujoco(model: mujoco.MjModel, actions: np.ndarray, hold: int, repeats: int, nthreads: int = 0) -> RunResult:
+    """MuJoCo C: ``mujoco.batch.Batch`` steps every simulation on a thread pool, ``hold`` steps a call."""
+    from mujoco import batch as mjbatch
+
+    envs = actions.shape[1]
+    sims = mjbatch.Batch(model, nsim=envs, nthread=nthreads or os.cpu_count() or 1)
+    key = _keyframe(model)
+    walls = []
+    warnings = [0]
+    previous = mujoco.get_mju_user_warning()
+    # MuJoCo resets a diverging simulation and warns: count the warnings instead of printing them.
+    mujoco.set_mju_user_warning(lambda _msg: warnings.__setitem__(0, warnings[0] + 1))
+    try:
+        for rep in range(repeats + 1):  # the first pass warms the thread pool and caches, untimed
+            sims.reset(keyframe=key)
+            start = time.perf_counter()
+            for a in actions if rep else actions[:2]:
+                sims.ctrl = a
+                sims.step(nstep=hold)
+            if rep:
+                walls.append(time.perf_counter() - start)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    return RunResult(walls, None, warnings[0])
+
+
+def run_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, repeats: int, impl: str = "jax") -> RunResult:
+    """MJX (``impl="jax"``) or MuJoCo Warp (``impl="warp"``): one jitted scan of a vmapped step."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    envs = actions.shape[1]
+    key = _keyframe(model)
+    extra = {}
+    if impl == "warp":
+        extra = dict(naconmax=envs * 32, njmax=256)
+    mx = mjx.put_model(model, impl=impl)
+    d0 = mjx.make_data(model, impl=impl, **extra)
+    if key >= 0:
+        d0 = d0.replace(qpos=jnp.asarray(model.key_qpos[key]), qvel=jnp.asarray(model.key_qvel[key]),
+                        ctrl=jnp.asarray(model.key_ctrl[key]))
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (envs, *jnp.shape(x))) if hasattr(x, "shape") else x, d0)
+    step = jax.vmap(mjx.step, in_axes=(None, 0))
+
+    def rollout(d, acts):
+        def chunk(d, a):
+            d = d.replace(ctrl=a)
+            d = jax.lax.fori_loop(0, hold, lambda _, dd: step(mx, dd), d)
+            return d, None
+        d, _ = jax.lax.scan(chunk, d, acts)
+        return d.qpos
+
+    acts = jnp.asarray(actions, dtype=jnp.float32)
+    start = time.perf_counter()
+    compiled = jax.jit(rollout).lower(batch, acts).compile()
+    compile_s = time.perf_counter() - start
+    walls = []
+    qpos = None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        qpos = jax.block_until_ready(compiled(batch, acts))
+        walls.append(time.perf_counter() - start)
+    qpos = np.asarray(qpos)
+    return RunResult(walls, compile_s, int(np.sum(~np.all(np.isfinite(qpos), axis=1))))
+
+
+def gpu_available() -> bool:
+    try:
+        import jax
+
+        return jax.default_backend() == "gpu"
+    except Exception:  # noqa: BLE001 - no JAX, no GPU
+        return False
+
+
+def default_envs(engine: str) -> tuple[int, str]:
+    if gpu_available():
+        return 8192, "GPU found: 8,192 envs (the paper's batch)"
+    if engine == "mujoco":
+        return 256, "CPU: 256 envs on MuJoCo C (mujoco.batch, all cores)"
+    return 64, f"CPU: {engine} runs a smaller batch of 64 envs (the paper's 8,192 need a GPU)"
+
+
+def machine() -> dict:
+    info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
+            "mujoco": mujoco.__version__}
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        info["cpu"] = names[0] if names else platform.processor()
+    except OSError:
+        info["cpu"] = platform.processor()
+    try:
+        import jax
+
+        info["jax"] = jax.__version__
+        info["jax_backend"] = jax.default_backend()
+        info["jax_devices"] = [str(d) for d in jax.devices()]
+    except Exception:  # noqa: BLE001
+        pass
+    for pkg in ("mujoco_mjx", "warp"):
+        try:
+            from importlib.metadata import version
+
+            info[pkg] = version("mujoco-mjx" if pkg == "mujoco_mjx" else "warp-lang")
+        except Exception:  # noqa: BLE001
+            pass
+    return info
+
+
+# ---------------------------------------------------------------------- driver and table
+def _summary(values: list[float]) -> dict:
+    return {"median": statistics.median(values), "min": min(values), "max": max(values)}
+
+
+def run(config: SimBenchConfig, progress: Callable[[str], None] = print, params=None) -> dict:
+    envs, why = (config.envs, f"{config.envs} envs (given)") if config.envs else default_envs(config.engine)
+    progress(f"engine {config.engine}: {why}, {config.steps} steps, servo targets held {config.hold} steps, "
+             f"{config.repeats} repeats")
+    if config.engine == "warp":
+        try:
+            import warp  # noqa: F401
+        except ImportError:
+            raise ValueError("--engine warp needs the warp-lang package: pip install warp-lang") from None
+    models: list[tuple[str, mujoco.MjModel]] = [(v, variant_model(v, config.four_bar, params)) for v in config.variants]
+    for path in config.model_xml:
+        models.append((Path(path).name, mujoco.MjModel.from_xml_path(path)))
+    rows = []
+    for name, model in models:
+        actions = protocol_actions(model, config.steps, config.hold, envs, config.seed)
+        progress(f"  {name}: nq {model.nq}, nv {model.nv}, {model.neq} equality constraints ...")
+        if config.engine == "mujoco":
+            res = run_mujoco(model, actions, config.hold, config.repeats, config.nthreads)
+        else:
+            res = run_mjx(model, actions, config.hold, config.repeats, impl="jax" if config.engine == "mjx" else "warp")
+        us = [w / (config.steps * envs) * 1e6 for w in res.walls_s]
+        sps = [config.steps * envs / w for w in res.walls_s]
+        row = {"variant": name, "nq": model.nq, "nv": model.nv, "neq": model.neq, "us_per_step": _summary(us),
+               "steps_per_s": _summary(sps), "compile_s": res.compile_s, "unstable": res.unstable}
+        rows.append(row)
+        progress(f"    {row['us_per_step']['median']:.3f} us/step, {row['steps_per_s']['median']:,.0f} steps/s"
+                 + (f", compile {res.compile_s:.1f} s" if res.compile_s is not None else "")
+                 + (f", UNSTABLE ({res.unstable} divergences)" if res.unstable else ""))
+    base = next((r for r in rows if r["variant"] == "serial"), None)
+    for r in rows:
+        if base is not None:
+            r["time_change_pct"] = 100.0 * (r["us_per_step"]["median"] / base["us_per_step"]["median"] - 1.0)
+            r["steps_change_pct"] = 100.0 * (r["steps_per_s"]["median"] / base["steps_per_s"]["median"] - 1.0)
+            if r["compile_s"] is not None and base["compile_s"]:
+                r["compile_change_pct"] = 100.0 * (r["compile_s"] / base["compile_s"] - 1.0)
+    return {"engine": config.engine, "envs": envs, "envs_note": why, "steps": config.steps, "hold": config.hold,
+            "repeats": config.repeats, "seed": config.seed, "four_bar": config.four_bar, "machine": machine(),
+            "rows": rows}
+
+
+def markdown(result: dict, with_paper: bool = True) -> str:
+    rows = result["rows"]
+    names = [r["variant"] for r in rows]
+    head = "| | " + " | ".join(names) + " |\n|---|" + "---|" * len(names)
+    def cell(r, key, fmt):
+        s = r[key]
+        return fmt.format(s["median"]) + f" [{fmt.format(s['min'])}-{fmt.format(s['max'])}]"
+    def rel(r, key):
+        return "—" if key not in r else f"{r[key]:+.1f}%"
+    lines = [f"{result['engine']} engine, {result['envs']} envs x {result['steps']} steps, median [min-max] of "
+             f"{result['repeats']} ({result['machine'].get('cpu', '?')}, {result['machine'].get('jax_backend', 'cpu')})",
+             "", head]
+    lines.append("| Time/step [us] | " + " | ".join(cell(r, "us_per_step", "{:.3f}") for r in rows) + " |")
+    lines.append("| change vs serial | " + " | ".join(rel(r, "time_change_pct") for r in rows) + " |")
+    lines.append("| Steps/s | " + " | ".join(cell(r, "steps_per_s", "{:,.0f}") for r in rows) + " |")
+    lines.append("| change vs serial | " + " | ".join(rel(r, "steps_change_pct") for r in rows) + " |")
+    if any(r["compile_s"] is not None for r in rows):
+        lines.append("| JIT time [s] | " + " | ".join("—" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
+                                                   for r in rows) + " |")
+        lines.append("| change vs serial | " + " | ".join(rel(r, "compile_change_pct") for r in rows) + " |")
+    if with_paper and all(n in PAPER for n in names):
+        lines.append("| paper (MJX, RTX 4090), time/step | " + " | ".join(
+            "0.52 us" if n == "serial" else f"+{PAPER[n][0]:.1f}%" for n in names) + " |")
+        lines.append("| paper, JIT | " + " | ".join(
+            "16.07 s" if n == "serial" else f"+{PAPER[n][1]:.1f}%" for n in names) + " |")
+    return "\n".join(lines)
+
+
+def write_outputs(result: dict, json_path: str | None, markdown_path: str | None) -> None:
+    from bruce_rl.files import atomic_write
+
+    if json_path:
+        atomic_write(json_path, json.dumps(result, indent=2))
+    if markdown_path:
+        atomic_write(markdown_path, markdown(result) + "\n")
+
+
+def parse_variants(text: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in text.split(",") if v.strip())

@@ -1,0 +1,28 @@
+"""Result files: written whole or not at all."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+
+class UserError(Exception):
+    """A problem with the user's input: the CLI prints it without a traceback and exits with 2."""
+
+
+def atomic_write(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder: never a partial file."""
+    path = Path(path)
+    if path.exists() and path.is_dir():
+        raise UserError(f"{path} is a directory: give a file name inside it")
+    if not path.parent.exists():
+        raise UserError(f"folder {path.parent} does not exist: create it first or choose another path")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
