@@ -50,6 +50,7 @@ class SimBenchConfig:
     seed: int = 0
     nthreads: int = 0                # MuJoCo C threads; 0: every core
     four_bar: str = "loop"
+    five_bar: str = "loop"
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -69,12 +70,12 @@ class SimBenchConfig:
 
 
 # ---------------------------------------------------------------------- models and actions
-def variant_model(variant: str, four_bar: str = "loop", params=None) -> mujoco.MjModel:
+def variant_model(variant: str, four_bar: str = "loop", params=None, five_bar: str = "loop") -> mujoco.MjModel:
     from bruce_rl.model import BuildOptions, build
     from bruce_rl.model.params import OG_BRUCE
 
     mechanisms = "none" if variant == "serial" else variant
-    return build(BuildOptions(mechanisms=mechanisms, four_bar=four_bar), params or OG_BRUCE).model
+    return build(BuildOptions(mechanisms=mechanisms, four_bar=four_bar, five_bar=five_bar), params or OG_BRUCE).model
 
 
 def _keyframe(model: mujoco.MjModel) -> int:
@@ -236,7 +237,8 @@ def run(config: SimBenchConfig, progress: Callable[[str], None] = print, params=
             import warp  # noqa: F401
         except ImportError:
             raise ValueError("--engine warp needs the warp-lang package: pip install warp-lang") from None
-    models: list[tuple[str, mujoco.MjModel]] = [(v, variant_model(v, config.four_bar, params)) for v in config.variants]
+    models: list[tuple[str, mujoco.MjModel]] = [(v, variant_model(v, config.four_bar, params, config.five_bar))
+                                                for v in config.variants]
     for path in config.model_xml:
         models.append((Path(path).name, mujoco.MjModel.from_xml_path(path)))
     rows = []
@@ -263,7 +265,8 @@ def run(config: SimBenchConfig, progress: Callable[[str], None] = print, params=
             if r["compile_s"] is not None and base["compile_s"]:
                 r["compile_change_pct"] = 100.0 * (r["compile_s"] / base["compile_s"] - 1.0)
     return {"engine": config.engine, "envs": envs, "envs_note": why, "steps": config.steps, "hold": config.hold,
-            "repeats": config.repeats, "seed": config.seed, "four_bar": config.four_bar, "machine": machine(),
+            "repeats": config.repeats, "seed": config.seed, "four_bar": config.four_bar,
+            "five_bar": config.five_bar, "machine": machine(),
             "rows": rows}
 
 

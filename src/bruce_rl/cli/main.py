@@ -125,7 +125,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     config = sim.SimBenchConfig(engine=args.engine, envs=args.envs, steps=args.steps, hold=args.hold,
                                 variants=sim.parse_variants(args.variants), repeats=args.repeats,
                                 model_xml=tuple(args.model_xml or ()), seed=args.seed, nthreads=args.threads,
-                                four_bar=args.four_bar)
+                                four_bar=args.four_bar, five_bar=args.five_bar)
     result = sim.run(config, progress=lambda msg: print(msg, flush=True))
     print()
     print(sim.markdown(result))
@@ -207,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hold", type=int, default=10, help="steps between new servo targets (10 = 20 ms)")
     p.add_argument("--variants", default="serial,four_bar,five_bar,differential,all")
     p.add_argument("--four-bar", default="loop", choices=["loop", "poly"])
+    p.add_argument("--five-bar", default="loop", choices=["loop", "poly"])
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--model-xml", nargs="*", help="more MJCF files to step under the same protocol")
     p.add_argument("--threads", type=int, default=0, help="MuJoCo C threads (0: every core)")

@@ -1,0 +1,120 @@
+"""Typed configuration of the locomotion environment, the paper's values as defaults (§IV).
+
+Table references: [P] "Parameter specifications for final-stage balancing"; [R] "Reward Term
+Formulations for Final-Stage Locomotion". Values the paper does not give are marked ASSUMED.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class Randomization:
+    """Domain randomisation, resampled at every episode reset ([P] "Domain randomization")."""
+
+    terrain_max_height_m: float = 0.02            # [P] height map, Δh in [0, 0.02] m
+    mass_scale: tuple[float, float] = (0.8, 1.2)  # [P] (1 ± 0.2) x nominal, every body
+    kp_offset: tuple[float, float] = (-20.0, 20.0)  # [P] actuator Kp offset in [-20, 20]
+    foot_contact_offset_m: tuple[float, float, float] = (0.006, 0.003, 0.003)  # [P] (±x, ±y, ±z)
+    com_offset_m: float = 0.015                   # [P] COM translation ±0.015 m (xyz)
+    backlash_deg: tuple[float, float] = (0.0, 1.0)  # ASSUMED: play of each mechanism per episode
+    constraint_timeconst_scale: tuple[float, float] = (1.0, 2.0)  # ASSUMED: constraint stiffness
+
+
+@dataclasses.dataclass(frozen=True)
+class Disturbances:
+    """[P] "Disturbances"."""
+
+    obs_noise: float = 0.03                       # [P] ±0.03 on IMU and joint readings (uniform)
+    kick_interval_steps: int = 50                 # [P] kicks every 50 steps ...
+    kick_speed_mps: tuple[float, float] = (0.2, 0.45)   # [P] ... of 0.2-0.45 m/s
+    small_kick_interval_steps: int = 10           # [P] small kicks every 10 steps ...
+    small_kick_speed_mps: tuple[float, float] = (0.05, 0.1)  # [P] ... of 0.05-0.1 m/s
+    imu_displacement_m: float = 0.006             # [P] IMU displacement ±0.006 m
+    imu_tilt_rad: float = 0.06                    # [P] IMU tilt ±0.06 rad
+    kicks: bool = True
+    small_kicks: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class Latency:
+    """[P] "Latency"."""
+
+    obs_delay_std_s: float = 0.010                # [P] N(0, 10^2 ms^2) on the 20 ms step
+    max_action_delay_steps: int = 2               # [P] Uniform{0, 1, 2} steps (0-40 ms)
+
+
+@dataclasses.dataclass(frozen=True)
+class Filters:
+    """Second-order Butterworth low-pass and deadband on actions and observations (§IV-D)."""
+
+    action_cutoff_hz: float = 10.0                # ASSUMED: the paper gives no cutoff
+    obs_cutoff_hz: float = 15.0                   # ASSUMED
+    action_deadband_rad: float = 0.0              # ASSUMED: off unless set
+    obs_deadband: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardScales:
+    """Scales of the thirteen terms of [R] (ASSUMED values; the paper gives the forms only)."""
+
+    tracking_lin_vel: float = 1.0
+    tracking_ang_vel: float = 0.5
+    lin_vel_z: float = -2.0
+    ang_vel_xy: float = -0.05
+    orientation: float = -5.0
+    torques: float = -2e-4
+    action_rate: float = -0.01
+    action_magnitude: float = -0.005
+    feet_air_time: float = 2.0
+    foot_slip: float = -0.1
+    feet_phase: float = 1.0
+    stand_still: float = -0.5
+    termination: float = -1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardShape:
+    tracking_sigma: float = 0.25
+    feet_phase_sigma: float = 0.01
+    air_time_threshold_s: float = 0.2
+    cmd_epsilon: float = 0.05
+    swing_height_m: float = 0.035                 # BRUCE's stock swing apex (bruce-facts)
+    gait_frequency_hz: float = 1.9                # the paper's stepping frequency (§V-B)
+
+
+@dataclasses.dataclass(frozen=True)
+class Commands:
+    vx_mps: tuple[float, float] = (-0.1, 0.2)      # ASSUMED around the paper's 0.18 m/s peak
+    vy_mps: tuple[float, float] = (-0.1, 0.1)
+    yaw_rate: tuple[float, float] = (-0.5, 0.5)
+    resample_steps: int = 250                     # ASSUMED: new command every 5 s
+    zero_probability: float = 0.2                 # ASSUMED: share of standing commands
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    control_dt_s: float = 0.02                    # policy at 50 Hz (§V-B)
+    substeps: int = 10                            # 10 x 2 ms physics steps
+    episode_steps: int = 1000                     # 20 s
+    history: int = 5                              # H of eq. (obs), ASSUMED
+    action_scale: float = 0.5                     # q_t = q_nom + scale * a_t, ASSUMED
+    action_space: str = "position"                # position | residual | residual_previous (§IV-B)
+    min_base_height_m: float = 0.2                # a fall ends the episode (ASSUMED)
+    max_tilt_rad: float = 1.0
+    randomization: Randomization = Randomization()
+    disturbances: Disturbances = Disturbances()
+    latency: Latency = Latency()
+    filters: Filters = Filters()
+    reward_scales: RewardScales = RewardScales()
+    reward_shape: RewardShape = RewardShape()
+    commands: Commands = Commands()
+
+    def __post_init__(self) -> None:
+        if self.action_space not in ("position", "residual", "residual_previous"):
+            raise ValueError(f"action_space must be position, residual or residual_previous, got {self.action_space!r}")
+        if self.history < 1:
+            raise ValueError(f"history must be >= 1, got {self.history}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {self.substeps}")

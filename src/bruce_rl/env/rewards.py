@@ -1,0 +1,100 @@
+"""The paper's reward terms (Table "Reward Term Formulations", §IV-C) as free functions.
+
+Each term takes only the arrays it needs and returns a scalar per environment (no batch axis
+here: the environment is vmapped). Penalties are returned with the sign of the table (negative
+or zero); the environment multiplies each term by its scale from the config and logs it as
+``reward/<name>``. Besides the table's eleven rows the text names two more, "penalizing vertical
+motion" (``lin_vel_z``) and "high-magnitude actions" (``action_magnitude``): thirteen in all.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+# ---------------------------------------------------------------------- tracking and motion
+def tracking_lin_vel(cmd_xy: jnp.ndarray, v_local_xy: jnp.ndarray, sigma: float) -> jnp.ndarray:
+    """``exp(-|v_cmd - v_local|^2 / (2 sigma^2))``: planar base velocity in the heading frame."""
+    return jnp.exp(-jnp.sum((cmd_xy - v_local_xy) ** 2) / (2.0 * sigma**2))
+
+
+def tracking_ang_vel(cmd_yaw_rate: jnp.ndarray, yaw_rate: jnp.ndarray, sigma: float) -> jnp.ndarray:
+    """``exp(-(w_cmd - w_base)^2 / (2 sigma^2))``."""
+    return jnp.exp(-((cmd_yaw_rate - yaw_rate) ** 2) / (2.0 * sigma**2))
+
+
+def lin_vel_z(v_local_z: jnp.ndarray) -> jnp.ndarray:
+    """``-v_z^2``: vertical base motion (the text's "penalizing vertical motion")."""
+    return -(v_local_z**2)
+
+
+def ang_vel_xy(omega_local_xy: jnp.ndarray) -> jnp.ndarray:
+    """``-|omega_xy|^2``: base roll and pitch rates."""
+    return -jnp.sum(omega_local_xy**2)
+
+
+def orientation(gravity_local: jnp.ndarray) -> jnp.ndarray:
+    """``-|rot_up_xy|^2``: the horizontal part of the projected gravity (0 when upright)."""
+    return -jnp.sum(gravity_local[:2] ** 2)
+
+
+# ---------------------------------------------------------------------- control and smoothness
+def torques(tau: jnp.ndarray) -> jnp.ndarray:
+    """``-(|tau|_2 + |tau|_1)`` on the motor torques (actuator space: the energy the motors spend)."""
+    return -(jnp.sqrt(jnp.sum(tau**2)) + jnp.sum(jnp.abs(tau)))
+
+
+def action_rate(action: jnp.ndarray, last_action: jnp.ndarray) -> jnp.ndarray:
+    """``-|a_t - a_{t-1}|^2``."""
+    return -jnp.sum((action - last_action) ** 2)
+
+
+def action_magnitude(action: jnp.ndarray) -> jnp.ndarray:
+    """``-|a_t|^2`` (the text's "high-magnitude actions")."""
+    return -jnp.sum(action**2)
+
+
+# ---------------------------------------------------------------------- gait and foot contact
+def feet_air_time(air_time: jnp.ndarray, first_contact: jnp.ndarray, cmd: jnp.ndarray, threshold_s: float,
+                  cmd_epsilon: float) -> jnp.ndarray:
+    """``1[|c| > eps] * sum (t_air - t_thresh) * 1[first contact]``: rewarded at touchdown."""
+    moving = (jnp.linalg.norm(cmd) > cmd_epsilon).astype(air_time.dtype)
+    return moving * jnp.sum((air_time - threshold_s) * first_contact)
+
+
+def foot_slip(foot_linvel: jnp.ndarray, foot_angvel: jnp.ndarray, contact: jnp.ndarray) -> jnp.ndarray:
+    """``-(|v_foot|_2 + |w_foot|_2) * 1[contact]`` summed over the feet (arrays ``[n_feet, 3]``)."""
+    speed = jnp.linalg.norm(foot_linvel, axis=-1) + jnp.linalg.norm(foot_angvel, axis=-1)
+    return -jnp.sum(speed * contact)
+
+
+def feet_phase(foot_z: jnp.ndarray, target_z: jnp.ndarray, cmd: jnp.ndarray, sigma: float,
+               cmd_epsilon: float) -> jnp.ndarray:
+    """``1[|c| > eps] * exp(-|z_foot - r_z|^2 / (2 sigma^2))``: swing height against the gait phase."""
+    moving = (jnp.linalg.norm(cmd) > cmd_epsilon).astype(foot_z.dtype)
+    return moving * jnp.exp(-jnp.sum((foot_z - target_z) ** 2) / (2.0 * sigma**2))
+
+
+def phase_swing_height(phase: jnp.ndarray, swing_height_m: float) -> jnp.ndarray:
+    """Target foot height ``r_z`` for gait phases in [0, 2 pi): a smooth bump in the swing half.
+
+    ``phase`` has one entry per foot; the first half of the cycle is swing (height rises and falls
+    as ``h sin(phase)``), the second half stance (height 0).
+    """
+    return jnp.where(jnp.sin(phase) > 0.0, swing_height_m * jnp.sin(phase), 0.0)
+
+
+# ---------------------------------------------------------------------- posture and termination
+def stand_still(q: jnp.ndarray, q_default: jnp.ndarray, cmd: jnp.ndarray, cmd_epsilon: float) -> jnp.ndarray:
+    """``-1[|c| < eps] * |q - q_default|_1`` (the table's magnitude, with the penalty's sign)."""
+    idle = (jnp.linalg.norm(cmd) < cmd_epsilon).astype(q.dtype)
+    return -idle * jnp.sum(jnp.abs(q - q_default))
+
+
+def termination(done: jnp.ndarray, step: jnp.ndarray, max_steps: int) -> jnp.ndarray:
+    """``-1[done and t < t_max]``: an early end (a fall), not the time limit."""
+    return -jnp.logical_and(done, step < max_steps).astype(jnp.float32)
+
+
+TERMS = ("tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "orientation", "torques",
+         "action_rate", "action_magnitude", "feet_air_time", "foot_slip", "feet_phase", "stand_still", "termination")

@@ -1,0 +1,171 @@
+"""Reward terms, filters and latency buffers against hand-computed values and scipy."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import signal
+
+from bruce_rl.env import filters, latency, rewards
+
+
+# ---------------------------------------------------------------------- rewards, by hand
+def test_tracking_terms():
+    # |(0.3, 0) - (0.1, 0.1)|^2 = 0.04 + 0.01 = 0.05; sigma 0.25 -> exp(-0.05 / 0.125) = exp(-0.4)
+    assert float(rewards.tracking_lin_vel(jnp.array([0.3, 0.0]), jnp.array([0.1, 0.1]), 0.25)) == pytest.approx(
+        math.exp(-0.4))
+    assert float(rewards.tracking_ang_vel(jnp.array(0.5), jnp.array(0.2), 0.3)) == pytest.approx(
+        math.exp(-0.09 / 0.18))
+    assert float(rewards.tracking_lin_vel(jnp.array([0.2, -0.1]), jnp.array([0.2, -0.1]), 0.1)) == 1.0
+
+
+def test_motion_and_posture_penalties():
+    assert float(rewards.lin_vel_z(jnp.array(0.3))) == pytest.approx(-0.09)
+    assert float(rewards.ang_vel_xy(jnp.array([0.1, -0.2]))) == pytest.approx(-0.05)
+    # upright: projected gravity (0, 0, -1) -> 0; tilted 30 deg about x: (0, sin 30, -cos 30)
+    assert float(rewards.orientation(jnp.array([0.0, 0.0, -1.0]))) == 0.0
+    assert float(rewards.orientation(jnp.array([0.0, 0.5, -math.sqrt(3) / 2]))) == pytest.approx(-0.25)
+
+
+def test_control_penalties():
+    tau = jnp.array([3.0, -4.0])
+    assert float(rewards.torques(tau)) == pytest.approx(-(5.0 + 7.0))
+    assert float(rewards.action_rate(jnp.array([0.1, 0.2]), jnp.array([0.0, 0.4]))) == pytest.approx(-0.05)
+    assert float(rewards.action_magnitude(jnp.array([0.1, -0.3]))) == pytest.approx(-0.1)
+
+
+def test_feet_air_time_rewards_touchdown_only_when_commanded():
+    air = jnp.array([0.35, 0.1])
+    first = jnp.array([1.0, 0.0])
+    cmd = jnp.array([0.2, 0.0, 0.0])
+    assert float(rewards.feet_air_time(air, first, cmd, 0.2, 0.05)) == pytest.approx(0.15)
+    assert float(rewards.feet_air_time(air, first, jnp.zeros(3), 0.2, 0.05)) == 0.0
+
+
+def test_foot_slip_counts_feet_in_contact():
+    v = jnp.array([[3.0, 4.0, 0.0], [1.0, 0.0, 0.0]])
+    w = jnp.array([[0.0, 0.0, 2.0], [0.0, 0.0, 0.0]])
+    assert float(rewards.foot_slip(v, w, jnp.array([1.0, 0.0]))) == pytest.approx(-7.0)
+
+
+def test_feet_phase_and_swing_target():
+    target = rewards.phase_swing_height(jnp.array([math.pi / 2, 3 * math.pi / 2]), 0.035)
+    np.testing.assert_allclose(np.asarray(target), [0.035, 0.0], atol=1e-7)
+    z = jnp.array([0.025, 0.0])
+    cmd = jnp.array([0.2, 0.0, 0.0])
+    # |(0.025 - 0.035, 0)|^2 = 1e-4, sigma 0.01 -> exp(-1e-4 / 2e-4) = exp(-0.5)
+    assert float(rewards.feet_phase(z, target, cmd, 0.01, 0.05)) == pytest.approx(math.exp(-0.5), rel=1e-5)
+    assert float(rewards.feet_phase(z, target, jnp.zeros(3), 0.01, 0.05)) == 0.0
+
+
+def test_stand_still_and_termination():
+    q, q0 = jnp.array([0.1, -0.2]), jnp.zeros(2)
+    assert float(rewards.stand_still(q, q0, jnp.zeros(3), 0.05)) == pytest.approx(-0.3)
+    assert float(rewards.stand_still(q, q0, jnp.array([0.3, 0.0, 0.0]), 0.05)) == 0.0
+    assert float(rewards.termination(jnp.array(True), jnp.array(10), 1000)) == -1.0
+    assert float(rewards.termination(jnp.array(True), jnp.array(1000), 1000)) == 0.0  # time limit, not a fall
+    assert float(rewards.termination(jnp.array(False), jnp.array(10), 1000)) == 0.0
+
+
+def test_there_are_thirteen_terms():
+    assert len(rewards.TERMS) == 13 and all(hasattr(rewards, t) for t in rewards.TERMS)
+
+
+# ---------------------------------------------------------------------- filters vs scipy
+@pytest.mark.parametrize("cutoff,rate", [(4.0, 50.0), (10.0, 50.0), (20.0, 500.0)])
+def test_butterworth_matches_scipy_lfilter(cutoff, rate):
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 3))
+    f = filters.Butterworth.design(cutoff, rate)
+    b, a = signal.butter(2, cutoff, fs=rate)
+    np.testing.assert_allclose(f.b, b)
+    np.testing.assert_allclose(f.a, a)
+    expect = signal.lfilter(b, a, x, axis=0)
+    state = jnp.zeros((2, 3))
+    step = jax.jit(f.step)
+    out = []
+    for xi in x:
+        state, y = step(state, jnp.asarray(xi, dtype=jnp.float32))
+        out.append(np.asarray(y))
+    np.testing.assert_allclose(np.array(out), expect, atol=2e-5)  # float32 recursion vs float64 scipy
+
+
+def test_butterworth_init_is_at_rest_on_a_constant():
+    f = filters.Butterworth.design(5.0, 50.0)
+    state = f.init(jnp.array([0.7, -0.2]))
+    for _ in range(20):
+        state, y = f.step(state, jnp.array([0.7, -0.2]))
+        np.testing.assert_allclose(np.asarray(y), [0.7, -0.2], atol=1e-6)
+
+
+def test_butterworth_refuses_a_cutoff_above_nyquist():
+    with pytest.raises(ValueError, match="Nyquist"):
+        filters.Butterworth.design(30.0, 50.0)
+
+
+def test_deadband_play_operator():
+    y = jnp.array(0.0)
+    seq, out = [0.01, 0.03, 0.1, 0.08, 0.04, -0.1], []
+    for x in seq:
+        y = filters.deadband(y, jnp.array(x), 0.02)
+        out.append(float(y))
+    # hand-computed: hold, hold(0.03-0=0.03>0.02 -> 0.01), 0.08, hold, 0.06, -0.08
+    np.testing.assert_allclose(out, [0.0, 0.01, 0.08, 0.08, 0.06, -0.08], atol=1e-7)
+
+
+# ---------------------------------------------------------------------- latency
+@pytest.mark.parametrize("delay", [0, 1, 2])
+def test_action_delay_is_exact(delay):
+    buf = latency.action_buffer_init(jnp.zeros(2), max_delay=2)
+    applied = []
+    for t in range(6):
+        buf, a = latency.action_buffer_push(buf, jnp.array([t, -t], dtype=jnp.float32), jnp.array(delay))
+        applied.append(float(a[0]))
+    expect = [max(t - delay, 0) if t >= delay else 0.0 for t in range(6)]
+    assert applied == expect
+
+
+def test_observation_delay_interpolates_between_steps():
+    now, prev = jnp.array([1.0]), jnp.array([0.0])
+    assert float(latency.delayed_observation(now, prev, jnp.array(0.0), 0.02)[0]) == 1.0
+    assert float(latency.delayed_observation(now, prev, jnp.array(0.005), 0.02)[0]) == pytest.approx(0.75)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2000)
+    delays = np.asarray(jax.vmap(lambda k: latency.sample_observation_delay(k, 0.010, 0.020))(keys))
+    assert delays.min() >= 0.0 and delays.max() <= 0.020
+    # |N(0, 10 ms)|: mean 10 ms * sqrt(2 / pi) = 7.98 ms (the clip at 20 ms removes ~5 %)
+    assert 0.0070 < delays.mean() < 0.0082
+    ints = np.asarray(jax.vmap(lambda k: latency.sample_action_delay(k, 2))(keys))
+    assert set(np.unique(ints)) == {0, 1, 2}
+
+
+# ---------------------------------------------------------------------- observation
+def test_projected_gravity_conventions():
+    from bruce_rl.env import observation
+
+    np.testing.assert_allclose(np.asarray(observation.projected_gravity(jnp.array([1.0, 0, 0, 0]))), [0, 0, -1])
+    th = 0.3  # body rolled by +th about x: gravity in the body frame is (0, -sin th, -cos th)
+    q = jnp.array([math.cos(th / 2), math.sin(th / 2), 0.0, 0.0])
+    np.testing.assert_allclose(np.asarray(observation.projected_gravity(q)), [0, -math.sin(th), -math.cos(th)],
+                               atol=1e-6)
+    # the numpy path gives the same numbers (the deployment runtime has no JAX)
+    np.testing.assert_allclose(observation.projected_gravity(np.asarray(q), xp=np), observation.projected_gravity(q),
+                               atol=1e-7)
+
+
+def test_frame_layout_and_history():
+    from bruce_rl.env import observation
+
+    f = observation.frame(jnp.array([0.1, 0.2, 0.3]), jnp.array([1.0, 0, 0, 0]), jnp.array([0.2, 0.0, 0.1]),
+                          jnp.ones(16), jnp.zeros(16), jnp.full(16, 0.5))
+    assert f.shape == (observation.FRAME_SIZE,) == (39,)
+    assert float(f[0]) == pytest.approx(0.3)  # yaw rate = gyro z
+    h = jnp.zeros((3, 39))
+    h = observation.push_history(h, f)
+    h = observation.push_history(h, 2 * f)
+    np.testing.assert_allclose(np.asarray(h[0]), 2 * np.asarray(f))
+    np.testing.assert_allclose(np.asarray(h[1]), np.asarray(f))
+    assert float(jnp.abs(h[2]).sum()) == 0.0
