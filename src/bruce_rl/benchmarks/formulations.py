@@ -112,15 +112,16 @@ def run(envs: int = 256, steps: int = 400, repeats: int = 5, callgrind: bool = F
         progress: Callable[[str], None] = print) -> list[dict]:
     """Interleave the formulations ``repeats`` times (so drift in machine load hits all alike)."""
     models = {f.name: f.model() for f in FORMULATIONS}
+    prepared = {name: sim.prepare_mujoco(m, sim.protocol_actions(m, steps, 10, envs, 0), 10)
+                for name, m in models.items()}
     walls: dict[str, list[float]] = {f.name: [] for f in FORMULATIONS}
     unstable = dict.fromkeys(walls, 0)
     for rep in range(repeats):
         progress(f"round {rep + 1}/{repeats} ...")
-        for f in FORMULATIONS:
-            m = models[f.name]
-            res = sim.run_mujoco(m, sim.protocol_actions(m, steps, 10, envs, 0), 10, 1)
-            walls[f.name] += [w / (steps * envs) * 1e6 for w in res.walls_s]
-            unstable[f.name] += res.unstable
+        for name, prep in prepared.items():
+            wall, bad = prep.run()
+            walls[name].append(wall / (steps * envs) * 1e6)
+            unstable[name] += bad
     rows = []
     base = statistics.median(walls["serial"])
     base_ir = None

@@ -104,41 +104,44 @@ def protocol_actions(model: mujoco.MjModel, steps: int, hold: int, envs: int, se
 
 # ---------------------------------------------------------------------- engine runners
 @dataclasses.dataclass
-class RunResult:
-    walls_s: list[float]
+class Prepared:
+    """A variant ready to time: ``run()`` steps every simulation through the whole protocol once
+    and returns ``(wall_s, unstable)``; unstable counts MuJoCo C's instability warnings (each
+    resets that simulation) or, on MJX/Warp, the envs whose state ended non-finite. A row with
+    unstable > 0 times a different, broken simulation."""
+
+    run: Callable[[], tuple[float, int]]
     compile_s: float | None
-    #: MuJoCo C: instability warnings (each resets that simulation); MJX/Warp: envs whose state
-    #: ended non-finite. A row with unstable > 0 times a different, broken simulation.
-    unstable: int
 
 
-def run_mujoco(model: mujoco.MjModel, actions: np.ndarray, hold: int, repeats: int, nthreads: int = 0) -> RunResult:
+def prepare_mujoco(model: mujoco.MjModel, actions: np.ndarray, hold: int, nthreads: int = 0) -> Prepared:
     """MuJoCo C: ``mujoco.batch.Batch`` steps every simulation on a thread pool, ``hold`` steps a call."""
     from mujoco import batch as mjbatch
 
     envs = actions.shape[1]
     sims = mjbatch.Batch(model, nsim=envs, nthread=nthreads or os.cpu_count() or 1)
     key = _keyframe(model)
-    walls = []
-    warnings = [0]
-    previous = mujoco.get_mju_user_warning()
-    # MuJoCo resets a diverging simulation and warns: count the warnings instead of printing them.
-    mujoco.set_mju_user_warning(lambda _msg: warnings.__setitem__(0, warnings[0] + 1))
-    try:
-        for rep in range(repeats + 1):  # the first pass warms the thread pool and caches, untimed
+
+    def run(acts: np.ndarray = actions) -> tuple[float, int]:
+        warnings = [0]
+        previous = mujoco.get_mju_user_warning()
+        # MuJoCo resets a diverging simulation and warns: count the warnings instead of printing them.
+        mujoco.set_mju_user_warning(lambda _msg: warnings.__setitem__(0, warnings[0] + 1))
+        try:
             sims.reset(keyframe=key)
             start = time.perf_counter()
-            for a in actions if rep else actions[:2]:
+            for a in acts:
                 sims.ctrl = a
                 sims.step(nstep=hold)
-            if rep:
-                walls.append(time.perf_counter() - start)
-    finally:
-        mujoco.set_mju_user_warning(previous)
-    return RunResult(walls, None, warnings[0])
+            return time.perf_counter() - start, warnings[0]
+        finally:
+            mujoco.set_mju_user_warning(previous)
+
+    run(actions[:2])  # warm the thread pool and caches, untimed
+    return Prepared(run, None)
 
 
-def run_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, repeats: int, impl: str = "jax") -> RunResult:
+def prepare_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, impl: str = "jax") -> Prepared:
     """MJX (``impl="jax"``) or MuJoCo Warp (``impl="warp"``): one jitted scan of a vmapped step."""
     import jax
     import jax.numpy as jnp
@@ -146,9 +149,7 @@ def run_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, repeats: int,
 
     envs = actions.shape[1]
     key = _keyframe(model)
-    extra = {}
-    if impl == "warp":
-        extra = dict(naconmax=envs * 32, njmax=256)
+    extra = dict(naconmax=envs * 32, njmax=256) if impl == "warp" else {}
     mx = mjx.put_model(model, impl=impl)
     d0 = mjx.make_data(model, impl=impl, **extra)
     if key >= 0:
@@ -169,14 +170,13 @@ def run_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, repeats: int,
     start = time.perf_counter()
     compiled = jax.jit(rollout).lower(batch, acts).compile()
     compile_s = time.perf_counter() - start
-    walls = []
-    qpos = None
-    for _ in range(repeats):
+
+    def run() -> tuple[float, int]:
         start = time.perf_counter()
-        qpos = jax.block_until_ready(compiled(batch, acts))
-        walls.append(time.perf_counter() - start)
-    qpos = np.asarray(qpos)
-    return RunResult(walls, compile_s, int(np.sum(~np.all(np.isfinite(qpos), axis=1))))
+        qpos = np.asarray(jax.block_until_ready(compiled(batch, acts)))
+        return time.perf_counter() - start, int(np.sum(~np.all(np.isfinite(qpos), axis=1)))
+
+    return Prepared(run, compile_s)
 
 
 def gpu_available() -> bool:
@@ -241,22 +241,35 @@ def run(config: SimBenchConfig, progress: Callable[[str], None] = print, params=
                                                 for v in config.variants]
     for path in config.model_xml:
         models.append((Path(path).name, mujoco.MjModel.from_xml_path(path)))
-    rows = []
+    prepared = []
     for name, model in models:
         actions = protocol_actions(model, config.steps, config.hold, envs, config.seed)
-        progress(f"  {name}: nq {model.nq}, nv {model.nv}, {model.neq} equality constraints ...")
+        progress(f"  {name}: nq {model.nq}, nv {model.nv}, {model.neq} equality constraints: preparing ...")
         if config.engine == "mujoco":
-            res = run_mujoco(model, actions, config.hold, config.repeats, config.nthreads)
+            prep = prepare_mujoco(model, actions, config.hold, config.nthreads)
         else:
-            res = run_mjx(model, actions, config.hold, config.repeats, impl="jax" if config.engine == "mjx" else "warp")
-        us = [w / (config.steps * envs) * 1e6 for w in res.walls_s]
-        sps = [config.steps * envs / w for w in res.walls_s]
+            prep = prepare_mjx(model, actions, config.hold, impl="jax" if config.engine == "mjx" else "warp")
+            progress(f"    compiled in {prep.compile_s:.1f} s")
+        prepared.append(prep)
+    # Interleave the repeats: drift in the machine's load then hits every variant alike.
+    walls: list[list[float]] = [[] for _ in models]
+    unstable = [0] * len(models)
+    for rep in range(config.repeats):
+        progress(f"  timing, round {rep + 1}/{config.repeats} ...")
+        for k, prep in enumerate(prepared):
+            wall, bad = prep.run()
+            walls[k].append(wall)
+            unstable[k] += bad
+    rows = []
+    for (name, model), prep, w, bad in zip(models, prepared, walls, unstable):
+        us = [x / (config.steps * envs) * 1e6 for x in w]
+        sps = [config.steps * envs / x for x in w]
         row = {"variant": name, "nq": model.nq, "nv": model.nv, "neq": model.neq, "us_per_step": _summary(us),
-               "steps_per_s": _summary(sps), "compile_s": res.compile_s, "unstable": res.unstable}
+               "steps_per_s": _summary(sps), "compile_s": prep.compile_s, "unstable": bad}
         rows.append(row)
-        progress(f"    {row['us_per_step']['median']:.3f} us/step, {row['steps_per_s']['median']:,.0f} steps/s"
-                 + (f", compile {res.compile_s:.1f} s" if res.compile_s is not None else "")
-                 + (f", UNSTABLE ({res.unstable} divergences)" if res.unstable else ""))
+        progress(f"  {name}: {row['us_per_step']['median']:.3f} us/step, {row['steps_per_s']['median']:,.0f} steps/s"
+                 + (f", compile {prep.compile_s:.1f} s" if prep.compile_s is not None else "")
+                 + (f", UNSTABLE ({bad} divergences)" if bad else ""))
     base = next((r for r in rows if r["variant"] == "serial"), None)
     for r in rows:
         if base is not None:
