@@ -1,0 +1,18 @@
+"""Physics engines behind one interface: functions of (engine state, controls) -> engine state.
+
+Every engine steps one environment's simulation ``substeps`` times per call and is jittable and
+vmappable, so the environment never knows which one runs:
+
+* ``mujoco``: MuJoCo C through ``mujoco.batch.Batch`` (all cores), called from JAX with
+  ``jax.pure_callback``; under ``vmap`` the whole batch goes to C in one call.
+* ``mjx``: MJX's JAX implementation; ``warp``: MuJoCo Warp through MJX (``impl="warp"``).
+
+The state is explicit (:class:`PhysicsState`): positions, velocities, actuator activations,
+the solver's warm start and the time, plus the sensor readings of the new state. Passing the
+warm start in and out makes MuJoCo C's steps pure functions of their inputs, so the same seed
+gives the same trajectory.
+"""
+
+from bruce_rl.engines.base import ENGINES, Engine, PhysicsState, make_engine
+
+__all__ = ["ENGINES", "Engine", "PhysicsState", "make_engine"]
