@@ -170,6 +170,9 @@ class MjxEngine:
     def step(self, state: PhysicsState, ctrl) -> PhysicsState:
         d = self._data(state, ctrl)
         d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: self._mjx.step(self.mx, dd), d)
+        # mjx.step leaves the sensors of the state before its last substep (as mj_step does):
+        # recompute them at the new state, as the MuJoCo C engine does.
+        d = self._mjx.forward(self.mx, d)
         return self._state(d, jnp.zeros((), bool))
 
 
