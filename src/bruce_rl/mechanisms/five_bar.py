@@ -207,10 +207,6 @@ class FiveBarParams:
         _, _, t3, t4 = self._angles(q1, p4)
         return float(planar.wrap((t3 - t4) - (self.coupler_reference - self.theta4_0)))
 
-    def relative_crank(self, q1: float, p4: float) -> float:
-        """``p_4 - q_1``: the crank angle relative to link 1, the only argument of ``q_2`` when ``g = 0``."""
-        return p4 - q1
-
     @functools.lru_cache(maxsize=None)
     def fit_polynomial(self, n: int = 401) -> tuple[np.ndarray, float, float]:
         """Degree-4 least-squares fit ``q_2 ~ sum_i a_i (p_4 - q_1)^i`` over ``q2_range`` (coaxial only).
@@ -283,4 +279,4 @@ def add_closed_poly(spec: mujoco.MjSpec, params: FiveBarParams, names: FiveBarNa
     rel = f"{names.equality}_relative_crank"
     mjcf.add_fixed_tendon(spec, out, {names.link2_joint: 1.0})
     mjcf.add_fixed_tendon(spec, rel, {names.crank: 1.0, names.link1_joint: -1.0})
-    mjcf.add_tendon_polynomial(spec, names.equality, out, rel, a, softness)
+    mjcf.add_polynomial(spec, names.equality, "tendon", out, rel, a, softness)

@@ -317,6 +317,6 @@ def add_closed(spec: mujoco.MjSpec, params: FourBarParams, names: FourBarNames, 
     elif representation == "poly":
         # motor = P(output): the inverse fit (see FourBarParams.fit_polynomial).
         a, _, _ = params.fit_polynomial(inverse=True)
-        mjcf.add_joint_polynomial(spec, names.equality, names.motor, names.output, a, softness)
+        mjcf.add_polynomial(spec, names.equality, "joint", names.motor, names.output, a, softness)
     else:
         raise ValueError(f"four-bar representation must be 'poly' or 'loop', got {representation!r}")

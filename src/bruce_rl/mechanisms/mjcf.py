@@ -115,32 +115,23 @@ def add_tendon_equality(spec: mujoco.MjSpec, name: str, tendon: str,
     return eq
 
 
-def _polycoef(coefs: Sequence[float]) -> np.ndarray:
+def add_polynomial(spec: mujoco.MjSpec, name: str, kind: str, obj1: str, obj2: str, coefs: Sequence[float],
+                   softness: ConstraintSoftness) -> mujoco.MjsEquality:
+    """``y - y0 = sum_i a_i (x - x0)^i`` (paper eq. 6; MuJoCo's polycoef, i <= 4).
+
+    ``kind = "joint"``: y, x are the joints ``obj1``, ``obj2`` (x0, y0 their qpos0);
+    ``kind = "tendon"``: y, x are the lengths of fixed tendons (x0, y0 their lengths at qpos0).
+    """
     if len(coefs) > 5:
         raise ValueError(f"MuJoCo's polycoef takes at most 5 coefficients (degree 4), got {len(coefs)}")
+    eqtype, objtype = {"joint": (mujoco.mjtEq.mjEQ_JOINT, mujoco.mjtObj.mjOBJ_JOINT),
+                       "tendon": (mujoco.mjtEq.mjEQ_TENDON, mujoco.mjtObj.mjOBJ_TENDON)}[kind]
+    eq = spec.add_equality(name=name, type=eqtype, objtype=objtype)
+    eq.name1 = obj1
+    eq.name2 = obj2
     data = np.zeros(5)
     data[: len(coefs)] = coefs
-    return data
-
-
-def add_joint_polynomial(spec: mujoco.MjSpec, name: str, joint1: str, joint2: str,
-                         coefs: Sequence[float], softness: ConstraintSoftness) -> mujoco.MjsEquality:
-    """``y - y0 = sum_i a_i (x - x0)^i`` with y = ``joint1``, x = ``joint2`` (paper eq. 6; polycoef, i <= 4)."""
-    eq = spec.add_equality(name=name, type=mujoco.mjtEq.mjEQ_JOINT, objtype=mujoco.mjtObj.mjOBJ_JOINT)
-    eq.name1 = joint1
-    eq.name2 = joint2
-    eq.data[:5] = _polycoef(coefs)
-    _apply_softness(eq, softness)
-    return eq
-
-
-def add_tendon_polynomial(spec: mujoco.MjSpec, name: str, tendon1: str, tendon2: str,
-                          coefs: Sequence[float], softness: ConstraintSoftness) -> mujoco.MjsEquality:
-    """``L1 - L1_0 = sum_i a_i (L2 - L2_0)^i`` for two (fixed) tendons: a polynomial joint coupling."""
-    eq = spec.add_equality(name=name, type=mujoco.mjtEq.mjEQ_TENDON, objtype=mujoco.mjtObj.mjOBJ_TENDON)
-    eq.name1 = tendon1
-    eq.name2 = tendon2
-    eq.data[:5] = _polycoef(coefs)
+    eq.data[:5] = data
     _apply_softness(eq, softness)
     return eq
 
@@ -153,17 +144,3 @@ def add_connect(spec: mujoco.MjSpec, name: str, site1: str, site2: str,
     eq.name2 = site2
     _apply_softness(eq, softness)
     return eq
-
-
-@dataclasses.dataclass(frozen=True)
-class MotorTransmission:
-    """Where a motor's position actuator acts in a given model variant.
-
-    ``kind = "joint"``: on its own rotor/motor joint (closed chain, or a direct drive);
-    ``kind = "tendon"``: on a fixed tendon over output joints that expresses the motor angle as a
-    linear function of them (the ideal serial mapping of an open mechanism).
-    """
-
-    motor: str
-    kind: str
-    target: str

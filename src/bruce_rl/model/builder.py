@@ -210,13 +210,6 @@ class LegKinematics:
         return {"hip_motor1": float(m1), "hip_motor2": float(m2), "knee_motor": knee,
                 "ankle_motor": motor, "ankle_crank": float(crank)}
 
-    def outputs_from_motors(self, m1: float, m2: float, knee: float, ankle_motor: float) -> dict[str, float]:
-        roll, pitch = differential.forward(self.differential, np.array([m1, m2]))
-        crank = self.four_bar.output_from_motor(ankle_motor)
-        _, ankle = self.five_bar.forward(knee, crank)
-        return {"hip_roll": float(roll), "hip_pitch": float(pitch), "knee_pitch": knee,
-                "ankle_pitch": float(ankle), "ankle_crank": float(crank)}
-
     def passive_angles(self, knee: float, crank: float, ankle_motor: float) -> dict[str, float]:
         """Coupler joint angles of both linkages at a configuration (relative to their nominal)."""
         fourb = self.four_bar
