@@ -13,6 +13,6 @@ warm start in and out makes MuJoCo C's steps pure functions of their inputs, so 
 gives the same trajectory.
 """
 
-from bruce_rl.engines.base import ENGINES, Engine, PhysicsState, make_engine
+from bruce_rl.engines.base import ENGINES, Engine, ModelFields, PhysicsState, make_engine
 
-__all__ = ["ENGINES", "Engine", "PhysicsState", "make_engine"]
+__all__ = ["ENGINES", "Engine", "ModelFields", "PhysicsState", "make_engine"]

@@ -34,6 +34,23 @@ class PhysicsState:
     diverged: jax.Array
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ModelFields:
+    """Per-environment model parameters (domain randomisation): replace the model's values."""
+
+    body_mass: jax.Array       # [nbody]
+    body_ipos: jax.Array       # [nbody, 3]
+    kp: jax.Array              # [nu] position-servo gain (gainprm[0] = kp, biasprm[1] = -kp)
+    geom_pos: jax.Array        # [ngeom, 3]
+
+    @classmethod
+    def nominal(cls, model: mujoco.MjModel) -> "ModelFields":
+        f = jnp.float32
+        return cls(jnp.asarray(model.body_mass, f), jnp.asarray(model.body_ipos, f),
+                   jnp.asarray(model.actuator_gainprm[:, 0], f), jnp.asarray(model.geom_pos, f))
+
+
 class Engine(Protocol):
     name: str
     model: mujoco.MjModel
@@ -41,7 +58,7 @@ class Engine(Protocol):
 
     def init(self, qpos: jax.Array, qvel: jax.Array, ctrl: jax.Array) -> PhysicsState: ...
 
-    def step(self, state: PhysicsState, ctrl: jax.Array) -> PhysicsState: ...
+    def step(self, state: PhysicsState, ctrl: jax.Array, fields: ModelFields | None = None) -> PhysicsState: ...
 
 
 def _sensor_shape(model: mujoco.MjModel) -> int:
@@ -81,12 +98,14 @@ class MujocoEngine:
                 jax.ShapeDtypeStruct(lead, f), jax.ShapeDtypeStruct(lead + (_sensor_shape(m),), f),
                 jax.ShapeDtypeStruct(lead, jnp.bool_))
 
-    def _run(self, qpos, qvel, act, warm, time, ctrl, nstep: int):
+    def _run(self, qpos, qvel, act, warm, time, ctrl, *fields, nstep: int):
         """Host side: arrays ``[B, ...]`` (or unbatched) in, the new state out."""
         qpos, qvel, act, warm, time, ctrl = (np.asarray(x, dtype=np.float64) for x in (qpos, qvel, act, warm, time, ctrl))
+        fields = [np.asarray(x, dtype=np.float64) for x in fields]
         single = qpos.ndim == 1
         if single:
             qpos, qvel, act, warm, time, ctrl = (x[None] for x in (qpos, qvel, act, warm, time, ctrl))
+            fields = [x[None] for x in fields]
         n = qpos.shape[0]
         bad_input = ~(np.all(np.isfinite(qpos), axis=1) & np.all(np.isfinite(qvel), axis=1))
         # MuJoCo resets a simulation that goes unstable and restarts its clock at 0: running the
@@ -101,6 +120,13 @@ class MujocoEngine:
             sims.bind("qacc_warmstart")[:] = warm
             sims.bind("time")[:] = clock
             sims.bind("ctrl")[:] = ctrl
+            if fields:
+                mass, ipos, kp, gpos = fields
+                sims.expand("body_mass")[:] = mass
+                sims.expand("body_ipos")[:] = ipos
+                sims.expand("actuator_gainprm")[:, :, 0] = kp
+                sims.expand("actuator_biasprm")[:, :, 1] = -kp
+                sims.expand("geom_pos")[:] = gpos
             previous = mujoco.get_mju_user_warning()
             mujoco.set_mju_user_warning(lambda _msg: None)  # divergence is reported per env below
             try:
@@ -120,10 +146,11 @@ class MujocoEngine:
             result = tuple(x[0] for x in result)
         return result
 
-    def _call(self, qpos, qvel, act, warm, time, ctrl, nstep: int):
+    def _call(self, qpos, qvel, act, warm, time, ctrl, nstep: int, fields: ModelFields | None = None):
         shapes = self._shapes(tuple(qpos.shape[:-1]))
+        extra = () if fields is None else (fields.body_mass, fields.body_ipos, fields.kp, fields.geom_pos)
         out = jax.pure_callback(lambda *a: self._run(*a, nstep=nstep), shapes, qpos, qvel, act, warm, time, ctrl,
-                                vmap_method="broadcast_all")
+                                *extra, vmap_method="broadcast_all")
         return PhysicsState(*out)
 
     def init(self, qpos, qvel, ctrl) -> PhysicsState:
@@ -132,8 +159,9 @@ class MujocoEngine:
         zeros = jnp.zeros(lead + (m.nv,))
         return self._call(qpos, qvel, jnp.zeros(lead + (m.na,)), zeros, jnp.zeros(lead), ctrl, nstep=0)
 
-    def step(self, state: PhysicsState, ctrl) -> PhysicsState:
-        return self._call(state.qpos, state.qvel, state.act, state.qacc_warmstart, state.time, ctrl, self.substeps)
+    def step(self, state: PhysicsState, ctrl, fields: ModelFields | None = None) -> PhysicsState:
+        return self._call(state.qpos, state.qvel, state.act, state.qacc_warmstart, state.time, ctrl, self.substeps,
+                          fields)
 
 
 # ---------------------------------------------------------------------- MJX and MuJoCo Warp
@@ -167,12 +195,17 @@ class MjxEngine:
                          jnp.zeros((), bool))
         return self._state(self._mjx.forward(self.mx, self._data(s, ctrl)), jnp.zeros((), bool))
 
-    def step(self, state: PhysicsState, ctrl) -> PhysicsState:
+    def step(self, state: PhysicsState, ctrl, fields: ModelFields | None = None) -> PhysicsState:
+        mx = self.mx
+        if fields is not None:
+            mx = mx.replace(body_mass=fields.body_mass, body_ipos=fields.body_ipos, geom_pos=fields.geom_pos,
+                            actuator_gainprm=mx.actuator_gainprm.at[:, 0].set(fields.kp),
+                            actuator_biasprm=mx.actuator_biasprm.at[:, 1].set(-fields.kp))
         d = self._data(state, ctrl)
-        d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: self._mjx.step(self.mx, dd), d)
+        d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: self._mjx.step(mx, dd), d)
         # mjx.step leaves the sensors of the state before its last substep (as mj_step does):
         # recompute them at the new state, as the MuJoCo C engine does.
-        d = self._mjx.forward(self.mx, d)
+        d = self._mjx.forward(mx, d)
         return self._state(d, jnp.zeros((), bool))
 
 

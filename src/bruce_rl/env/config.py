@@ -57,21 +57,30 @@ class Filters:
 
 @dataclasses.dataclass(frozen=True)
 class RewardScales:
-    """Scales of the thirteen terms of [R] (ASSUMED values; the paper gives the forms only)."""
+    """Weights of the thirteen terms of [R] (ASSUMED values; the paper gives the forms only).
+
+    The terms carry the table's signs (penalties are negative), so every weight is positive.
+    """
 
     tracking_lin_vel: float = 1.0
     tracking_ang_vel: float = 0.5
-    lin_vel_z: float = -2.0
-    ang_vel_xy: float = -0.05
-    orientation: float = -5.0
-    torques: float = -2e-4
-    action_rate: float = -0.01
-    action_magnitude: float = -0.005
+    lin_vel_z: float = 2.0
+    ang_vel_xy: float = 0.05
+    orientation: float = 5.0
+    torques: float = 2e-4
+    action_rate: float = 0.01
+    action_magnitude: float = 0.005
     feet_air_time: float = 2.0
-    foot_slip: float = -0.1
+    foot_slip: float = 0.1
     feet_phase: float = 1.0
-    stand_still: float = -0.5
-    termination: float = -1.0
+    stand_still: float = 0.5
+    termination: float = 1.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            if getattr(self, f.name) < 0:
+                raise ValueError(f"reward_scales.{f.name} must be >= 0 (the term carries its sign), "
+                                 f"got {getattr(self, f.name)}")
 
 
 @dataclasses.dataclass(frozen=True)

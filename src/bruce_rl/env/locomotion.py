@@ -1,0 +1,287 @@
+"""BRUCE locomotion in actuator space (§IV): one environment over every physics engine.
+
+``reset(key) -> EnvState`` and ``step(state, action) -> EnvState`` are pure functions of one
+environment; vmap them for a batch (the MuJoCo C engine then steps the whole batch in one call).
+Everything is read from sensors, looked up by name once at construction.
+
+Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual) -> action
+delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> physics
+(``substeps`` steps) -> kicks -> observation (IMU yaw rate, projected gravity, command,
+``q - q_nom``, last action; uniform noise; delay interpolated between control steps; history H)
+-> reward terms (``rewards.py``, scaled by the config) -> termination (fall) -> reset of the
+environments that ended or whose simulation diverged (counted in ``metrics["diverged"]``).
+
+Domain randomisation is drawn at every reset (Playground draws it once per run): mass scale of
+every body, actuator Kp offset, base COM offset and foot contact offsets (per-environment model
+fields), action delay, IMU tilt; see ``config.Randomization``. Not randomised yet: the terrain
+height field and the mechanisms' backlash and constraint stiffness (model fields of the height
+field and the equality constraints; the next step of this module).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bruce_rl.engines import ModelFields, PhysicsState, make_engine
+from bruce_rl.env import filters, latency, observation, rewards
+from bruce_rl.env.config import EnvConfig
+from bruce_rl.model import ACTUATORS, BruceModel
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Randomized:
+    """What one episode draws."""
+
+    body_mass: jax.Array         # [nbody]
+    kp: jax.Array                # [nu] position gain of every servo
+    base_com: jax.Array          # [3]
+    foot_pos: jax.Array          # [2, 3] foot contact geoms' positions
+    action_delay: jax.Array      # int
+    imu_tilt: jax.Array          # [3] small rotation vector of the IMU, rad
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class EnvState:
+    physics: PhysicsState
+    obs: jax.Array               # [H * FRAME_SIZE], newest frame first
+    history: jax.Array           # [H, FRAME_SIZE]
+    last_frame: jax.Array        # [FRAME_SIZE] undelayed reading of the previous step
+    last_action: jax.Array       # [nu]
+    last_target: jax.Array       # [nu] motor targets sent last step
+    action_buffer: jax.Array     # [max_delay + 1, nu]
+    action_filter: jax.Array     # [2, nu] Butterworth state
+    command: jax.Array           # [3] vx, vy, yaw rate
+    phase: jax.Array             # [2] gait phase of each foot, rad
+    air_time: jax.Array          # [2]
+    contact: jax.Array           # [2]
+    randomized: Randomized
+    step: jax.Array
+    key: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict
+
+
+class LocomotionEnv:
+    def __init__(self, bm: BruceModel, config: EnvConfig = EnvConfig(), engine: str = "mujoco"):
+        self.bm, self.cfg = bm, config
+        m = self.model = bm.model
+        if not np.isclose(config.control_dt_s, config.substeps * m.opt.timestep):
+            raise ValueError(f"control_dt_s {config.control_dt_s} must equal substeps x timestep "
+                             f"({config.substeps} x {m.opt.timestep})")
+        self.engine = make_engine(engine, m, config.substeps)
+        key = m.key("home").id
+        self.q_nom = jnp.asarray(bm.q_nom, jnp.float32)
+        self.qpos0 = jnp.asarray(m.key_qpos[key], jnp.float32)
+        self.nu = m.nu
+        lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+        self.ctrl_lo, self.ctrl_hi = jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
+        # Sensor slices by name (never by index).
+        self._sens = {m.sensor(i).name: (int(m.sensor_adr[i]), int(m.sensor_dim[i])) for i in range(m.nsensor)}
+        self._act_pos = [self._sens[f"{a}_pos"] for a in ACTUATORS]
+        self._act_frc = [self._sens[f"{a}_frc"] for a in ACTUATORS]
+        self.body_mass0 = jnp.asarray(m.body_mass, jnp.float32)
+        self.kp0 = jnp.asarray(m.actuator_gainprm[:, 0], jnp.float32)
+        self.base_id = m.body("base_link").id
+        self.base_com0 = jnp.asarray(m.body_ipos[self.base_id], jnp.float32)
+        self.foot_geoms = [m.geom(f"foot_{s}").id for s in "rl"]
+        self.foot_pos0 = jnp.asarray(m.geom_pos[self.foot_geoms], jnp.float32)
+        self.fields0 = ModelFields.nominal(m)
+        self.action_lpf = filters.Butterworth.design(config.filters.action_cutoff_hz, 1.0 / config.control_dt_s)
+
+    # ------------------------------------------------------------------ sensors
+    def _read(self, sensordata, name):
+        adr, dim = self._sens[name]
+        return sensordata[adr:adr + dim]
+
+    def _motor_positions(self, sensordata):
+        return jnp.stack([sensordata[a] for a, _ in self._act_pos])
+
+    def _motor_forces(self, sensordata):
+        return jnp.stack([sensordata[a] for a, _ in self._act_frc])
+
+    # ------------------------------------------------------------------ randomisation
+    def _randomize(self, key) -> Randomized:
+        r, lat = self.cfg.randomization, self.cfg.latency
+        k = jax.random.split(key, 6)
+        scale = jax.random.uniform(k[0], self.body_mass0.shape, minval=r.mass_scale[0], maxval=r.mass_scale[1])
+        kp = self.kp0 + jax.random.uniform(k[1], (self.nu,), minval=r.kp_offset[0], maxval=r.kp_offset[1])
+        com = self.base_com0 + jax.random.uniform(k[2], (3,), minval=-r.com_offset_m, maxval=r.com_offset_m)
+        span = jnp.asarray(r.foot_contact_offset_m)
+        feet = self.foot_pos0 + jax.random.uniform(k[3], (2, 3), minval=-1.0, maxval=1.0) * span
+        delay = latency.sample_action_delay(k[4], lat.max_action_delay_steps)
+        tilt = jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0) * self.cfg.disturbances.imu_tilt_rad
+        return Randomized(self.body_mass0 * scale, jnp.maximum(kp, 1.0), com, feet, delay, tilt)
+
+    def _sample_command(self, key):
+        c = self.cfg.commands
+        k1, k2 = jax.random.split(key)
+        lo = jnp.array([c.vx_mps[0], c.vy_mps[0], c.yaw_rate[0]])
+        hi = jnp.array([c.vx_mps[1], c.vy_mps[1], c.yaw_rate[1]])
+        cmd = jax.random.uniform(k1, (3,), minval=lo, maxval=hi)
+        return jnp.where(jax.random.uniform(k2) < c.zero_probability, 0.0, cmd)
+
+    # ------------------------------------------------------------------ observation
+    def _imu(self, sensordata, rnd: Randomized):
+        """Gyro and orientation as the (tilted) IMU reports them."""
+        tilt = _rotvec_to_quat(rnd.imu_tilt)
+        quat = _quat_mul(self._read(sensordata, "imu_quat"), tilt)
+        gyro = _quat_rotate(_quat_conj(tilt), self._read(sensordata, "imu_gyro"))
+        return gyro, quat
+
+    def _frame(self, sensordata, rnd, command, last_action, key):
+        gyro, quat = self._imu(sensordata, rnd)
+        f = observation.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action)
+        n = self.cfg.disturbances.obs_noise
+        noise = jax.random.uniform(key, f.shape, minval=-n, maxval=n)
+        # noise on the IMU and joint readings only, not on the command or the last action
+        mask = jnp.concatenate([jnp.ones(4), jnp.zeros(3), jnp.ones(16), jnp.zeros(16)])
+        return f + noise * mask
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, key) -> EnvState:
+        cfg = self.cfg
+        k_rnd, k_cmd, k_q, k_obs, k_next = jax.random.split(key, 5)
+        rnd = self._randomize(k_rnd)
+        qpos = self.qpos0 + jnp.concatenate([jnp.zeros(7), 0.01 * jax.random.normal(k_q, (self.model.nq - 7,))])
+        physics = self.engine.init(qpos, jnp.zeros(self.model.nv), self.q_nom)
+        command = self._sample_command(k_cmd)
+        zeros = jnp.zeros(self.nu)
+        frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs)
+        history = jnp.broadcast_to(frame, (cfg.history, observation.FRAME_SIZE))
+        metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
+        metrics["diverged"] = jnp.zeros(())
+        return EnvState(physics, history.reshape(-1), history, frame, zeros, self.q_nom,
+                        latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
+                        self.action_lpf.init(self.q_nom), command, jnp.array([0.0, jnp.pi]), jnp.zeros(2),
+                        jnp.ones(2), rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), jnp.zeros((), bool),
+                        metrics)
+
+    # ------------------------------------------------------------------ step
+    def _targets(self, state: EnvState, action):
+        cfg = self.cfg
+        if cfg.action_space == "position":
+            q = self.q_nom + cfg.action_scale * action
+        elif cfg.action_space == "residual":
+            q = self._motor_positions(state.physics.sensordata) + cfg.action_scale * action
+        else:  # residual with respect to the previous reference
+            q = state.last_target + cfg.action_scale * action
+        return jnp.clip(q, self.ctrl_lo, self.ctrl_hi)
+
+    def _fields(self, rnd: Randomized) -> ModelFields:
+        nominal = self.fields0
+        return ModelFields(rnd.body_mass, nominal.body_ipos.at[self.base_id].set(rnd.base_com), rnd.kp,
+                           nominal.geom_pos.at[jnp.asarray(self.foot_geoms)].set(rnd.foot_pos))
+
+    def step(self, state: EnvState, action) -> EnvState:
+        cfg = self.cfg
+        action = jnp.clip(action, -1.0, 1.0)
+        key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd = jax.random.split(state.key, 7)
+        buffer, delayed = latency.action_buffer_push(state.action_buffer, action, state.randomized.action_delay)
+        filt, target = self.action_lpf.step(state.action_filter, self._targets(state, delayed))
+        physics = self.engine.step(state.physics, target, self._fields(state.randomized))
+        physics = self._kick(physics, state.step + 1, k_kick, k_small)
+
+        sd = physics.sensordata
+        frame_now = self._frame(sd, state.randomized, state.command, action, k_obs)
+        delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s)
+        frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
+        history = observation.push_history(state.history, frame)
+
+        # rewards
+        shape, scales = cfg.reward_shape, cfg.reward_scales
+        v_local = self._read(sd, "imu_linvel")
+        omega = self._read(sd, "imu_gyro")
+        gravity = observation.projected_gravity(self._read(sd, "imu_quat"))
+        contact = jnp.stack([self._read(sd, f"foot_touch_{s}")[0] > 1.0 for s in "rl"]).astype(jnp.float32)
+        first_contact = contact * (1.0 - state.contact)
+        air_time = state.air_time + cfg.control_dt_s
+        phase = jnp.mod(state.phase + 2 * jnp.pi * shape.gait_frequency_hz * cfg.control_dt_s, 2 * jnp.pi)
+        foot_z = jnp.stack([self._read(sd, f"foot_pos_{s}")[2] for s in "rl"])
+        base_z = self._read(sd, "base_pos")[2]
+        fell = (base_z < cfg.min_base_height_m) | (gravity[2] > -jnp.cos(cfg.max_tilt_rad))
+        step_count = state.step + 1
+        done = fell | physics.diverged | (step_count >= cfg.episode_steps)
+        terms = {
+            "tracking_lin_vel": rewards.tracking_lin_vel(state.command[:2], v_local[:2], shape.tracking_sigma),
+            "tracking_ang_vel": rewards.tracking_ang_vel(state.command[2], omega[2], shape.tracking_sigma),
+            "lin_vel_z": rewards.lin_vel_z(v_local[2]),
+            "ang_vel_xy": rewards.ang_vel_xy(omega[:2]),
+            "orientation": rewards.orientation(gravity),
+            "torques": rewards.torques(self._motor_forces(sd)),
+            "action_rate": rewards.action_rate(action, state.last_action),
+            "action_magnitude": rewards.action_magnitude(action),
+            "feet_air_time": rewards.feet_air_time(air_time, first_contact, state.command, shape.air_time_threshold_s,
+                                                   shape.cmd_epsilon),
+            "foot_slip": rewards.foot_slip(jnp.stack([self._read(sd, f"foot_linvel_{s}") for s in "rl"]),
+                                           jnp.stack([self._read(sd, f"foot_angvel_{s}") for s in "rl"]), contact),
+            "feet_phase": rewards.feet_phase(foot_z, rewards.phase_swing_height(phase, shape.swing_height_m),
+                                             state.command, shape.feet_phase_sigma, shape.cmd_epsilon),
+            "stand_still": rewards.stand_still(self._motor_positions(sd), self.q_nom, state.command, shape.cmd_epsilon),
+            "termination": rewards.termination(fell | physics.diverged, step_count, cfg.episode_steps),
+        }
+        scaled = {k: v * getattr(scales, k) for k, v in terms.items()}
+        reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
+        metrics = {f"reward/{k}": v for k, v in scaled.items()}
+        metrics["diverged"] = state.metrics["diverged"] + physics.diverged.astype(jnp.float32)
+
+        resample = jnp.mod(step_count, cfg.commands.resample_steps) == 0
+        command = jnp.where(resample, self._sample_command(k_cmd), state.command)
+        new = EnvState(physics, history.reshape(-1), history, frame_now, action, target, buffer, filt, command, phase,
+                       air_time * (1.0 - contact), contact, state.randomized, step_count, key, reward, done, metrics)
+        # Environments that ended, fell or diverged start a new episode (new randomisation).
+        fresh = self.reset(k_reset)
+        fresh = dataclasses.replace(fresh, reward=reward, done=done,
+                                    metrics={**fresh.metrics, "diverged": metrics["diverged"]})
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, new)
+
+    def _kick(self, physics: PhysicsState, step, k_big, k_small) -> PhysicsState:
+        dist = self.cfg.disturbances
+        dv = jnp.zeros(2)
+        for enabled, every, (lo, hi), k in ((dist.kicks, dist.kick_interval_steps, dist.kick_speed_mps, k_big),
+                                             (dist.small_kicks, dist.small_kick_interval_steps,
+                                              dist.small_kick_speed_mps, k_small)):
+            if not enabled:
+                continue
+            k1, k2 = jax.random.split(k)
+            speed = jax.random.uniform(k1, minval=lo, maxval=hi)
+            angle = jax.random.uniform(k2, minval=0.0, maxval=2 * jnp.pi)
+            dv = dv + jnp.where(jnp.mod(step, every) == 0, speed, 0.0) * jnp.array([jnp.cos(angle), jnp.sin(angle)])
+        qvel = physics.qvel.at[:2].add(dv)  # the free joint's linear velocity, world frame
+        return dataclasses.replace(physics, qvel=qvel)
+
+    @property
+    def observation_size(self) -> int:
+        return self.cfg.history * observation.FRAME_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return self.nu
+
+
+# ---------------------------------------------------------------------- quaternion helpers
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def _quat_conj(q):
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _quat_rotate(q, v):
+    return _quat_mul(_quat_mul(q, jnp.concatenate([jnp.zeros(1), v])), _quat_conj(q))[1:]
+
+
+def _rotvec_to_quat(r):
+    angle = jnp.linalg.norm(r)
+    axis = r / jnp.maximum(angle, 1e-12)
+    return jnp.concatenate([jnp.cos(angle / 2)[None], jnp.sin(angle / 2) * axis])

@@ -1,0 +1,83 @@
+"""The locomotion environment on the MuJoCo C engine: shapes, randomisation, determinism, resets."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bruce_rl.env.config import EnvConfig
+from bruce_rl.env.locomotion import LocomotionEnv
+from bruce_rl.model import build
+
+B = 6
+
+
+@pytest.fixture(scope="module")
+def env():
+    return LocomotionEnv(build(), EnvConfig())
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+
+
+def _rollout(fns, seed, n=30):
+    reset, step = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(seed), B))
+    out = []
+    for _ in range(n):
+        s = step(s, jnp.zeros((B, 16)))
+        out.append(np.asarray(s.physics.qpos))
+    return s, np.array(out)
+
+
+def test_shapes_and_rewards(env, fns):
+    s, q = _rollout(fns, 0)
+    assert s.obs.shape == (B, env.observation_size) == (B, 5 * 39)
+    assert np.all(np.isfinite(np.asarray(s.reward)))
+    for k, v in s.metrics.items():
+        assert np.all(np.isfinite(np.asarray(v))), k
+    # penalties are penalties: every penalty term's contribution is <= 0
+    for term in ("lin_vel_z", "ang_vel_xy", "orientation", "torques", "action_rate", "foot_slip", "stand_still"):
+        assert float(np.asarray(s.metrics[f"reward/{term}"]).max()) <= 0.0, term
+
+
+def test_same_seed_same_trajectory_and_new_seed_differs(fns):
+    _, q1 = _rollout(fns, 3, n=10)
+    _, q2 = _rollout(fns, 3, n=10)
+    _, q3 = _rollout(fns, 4, n=10)
+    np.testing.assert_array_equal(q1, q2)
+    assert np.abs(q1 - q3).max() > 1e-4
+
+
+def test_randomization_in_range_and_resampled_per_episode(env):
+    cfg = env.cfg.randomization
+    draws = [env._randomize(jax.random.PRNGKey(i)) for i in range(20)]
+    scale = np.array([np.asarray(d.body_mass) / np.asarray(env.body_mass0).clip(1e-12) for d in draws])
+    real = np.asarray(env.body_mass0) > 0
+    assert scale[:, real].min() >= cfg.mass_scale[0] - 1e-6 and scale[:, real].max() <= cfg.mass_scale[1] + 1e-6
+    kp_off = np.array([np.asarray(d.kp) - np.asarray(env.kp0) for d in draws])
+    assert kp_off.min() >= cfg.kp_offset[0] - 1e-4 and kp_off.max() <= cfg.kp_offset[1] + 1e-4
+    com = np.array([np.asarray(d.base_com) - np.asarray(env.base_com0) for d in draws])
+    assert np.abs(com).max() <= cfg.com_offset_m + 1e-7
+    delays = {int(d.action_delay) for d in draws}
+    assert delays <= {0, 1, 2} and len(delays) > 1
+    assert len({float(d.body_mass[1]) for d in draws}) == 20  # a new draw every episode
+
+
+def test_a_diverged_env_is_reset_and_counted(env, fns):
+    reset, step = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(1), B))
+    s = step(s, jnp.zeros((B, 16)))
+    phys = s.physics
+    bad = type(phys)(phys.qpos, phys.qvel.at[2].set(jnp.nan), phys.act, phys.qacc_warmstart, phys.time,
+                     phys.sensordata, phys.diverged)
+    s = step(type(s)(**{**s.__dict__, "physics": bad}), jnp.zeros((B, 16)))
+    done = np.asarray(s.done)
+    assert done[2] and not done[[0, 1, 3, 4, 5]].any()
+    assert np.asarray(s.metrics["diverged"]).tolist() == [0, 0, 1, 0, 0, 0]
+    assert np.all(np.isfinite(np.asarray(s.physics.qpos)))
+    assert int(np.asarray(s.step)[2]) == 0  # a fresh episode
