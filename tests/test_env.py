@@ -81,3 +81,11 @@ def test_a_diverged_env_is_reset_and_counted(env, fns):
     assert np.asarray(s.metrics["diverged"]).tolist() == [0, 0, 1, 0, 0, 0]
     assert np.all(np.isfinite(np.asarray(s.physics.qpos)))
     assert int(np.asarray(s.step)[2]) == 0  # a fresh episode
+
+
+def test_bench_env_reports_both_rates():
+    from bruce_rl.benchmarks import env as env_bench
+
+    r = env_bench.run(envs=4, steps=5, repeats=1, progress=lambda _: None)
+    assert r["env_control_steps_per_s"] > 0 and r["bare_control_steps_per_s"] > 0
+    assert 0 < r["ratio"] < 5

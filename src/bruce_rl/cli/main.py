@@ -150,6 +150,17 @@ def cmd_bench_formulations(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_env(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import env as env_bench
+
+    result = env_bench.run(engine=args.engine, envs=args.envs, steps=args.steps, repeats=args.repeats,
+                           progress=lambda msg: print(msg, flush=True))
+    if args.json:
+        atomic_write(args.json, json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def cmd_model_parity(args: argparse.Namespace) -> int:
     from bruce_rl.model import build
     from bruce_rl.model.parity import mjx_vs_mujoco
@@ -225,6 +236,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json")
     p.add_argument("--markdown")
     p.set_defaults(func=cmd_bench_formulations)
+
+    p = bsub.add_parser("env", help="control steps/s of the environment vs bare mujoco.batch stepping")
+    p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx", "warp"])
+    p.add_argument("--envs", type=int, default=256)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_bench_env)
     return parser
 
 
