@@ -4,6 +4,9 @@
 environment; vmap them for a batch (the MuJoCo C engine then steps the whole batch in one call).
 Everything is read from sensors, looked up by name once at construction.
 
+Episodes start at rest in the standing keyframe (every closed chain satisfied); the variety
+between episodes comes from the randomisation, the delays and the kicks.
+
 Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual) -> action
 delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> physics
 (``substeps`` steps) -> kicks -> observation (IMU yaw rate, projected gravity, command,
@@ -24,6 +27,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from bruce_rl.engines import ModelFields, PhysicsState, make_engine
@@ -93,6 +97,13 @@ class LocomotionEnv:
         self.foot_geoms = [m.geom(f"foot_{s}").id for s in "rl"]
         self.foot_pos0 = jnp.asarray(m.geom_pos[self.foot_geoms], jnp.float32)
         self.fields0 = ModelFields.nominal(m)
+        # Every episode starts at rest in the standing keyframe, whose constraints all hold: its
+        # sensor readings are computed once here, so a reset needs no call into the engine (which
+        # would cost a forward pass of every environment at every control step).
+        data = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, data, key)
+        mujoco.mj_forward(m, data)
+        self.sensordata0 = jnp.asarray(data.sensordata, jnp.float32)
         self.action_lpf = filters.Butterworth.design(config.filters.action_cutoff_hz, 1.0 / config.control_dt_s)
 
     # ------------------------------------------------------------------ sensors
@@ -147,10 +158,11 @@ class LocomotionEnv:
     # ------------------------------------------------------------------ reset
     def reset(self, key) -> EnvState:
         cfg = self.cfg
-        k_rnd, k_cmd, k_q, k_obs, k_next = jax.random.split(key, 5)
+        k_rnd, k_cmd, k_obs, k_next = jax.random.split(key, 4)
         rnd = self._randomize(k_rnd)
-        qpos = self.qpos0 + jnp.concatenate([jnp.zeros(7), 0.01 * jax.random.normal(k_q, (self.model.nq - 7,))])
-        physics = self.engine.init(qpos, jnp.zeros(self.model.nv), self.q_nom)
+        m = self.model
+        physics = PhysicsState(self.qpos0, jnp.zeros(m.nv), jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
+                               self.sensordata0, jnp.zeros((), bool))
         command = self._sample_command(k_cmd)
         zeros = jnp.zeros(self.nu)
         frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs)
