@@ -89,3 +89,15 @@ def test_bench_env_reports_both_rates():
     r = env_bench.run(envs=4, steps=5, repeats=1, progress=lambda _: None)
     assert r["env_control_steps_per_s"] > 0 and r["bare_control_steps_per_s"] > 0
     assert 0 < r["ratio"] < 5
+
+
+def test_curriculum_stages():
+    from bruce_rl.env.config import STAGES, stage
+
+    cfgs = {s: stage(s) for s in STAGES}
+    assert not cfgs["stand"].disturbances.kicks and not cfgs["stand"].disturbances.small_kicks
+    assert cfgs["kicks"].disturbances.small_kicks and not cfgs["kicks"].disturbances.kicks
+    assert cfgs["terrain"].disturbances.kicks
+    assert cfgs["stand"].commands.zero_probability == 1.0 and cfgs["walk"].commands.zero_probability < 1.0
+    with pytest.raises(ValueError, match="unknown stage"):
+        stage("run")

@@ -127,3 +127,30 @@ class EnvConfig:
             raise ValueError(f"history must be >= 1, got {self.history}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
+
+
+def stage(name: str) -> EnvConfig:
+    """The curriculum's four stages (§IV-E), each a complete configuration.
+
+    * ``stand``: keep upright, no commands, no kicks (all stages keep the randomisation);
+    * ``kicks``: balance under the small kicks (every 10 steps, 0.05-0.1 m/s);
+    * ``terrain``: all kicks, the full randomisation on uneven ground (the height field is the
+      model's ``--terrain rough``);
+    * ``walk``: walking on random velocity commands with every disturbance.
+    """
+    base = EnvConfig()
+    standing = dataclasses.replace(base.commands, zero_probability=1.0)
+    stages = {
+        "stand": dataclasses.replace(base, commands=standing,
+                                     disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=False)),
+        "kicks": dataclasses.replace(base, commands=standing,
+                                     disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=True)),
+        "terrain": dataclasses.replace(base, commands=standing),
+        "walk": base,
+    }
+    if name not in stages:
+        raise ValueError(f"unknown stage {name!r}: choose from {', '.join(stages)}")
+    return stages[name]
+
+
+STAGES = ("stand", "kicks", "terrain", "walk")
