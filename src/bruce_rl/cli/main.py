@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -161,6 +162,37 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_play(args: argparse.Namespace) -> int:
+    if args.output is not None or not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must be set before mujoco is imported
+    from bruce_rl.env import play
+
+    print(f"running the {args.policy} policy for {args.seconds} s ({args.stage} stage, {args.engine} engine) ...",
+          flush=True)
+    qpos, summary = play.rollout_qpos(args.policy, args.seconds, args.stage, args.engine, args.seed,
+                                      progress=lambda msg: print(msg, flush=True))
+    print(f"{summary['steps']} control steps, {summary['episodes_ended']} episodes ended early, "
+          f"return {summary['return']:.3f}")
+    if args.output is None and os.environ.get("DISPLAY"):
+        import time
+
+        import mujoco
+        import mujoco.viewer
+
+        model = summary["model"]
+        data = mujoco.MjData(model)
+        with mujoco.viewer.launch_passive(model, data) as viewer:
+            for q in qpos:
+                data.qpos[:] = q
+                mujoco.mj_forward(model, data)
+                viewer.sync()
+                time.sleep(0.02)
+        return 0
+    out = play.write_video(summary["model"], qpos, args.output or "play.mp4")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_model_parity(args: argparse.Namespace) -> int:
     from bruce_rl.model import build
     from bruce_rl.model.parity import mjx_vs_mujoco
@@ -207,6 +239,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--x64", action="store_true", help="run MJX in float64")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=cmd_model_parity)
+
+    p = groups.add_parser("play", help="run a policy in the environment: the viewer, or an MP4 when headless")
+    p.add_argument("--policy", default="zero", help="zero (hold the standing pose) or random")
+    p.add_argument("--stage", default="stand", choices=["stand", "kicks", "terrain", "walk"])
+    p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx", "warp"])
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", "--output", help="MP4 to write (default when no display: play.mp4)")
+    p.set_defaults(func=cmd_play)
 
     bench = groups.add_parser("bench", help="benchmarks: commands that print numbers")
     bsub = bench.add_subparsers(dest="command", required=True)
