@@ -101,3 +101,15 @@ def test_curriculum_stages():
     assert cfgs["stand"].commands.zero_probability == 1.0 and cfgs["walk"].commands.zero_probability < 1.0
     with pytest.raises(ValueError, match="unknown stage"):
         stage("run")
+
+
+def test_backlash_and_constraint_stiffness_are_randomized(env):
+    draws = [env._randomize(jax.random.PRNGKey(i)) for i in range(12)]
+    widths = {round(float(d.eq_solimp[0, 2]), 6) for d in draws}
+    assert len(widths) > 2  # different deadbands across episodes
+    assert env.solimp_table.shape == (11, env.model.neq, 5)
+    rigid = np.asarray(env.solimp_table[0])
+    assert np.allclose(rigid[:, 0], rigid[:, 1])  # 0 deg: no deadband (d0 = d_width)
+    tc = np.array([float(d.eq_solref[0, 0]) for d in draws]) / float(env.fields0.eq_solref[0, 0])
+    lo, hi = env.cfg.randomization.constraint_timeconst_scale
+    assert tc.min() >= lo - 1e-6 and tc.max() <= hi + 1e-6

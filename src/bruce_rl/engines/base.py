@@ -43,12 +43,15 @@ class ModelFields:
     body_ipos: jax.Array       # [nbody, 3]
     kp: jax.Array              # [nu] position-servo gain (gainprm[0] = kp, biasprm[1] = -kp)
     geom_pos: jax.Array        # [ngeom, 3]
+    eq_solref: jax.Array       # [neq, 2] constraint stiffness (time constant, damping ratio)
+    eq_solimp: jax.Array       # [neq, 5] constraint impedance: the backlash deadband
 
     @classmethod
     def nominal(cls, model: mujoco.MjModel) -> "ModelFields":
         f = jnp.float32
         return cls(jnp.asarray(model.body_mass, f), jnp.asarray(model.body_ipos, f),
-                   jnp.asarray(model.actuator_gainprm[:, 0], f), jnp.asarray(model.geom_pos, f))
+                   jnp.asarray(model.actuator_gainprm[:, 0], f), jnp.asarray(model.geom_pos, f),
+                   jnp.asarray(model.eq_solref, f), jnp.asarray(model.eq_solimp, f))
 
 
 class Engine(Protocol):
@@ -121,12 +124,15 @@ class MujocoEngine:
             sims.bind("time")[:] = clock
             sims.bind("ctrl")[:] = ctrl
             if fields:
-                mass, ipos, kp, gpos = fields
+                mass, ipos, kp, gpos, solref, solimp = fields
                 sims.expand("body_mass")[:] = mass
                 sims.expand("body_ipos")[:] = ipos
                 sims.expand("actuator_gainprm")[:, :, 0] = kp
                 sims.expand("actuator_biasprm")[:, :, 1] = -kp
                 sims.expand("geom_pos")[:] = gpos
+                if self.model.neq:
+                    sims.expand("eq_solref")[:] = solref
+                    sims.expand("eq_solimp")[:] = solimp
             previous = mujoco.get_mju_user_warning()
             mujoco.set_mju_user_warning(lambda _msg: None)  # divergence is reported per env below
             try:
@@ -148,7 +154,8 @@ class MujocoEngine:
 
     def _call(self, qpos, qvel, act, warm, time, ctrl, nstep: int, fields: ModelFields | None = None):
         shapes = self._shapes(tuple(qpos.shape[:-1]))
-        extra = () if fields is None else (fields.body_mass, fields.body_ipos, fields.kp, fields.geom_pos)
+        extra = () if fields is None else (fields.body_mass, fields.body_ipos, fields.kp, fields.geom_pos,
+                                           fields.eq_solref, fields.eq_solimp)
         out = jax.pure_callback(lambda *a: self._run(*a, nstep=nstep), shapes, qpos, qvel, act, warm, time, ctrl,
                                 *extra, vmap_method="broadcast_all")
         return PhysicsState(*out)
@@ -199,6 +206,7 @@ class MjxEngine:
         mx = self.mx
         if fields is not None:
             mx = mx.replace(body_mass=fields.body_mass, body_ipos=fields.body_ipos, geom_pos=fields.geom_pos,
+                            eq_solref=fields.eq_solref, eq_solimp=fields.eq_solimp,
                             actuator_gainprm=mx.actuator_gainprm.at[:, 0].set(fields.kp),
                             actuator_biasprm=mx.actuator_biasprm.at[:, 1].set(-fields.kp))
         d = self._data(state, ctrl)

@@ -15,10 +15,10 @@ delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass ->
 environments that ended or whose simulation diverged (counted in ``metrics["diverged"]``).
 
 Domain randomisation is drawn at every reset (Playground draws it once per run): mass scale of
-every body, actuator Kp offset, base COM offset and foot contact offsets (per-environment model
-fields), action delay, IMU tilt; see ``config.Randomization``. Not randomised yet: the terrain
-height field and the mechanisms' backlash and constraint stiffness (model fields of the height
-field and the equality constraints; the next step of this module).
+every body, actuator Kp offset, base COM offset, foot contact offsets, the mechanisms' backlash
+(one row of a table of constraint impedances built for a grid of deadbands) and constraint
+stiffness (solref time constant) as per-environment model fields; the action delay and the IMU
+tilt; see ``config.Randomization``. Not randomised yet: the terrain height field.
 """
 
 from __future__ import annotations
@@ -47,6 +47,8 @@ class Randomized:
     foot_pos: jax.Array          # [2, 3] foot contact geoms' positions
     action_delay: jax.Array      # int
     imu_tilt: jax.Array          # [3] small rotation vector of the IMU, rad
+    eq_solref: jax.Array         # [neq, 2] constraint stiffness
+    eq_solimp: jax.Array         # [neq, 5] backlash deadband
 
 
 @jax.tree_util.register_dataclass
@@ -97,6 +99,7 @@ class LocomotionEnv:
         self.foot_geoms = [m.geom(f"foot_{s}").id for s in "rl"]
         self.foot_pos0 = jnp.asarray(m.geom_pos[self.foot_geoms], jnp.float32)
         self.fields0 = ModelFields.nominal(m)
+        self._backlash_table(bm)
         # Every episode starts at rest in the standing keyframe, whose constraints all hold: its
         # sensor readings are computed once here, so a reset needs no call into the engine (which
         # would cost a forward pass of every environment at every control step).
@@ -105,6 +108,23 @@ class LocomotionEnv:
         mujoco.mj_forward(m, data)
         self.sensordata0 = jnp.asarray(data.sensordata, jnp.float32)
         self.action_lpf = filters.Butterworth.design(config.filters.action_cutoff_hz, 1.0 / config.control_dt_s)
+
+    def _backlash_table(self, bm: BruceModel, n: int = 11) -> None:
+        """Constraint impedances for ``n`` backlash values across the configured range.
+
+        The deadband -> solimp derivation (mechanisms/backlash.py) needs each constraint's inverse
+        weight, so it runs on the host, once: the same robot is built for every grid value and an
+        episode draws one row of the table.
+        """
+        from bruce_rl.model import build
+
+        lo, hi = self.cfg.randomization.backlash_deg
+        self.backlash_grid = np.linspace(lo, hi, n)
+        rows = []
+        for deg in self.backlash_grid:
+            opts = dataclasses.replace(bm.options, backlash_deg={k: float(deg) for k in bm.options.mechanisms})
+            rows.append(build(opts, bm.params).model.eq_solimp.copy())
+        self.solimp_table = jnp.asarray(np.array(rows), jnp.float32)   # [n, neq, 5]
 
     # ------------------------------------------------------------------ sensors
     def _read(self, sensordata, name):
@@ -120,7 +140,7 @@ class LocomotionEnv:
     # ------------------------------------------------------------------ randomisation
     def _randomize(self, key) -> Randomized:
         r, lat = self.cfg.randomization, self.cfg.latency
-        k = jax.random.split(key, 6)
+        k = jax.random.split(key, 8)
         scale = jax.random.uniform(k[0], self.body_mass0.shape, minval=r.mass_scale[0], maxval=r.mass_scale[1])
         kp = self.kp0 + jax.random.uniform(k[1], (self.nu,), minval=r.kp_offset[0], maxval=r.kp_offset[1])
         com = self.base_com0 + jax.random.uniform(k[2], (3,), minval=-r.com_offset_m, maxval=r.com_offset_m)
@@ -128,7 +148,11 @@ class LocomotionEnv:
         feet = self.foot_pos0 + jax.random.uniform(k[3], (2, 3), minval=-1.0, maxval=1.0) * span
         delay = latency.sample_action_delay(k[4], lat.max_action_delay_steps)
         tilt = jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0) * self.cfg.disturbances.imu_tilt_rad
-        return Randomized(self.body_mass0 * scale, jnp.maximum(kp, 1.0), com, feet, delay, tilt)
+        row = jax.random.randint(k[6], (), 0, self.solimp_table.shape[0])
+        tc = jax.random.uniform(k[7], minval=r.constraint_timeconst_scale[0], maxval=r.constraint_timeconst_scale[1])
+        solref = self.fields0.eq_solref.at[:, 0].multiply(tc)
+        return Randomized(self.body_mass0 * scale, jnp.maximum(kp, 1.0), com, feet, delay, tilt, solref,
+                          self.solimp_table[row])
 
     def _sample_command(self, key):
         c = self.cfg.commands
@@ -189,7 +213,8 @@ class LocomotionEnv:
     def _fields(self, rnd: Randomized) -> ModelFields:
         nominal = self.fields0
         return ModelFields(rnd.body_mass, nominal.body_ipos.at[self.base_id].set(rnd.base_com), rnd.kp,
-                           nominal.geom_pos.at[jnp.asarray(self.foot_geoms)].set(rnd.foot_pos))
+                           nominal.geom_pos.at[jnp.asarray(self.foot_geoms)].set(rnd.foot_pos), rnd.eq_solref,
+                           rnd.eq_solimp)
 
     def step(self, state: EnvState, action) -> EnvState:
         cfg = self.cfg
