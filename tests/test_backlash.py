@@ -57,25 +57,6 @@ def test_linear_power() -> None:
     assert float(lin.impedance(1.0)) == pytest.approx(0.2 + 0.25 * 0.4, abs=1e-12)
     assert float(lin.impedance(3.0)) == pytest.approx(0.2 + 0.75 * 0.4, abs=1e-12)
 
-
-def _mujoco_impedance(softness: ConstraintSoftness, violations) -> np.ndarray:
-    """Impedance MuJoCo reports (efc_KBIP[:, 2]) for a 1-joint equality ``q = 0`` violated by r."""
-    solimp = " ".join(repr(float(v)) for v in softness.solimp)
-    solref = " ".join(repr(float(v)) for v in softness.solref)
-    xml = f"""<mujoco><worldbody><body><joint name="j" type="hinge"/><geom size="0.1" mass="1"/></body>
-      </worldbody><equality><joint joint1="j" polycoef="0 0 0 0 0" solimp="{solimp}" solref="{solref}"/>
-      </equality></mujoco>"""
-    model = mujoco.MjModel.from_xml_string(xml)
-    data = mujoco.MjData(model)
-    out = []
-    for r in violations:
-        data.qpos[0] = r
-        mujoco.mj_forward(model, data)
-        assert data.nefc == 1 and data.efc_pos[0] == pytest.approx(r)
-        out.append(data.efc_KBIP[0, 2])
-    return np.array(out)
-
-
 # ---------------------------------------------------------------------------- against MuJoCo itself
 DT = 0.002
 

@@ -94,10 +94,10 @@ def passes_check(f: Formulation) -> dict:
     params = f.bruce_params()
     if f.mechanisms == "none":
         return {"passes": True, "note": "serial: no closed chain"}
-    diff = check.check_differential(params)
-    rep = "poly" if "poly" in (f.five_bar, f.four_bar) else "loop"
     if f.five_bar != f.four_bar:
         return {"passes": None, "note": "mixed representations: run check on each linkage's own formulation"}
+    rep = f.five_bar
+    diff = check.check_differential(params)
     five, four = check.check_linkages(params, rep)
     errs = {"differential_pos_rad": diff.max_position_error_rad, "five_bar_pos_rad": five.max_position_error_rad,
             "four_bar_pos_rad": four.max_position_error_rad, "torque_rel": max(diff.torque_rel_error,

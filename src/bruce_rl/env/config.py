@@ -11,9 +11,12 @@ import dataclasses
 
 @dataclasses.dataclass(frozen=True)
 class Randomization:
-    """Domain randomisation, resampled at every episode reset ([P] "Domain randomization")."""
+    """Domain randomisation, resampled at every episode reset ([P] "Domain randomization").
 
-    terrain_max_height_m: float = 0.02            # [P] height map, Δh in [0, 0.02] m
+    The table's terrain height map (0-0.02 m) is the model's ``--terrain rough`` for now, not yet
+    redrawn per episode.
+    """
+
     mass_scale: tuple[float, float] = (0.8, 1.2)  # [P] (1 ± 0.2) x nominal, every body
     kp_offset: tuple[float, float] = (-20.0, 20.0)  # [P] actuator Kp offset in [-20, 20]
     foot_contact_offset_m: tuple[float, float, float] = (0.006, 0.003, 0.003)  # [P] (±x, ±y, ±z)
@@ -24,14 +27,14 @@ class Randomization:
 
 @dataclasses.dataclass(frozen=True)
 class Disturbances:
-    """[P] "Disturbances"."""
+    """[P] "Disturbances" (the table's IMU displacement of ±0.006 m is not modelled yet: the
+    observation uses no accelerometer, on which it would act)."""
 
     obs_noise: float = 0.03                       # [P] ±0.03 on IMU and joint readings (uniform)
     kick_interval_steps: int = 50                 # [P] kicks every 50 steps ...
     kick_speed_mps: tuple[float, float] = (0.2, 0.45)   # [P] ... of 0.2-0.45 m/s
     small_kick_interval_steps: int = 10           # [P] small kicks every 10 steps ...
     small_kick_speed_mps: tuple[float, float] = (0.05, 0.1)  # [P] ... of 0.05-0.1 m/s
-    imu_displacement_m: float = 0.006             # [P] IMU displacement ±0.006 m
     imu_tilt_rad: float = 0.06                    # [P] IMU tilt ±0.06 rad
     kicks: bool = True
     small_kicks: bool = True
@@ -47,12 +50,11 @@ class Latency:
 
 @dataclasses.dataclass(frozen=True)
 class Filters:
-    """Second-order Butterworth low-pass and deadband on actions and observations (§IV-D)."""
+    """Second-order Butterworth low-pass and deadband on the actions (§IV-D; the paper filters the
+    observations too, which the environment does not do yet)."""
 
     action_cutoff_hz: float = 10.0                # ASSUMED: the paper gives no cutoff
-    obs_cutoff_hz: float = 15.0                   # ASSUMED
     action_deadband_rad: float = 0.0              # ASSUMED: off unless set
-    obs_deadband: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)

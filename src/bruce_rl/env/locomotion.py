@@ -8,7 +8,7 @@ Episodes start at rest in the standing keyframe (every closed chain satisfied); 
 between episodes comes from the randomisation, the delays and the kicks.
 
 Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual) -> action
-delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> physics
+delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> deadband -> physics
 (``substeps`` steps) -> kicks -> observation (IMU yaw rate, projected gravity, command,
 ``q - q_nom``, last action; uniform noise; delay interpolated between control steps; history H)
 -> reward terms (``rewards.py``, scaled by the config) -> termination (fall) -> reset of the
@@ -222,6 +222,7 @@ class LocomotionEnv:
         key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd = jax.random.split(state.key, 7)
         buffer, delayed = latency.action_buffer_push(state.action_buffer, action, state.randomized.action_delay)
         filt, target = self.action_lpf.step(state.action_filter, self._targets(state, delayed))
+        target = filters.deadband(state.last_target, target, cfg.filters.action_deadband_rad)
         physics = self.engine.step(state.physics, target, self._fields(state.randomized))
         physics = self._kick(physics, state.step + 1, k_kick, k_small)
 
