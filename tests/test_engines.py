@@ -1,4 +1,5 @@
-"""Engines: MuJoCo C under jit/vmap (pure, deterministic), divergence per env, parity with MJX."""
+"""Engines: MuJoCo C under jit/vmap (pure, deterministic), divergence per env (MJX parity through the
+whole environment: tests/test_env_parity.py)."""
 
 from __future__ import annotations
 
@@ -59,20 +60,18 @@ def test_a_diverging_env_is_flagged_alone(setup):
     assert bool(jnp.all(jnp.isfinite(s.qpos)))
 
 
-def test_mjx_engine_agrees_with_mujoco_over_a_control_step(setup):
-    """One 20 ms control step (10 substeps) from the same state: the engines agree closely.
+def test_first_call_of_a_new_batch_size_returns_current_sensors(setup):
+    """Regression: a fresh mujoco.batch returned zero sensordata on its first step."""
+    import mujoco
 
-    The 1 s rollout comparison of the same model is tests/test_mjx_parity.py (a scan here would
-    compile for minutes on this CPU).
-    """
-    m, q0, v0, c0, acts = setup
-    out = {}
-    for name in ("mujoco", "mjx"):
-        engine = make_engine(name, m, 10)
-        s = jax.jit(jax.vmap(engine.init))(q0[:2], v0[:2], c0[:2])  # eager MJX would dispatch op by op
-        out[name] = jax.jit(jax.vmap(engine.step))(s, acts[0, :2])
-    assert not bool(out["mjx"].diverged.any())
-    np.testing.assert_allclose(np.asarray(out["mjx"].time), np.asarray(out["mujoco"].time), atol=1e-6)
-    assert float(jnp.abs(out["mjx"].qpos - out["mujoco"].qpos)[:, :3].max()) < 1e-3  # base position, m (2e-4 seen)
-    assert float(jnp.abs(out["mjx"].qpos - out["mujoco"].qpos).max()) < 5e-3       # any joint, rad
-    assert float(jnp.abs(out["mjx"].sensordata - out["mujoco"].sensordata)[:, :3].max()) < 0.05  # gyro, rad/s
+    m = setup[0]
+    engine = make_engine("mujoco", m, 1)
+    q = np.array(m.key_qpos[m.key("home").id])
+    q[2] += 0.1
+    out = engine._run(q[None], np.zeros((1, m.nv)), np.zeros((1, m.na)), np.zeros((1, m.nv)), np.zeros(1),
+                      m.key_ctrl[:1], nstep=1)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.ctrl[:] = q, m.key_ctrl[0]
+    mujoco.mj_step(m, d)
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(out[5][0], d.sensordata, atol=1e-4 * (1 + np.abs(d.sensordata).max()))

@@ -41,6 +41,7 @@ class ModelFields:
 
     body_mass: jax.Array       # [nbody]
     body_ipos: jax.Array       # [nbody, 3]
+    body_pos: jax.Array        # [nbody, 3] (moves the terrain: geoms of static bodies ignore geom_pos)
     kp: jax.Array              # [nu] position-servo gain (gainprm[0] = kp, biasprm[1] = -kp)
     geom_pos: jax.Array        # [ngeom, 3]
     eq_solref: jax.Array       # [neq, 2] constraint stiffness (time constant, damping ratio)
@@ -49,7 +50,7 @@ class ModelFields:
     @classmethod
     def nominal(cls, model: mujoco.MjModel) -> "ModelFields":
         f = jnp.float32
-        return cls(jnp.asarray(model.body_mass, f), jnp.asarray(model.body_ipos, f),
+        return cls(jnp.asarray(model.body_mass, f), jnp.asarray(model.body_ipos, f), jnp.asarray(model.body_pos, f),
                    jnp.asarray(model.actuator_gainprm[:, 0], f), jnp.asarray(model.geom_pos, f),
                    jnp.asarray(model.eq_solref, f), jnp.asarray(model.eq_solimp, f))
 
@@ -90,7 +91,12 @@ class MujocoEngine:
         from mujoco import batch as mjbatch
 
         if n not in self._batches:
-            self._batches[n] = mjbatch.Batch(self.model, nsim=n, nthread=min(self.nthreads, n))
+            sims = mjbatch.Batch(self.model, nsim=n, nthread=min(self.nthreads, n))
+            # A field read after a step must have been bound before it: the first binding of
+            # sensordata made after a step reads zeros (mujoco 4.0.1), so bind every output now.
+            for name in ("qpos", "qvel", "act", "qacc_warmstart", "time", "sensordata", "ctrl"):
+                sims.bind(name)
+            self._batches[n] = sims
         return self._batches[n]
 
     def _shapes(self, lead: tuple[int, ...]):
@@ -124,9 +130,10 @@ class MujocoEngine:
             sims.bind("time")[:] = clock
             sims.bind("ctrl")[:] = ctrl
             if fields:
-                mass, ipos, kp, gpos, solref, solimp = fields
+                mass, ipos, bpos, kp, gpos, solref, solimp = fields
                 sims.expand("body_mass")[:] = mass
                 sims.expand("body_ipos")[:] = ipos
+                sims.expand("body_pos")[:] = bpos
                 sims.expand("actuator_gainprm")[:, :, 0] = kp
                 sims.expand("actuator_biasprm")[:, :, 1] = -kp
                 sims.expand("geom_pos")[:] = gpos
@@ -154,7 +161,7 @@ class MujocoEngine:
 
     def _call(self, qpos, qvel, act, warm, time, ctrl, nstep: int, fields: ModelFields | None = None):
         shapes = self._shapes(tuple(qpos.shape[:-1]))
-        extra = () if fields is None else (fields.body_mass, fields.body_ipos, fields.kp, fields.geom_pos,
+        extra = () if fields is None else (fields.body_mass, fields.body_ipos, fields.body_pos, fields.kp, fields.geom_pos,
                                            fields.eq_solref, fields.eq_solimp)
         out = jax.pure_callback(lambda *a: self._run(*a, nstep=nstep), shapes, qpos, qvel, act, warm, time, ctrl,
                                 *extra, vmap_method="broadcast_all")
@@ -205,7 +212,8 @@ class MjxEngine:
     def step(self, state: PhysicsState, ctrl, fields: ModelFields | None = None) -> PhysicsState:
         mx = self.mx
         if fields is not None:
-            mx = mx.replace(body_mass=fields.body_mass, body_ipos=fields.body_ipos, geom_pos=fields.geom_pos,
+            mx = mx.replace(body_mass=fields.body_mass, body_ipos=fields.body_ipos, body_pos=fields.body_pos,
+                            geom_pos=fields.geom_pos,
                             eq_solref=fields.eq_solref, eq_solimp=fields.eq_solimp,
                             actuator_gainprm=mx.actuator_gainprm.at[:, 0].set(fields.kp),
                             actuator_biasprm=mx.actuator_biasprm.at[:, 1].set(-fields.kp))

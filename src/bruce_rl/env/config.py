@@ -13,8 +13,8 @@ import dataclasses
 class Randomization:
     """Domain randomisation, resampled at every episode reset ([P] "Domain randomization").
 
-    The table's terrain height map (0-0.02 m) is the model's ``--terrain rough`` for now, not yet
-    redrawn per episode.
+    The terrain (stages with ``terrain="rough"``) is redrawn per episode as well: a height of the
+    bumps and a patch of the model's height field (see ``LocomotionEnv``).
     """
 
     mass_scale: tuple[float, float] = (0.8, 1.2)  # [P] (1 ± 0.2) x nominal, every body
@@ -23,12 +23,19 @@ class Randomization:
     com_offset_m: float = 0.015                   # [P] COM translation ±0.015 m (xyz)
     backlash_deg: tuple[float, float] = (0.0, 1.0)  # ASSUMED: play of each mechanism per episode
     constraint_timeconst_scale: tuple[float, float] = (1.0, 2.0)  # ASSUMED: constraint stiffness
+    terrain_height_m: tuple[float, float] = (0.0, 0.02)  # [P] height map Δh in [0, 0.02] m
+    terrain_shift_m: float = 2.0                  # ASSUMED: patch of the 8 m x 8 m field, ±x, ±y
 
 
 @dataclasses.dataclass(frozen=True)
 class Disturbances:
-    """[P] "Disturbances" (the table's IMU displacement of ±0.006 m is not modelled yet: the
-    observation uses no accelerometer, on which it would act)."""
+    """[P] "Disturbances".
+
+    The IMU displacement moves the simulated accelerometer off the base origin (a rigid-body
+    effect, alpha x r + omega x (omega x r)); the gyro and the orientation of a rigid IMU do not
+    change with it, so it reaches the policy only where gravity is estimated from the
+    accelerometer (the Madgwick filter of the deployment runtime).
+    """
 
     obs_noise: float = 0.03                       # [P] ±0.03 on IMU and joint readings (uniform)
     kick_interval_steps: int = 50                 # [P] kicks every 50 steps ...
@@ -36,6 +43,7 @@ class Disturbances:
     small_kick_interval_steps: int = 10           # [P] small kicks every 10 steps ...
     small_kick_speed_mps: tuple[float, float] = (0.05, 0.1)  # [P] ... of 0.05-0.1 m/s
     imu_tilt_rad: float = 0.06                    # [P] IMU tilt ±0.06 rad
+    imu_displacement_m: float = 0.006             # [P] IMU displacement ±0.006 m (xyz)
     kicks: bool = True
     small_kicks: bool = True
 
@@ -50,11 +58,17 @@ class Latency:
 
 @dataclasses.dataclass(frozen=True)
 class Filters:
-    """Second-order Butterworth low-pass and deadband on the actions (§IV-D; the paper filters the
-    observations too, which the environment does not do yet)."""
+    """Second-order Butterworth low-pass and deadband on actions and observations (§IV-D).
 
-    action_cutoff_hz: float = 10.0                # ASSUMED: the paper gives no cutoff
+    The observation filters act on the sensor part of a frame (yaw rate, projected gravity,
+    ``q - q_nom``), before the delay; the command and the last action pass unfiltered. The paper
+    gives no cutoffs or widths: a cutoff of ``None`` or a width of 0 turns a filter off.
+    """
+
+    action_cutoff_hz: float | None = 10.0         # ASSUMED
     action_deadband_rad: float = 0.0              # ASSUMED: off unless set
+    obs_cutoff_hz: float | None = None            # ASSUMED: off unless set (below 25 Hz Nyquist)
+    obs_deadband: float = 0.0                     # ASSUMED: off unless set
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +128,7 @@ class EnvConfig:
     action_space: str = "position"                # position | residual | residual_previous (§IV-B)
     min_base_height_m: float = 0.2                # a fall ends the episode (ASSUMED)
     max_tilt_rad: float = 1.0
+    terrain: str = "flat"                         # flat | rough: the model's floor this stage needs
     randomization: Randomization = Randomization()
     disturbances: Disturbances = Disturbances()
     latency: Latency = Latency()
@@ -127,6 +142,8 @@ class EnvConfig:
             raise ValueError(f"action_space must be position, residual or residual_previous, got {self.action_space!r}")
         if self.history < 1:
             raise ValueError(f"history must be >= 1, got {self.history}")
+        if self.terrain not in ("flat", "rough"):
+            raise ValueError(f"terrain must be flat or rough, got {self.terrain!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
 
@@ -136,8 +153,8 @@ def stage(name: str) -> EnvConfig:
 
     * ``stand``: keep upright, no commands, no kicks (all stages keep the randomisation);
     * ``kicks``: balance under the small kicks (every 10 steps, 0.05-0.1 m/s);
-    * ``terrain``: all kicks, the full randomisation on uneven ground (the height field is the
-      model's ``--terrain rough``);
+    * ``terrain``: all kicks, the full randomisation on uneven ground (a height field redrawn per
+      episode; the model must be built with ``terrain="rough"``);
     * ``walk``: walking on random velocity commands with every disturbance.
     """
     base = EnvConfig()
@@ -147,8 +164,8 @@ def stage(name: str) -> EnvConfig:
                                      disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=False)),
         "kicks": dataclasses.replace(base, commands=standing,
                                      disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=True)),
-        "terrain": dataclasses.replace(base, commands=standing),
-        "walk": base,
+        "terrain": dataclasses.replace(base, commands=standing, terrain="rough"),
+        "walk": dataclasses.replace(base, terrain="rough"),
     }
     if name not in stages:
         raise ValueError(f"unknown stage {name!r}: choose from {', '.join(stages)}")

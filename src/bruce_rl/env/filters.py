@@ -23,7 +23,10 @@ class Butterworth:
     a: tuple[float, float, float]
 
     @classmethod
-    def design(cls, cutoff_hz: float, rate_hz: float, order: int = 2) -> "Butterworth":
+    def design(cls, cutoff_hz: float | None, rate_hz: float, order: int = 2) -> "Butterworth":
+        """``scipy.signal.butter`` coefficients; ``cutoff_hz=None`` gives the identity (filter off)."""
+        if cutoff_hz is None:
+            return cls((1.0, 0.0, 0.0), (1.0, 0.0, 0.0))
         if not 0.0 < cutoff_hz < 0.5 * rate_hz:
             raise ValueError(f"Butterworth cutoff must be in (0, {0.5 * rate_hz}) Hz (below Nyquist), got {cutoff_hz}")
         if order != 2:

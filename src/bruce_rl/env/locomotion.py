@@ -10,15 +10,21 @@ between episodes comes from the randomisation, the delays and the kicks.
 Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual) -> action
 delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> deadband -> physics
 (``substeps`` steps) -> kicks -> observation (IMU yaw rate, projected gravity, command,
-``q - q_nom``, last action; uniform noise; delay interpolated between control steps; history H)
--> reward terms (``rewards.py``, scaled by the config) -> termination (fall) -> reset of the
-environments that ended or whose simulation diverged (counted in ``metrics["diverged"]``).
+``q - q_nom``, last action; uniform noise; Butterworth and deadband on the sensor part; delay
+interpolated between control steps; history H) -> reward terms (``rewards.py``, scaled by the
+config) -> termination (fall) -> reset of the environments that ended or whose simulation
+diverged (counted in ``metrics["diverged"]``).
+
+Beside the policy's observation, ``privileged`` is the critic's: the true base velocity, gravity,
+joint velocities, contacts, gait phase and the episode's randomisation (asymmetric actor-critic).
 
 Domain randomisation is drawn at every reset (Playground draws it once per run): mass scale of
 every body, actuator Kp offset, base COM offset, foot contact offsets, the mechanisms' backlash
 (one row of a table of constraint impedances built for a grid of deadbands) and constraint
-stiffness (solref time constant) as per-environment model fields; the action delay and the IMU
-tilt; see ``config.Randomization``. Not randomised yet: the terrain height field.
+stiffness (solref time constant) as per-environment model fields; the terrain (the height and
+patch of the height field, through its body's position: bumps of height h rise through the flat
+floor when the field is lowered by max - h); the action delay and the IMU tilt and displacement;
+see ``config.Randomization``.
 """
 
 from __future__ import annotations
@@ -49,6 +55,10 @@ class Randomized:
     imu_tilt: jax.Array          # [3] small rotation vector of the IMU, rad
     eq_solref: jax.Array         # [neq, 2] constraint stiffness
     eq_solimp: jax.Array         # [neq, 5] backlash deadband
+    backlash_deg: jax.Array      # the deadband that row stands for
+    timeconst_scale: jax.Array   # solref time-constant scale
+    terrain_pos: jax.Array       # [3] position of the height field's body (rough terrain only)
+    imu_offset: jax.Array        # [3] IMU displacement from the base site, m
 
 
 @jax.tree_util.register_dataclass
@@ -56,12 +66,14 @@ class Randomized:
 class EnvState:
     physics: PhysicsState
     obs: jax.Array               # [H * FRAME_SIZE], newest frame first
+    privileged: jax.Array        # [PRIVILEGED_SIZE] the critic's observation
     history: jax.Array           # [H, FRAME_SIZE]
     last_frame: jax.Array        # [FRAME_SIZE] undelayed reading of the previous step
     last_action: jax.Array       # [nu]
     last_target: jax.Array       # [nu] motor targets sent last step
     action_buffer: jax.Array     # [max_delay + 1, nu]
     action_filter: jax.Array     # [2, nu] Butterworth state
+    obs_filter: jax.Array        # [2, FRAME_SIZE] Butterworth state of the observation
     command: jax.Array           # [3] vx, vy, yaw rate
     phase: jax.Array             # [2] gait phase of each foot, rad
     air_time: jax.Array          # [2]
@@ -71,6 +83,7 @@ class EnvState:
     key: jax.Array
     reward: jax.Array
     done: jax.Array
+    truncated: jax.Array         # the episode hit its time limit (bootstrap, do not terminate)
     metrics: dict
 
 
@@ -82,6 +95,9 @@ class LocomotionEnv:
             raise ValueError(f"control_dt_s {config.control_dt_s} must equal substeps x timestep "
                              f"({config.substeps} x {m.opt.timestep})")
         self.engine = make_engine(engine, m, config.substeps)
+        if bm.options.terrain != config.terrain:
+            raise ValueError(f"this stage needs terrain={config.terrain!r} but the model was built with "
+                             f"terrain={bm.options.terrain!r}: build it with BuildOptions(terrain={config.terrain!r})")
         key = m.key("home").id
         self.q_nom = jnp.asarray(bm.q_nom, jnp.float32)
         self.qpos0 = jnp.asarray(m.key_qpos[key], jnp.float32)
@@ -92,6 +108,7 @@ class LocomotionEnv:
         self._sens = {m.sensor(i).name: (int(m.sensor_adr[i]), int(m.sensor_dim[i])) for i in range(m.nsensor)}
         self._act_pos = [self._sens[f"{a}_pos"] for a in ACTUATORS]
         self._act_frc = [self._sens[f"{a}_frc"] for a in ACTUATORS]
+        self._act_vel = [self._sens[f"{a}_vel"] for a in ACTUATORS]
         self.body_mass0 = jnp.asarray(m.body_mass, jnp.float32)
         self.kp0 = jnp.asarray(m.actuator_gainprm[:, 0], jnp.float32)
         self.base_id = m.body("base_link").id
@@ -107,7 +124,48 @@ class LocomotionEnv:
         mujoco.mj_resetDataKeyframe(m, data, key)
         mujoco.mj_forward(m, data)
         self.sensordata0 = jnp.asarray(data.sensordata, jnp.float32)
+        self.imu_acc0 = jnp.asarray(data.sensordata[self._sens["imu_acc"][0]:][:3], jnp.float32)
         self.action_lpf = filters.Butterworth.design(config.filters.action_cutoff_hz, 1.0 / config.control_dt_s)
+        self.obs_lpf = filters.Butterworth.design(config.filters.obs_cutoff_hz, 1.0 / config.control_dt_s)
+        self._terrain(bm, data)
+
+    def _terrain(self, bm: BruceModel, data: mujoco.MjData) -> None:
+        """Height field and foot sample points for the per-episode terrain (rough models only)."""
+        m = self.model
+        self.rough = self.cfg.terrain == "rough"
+        self.terrain_body = m.body("terrain").id if self.rough else -1
+        self.terrain_pos0 = jnp.asarray(m.body_pos[self.terrain_body] if self.rough else np.zeros(3), jnp.float32)
+        if not self.rough:
+            return
+        h = m.hfield("terrain").id
+        nrow, ncol, adr = int(m.hfield_nrow[h]), int(m.hfield_ncol[h]), int(m.hfield_adr[h])
+        self.hfield_size = np.asarray(m.hfield_size[h])            # half x, half y, height, base
+        self.hfield_heights = jnp.asarray(m.hfield_data[adr:adr + nrow * ncol].reshape(nrow, ncol)
+                                          * self.hfield_size[2], jnp.float32)
+        # Three points along each foot's sole (capsule ends and centre) in the keyframe.
+        points = []
+        for g in self.foot_geoms:
+            axis = data.geom_xmat[g].reshape(3, 3)[:, 2] * m.geom_size[g][1]
+            points += [data.geom_xpos[g] - axis, data.geom_xpos[g], data.geom_xpos[g] + axis]
+        self.sole_points = jnp.asarray(np.array(points)[:, :2], jnp.float32)
+        self.sole_clearance = float(min(data.geom_xpos[g][2] for g in self.foot_geoms) - m.geom_size[self.foot_geoms[0]][0])
+
+    def terrain_height(self, terrain_pos, xy):
+        """Height of the randomised terrain at world points ``xy [..., 2]``: the flat floor (z = 0)
+        or the height field above it, bilinear between its grid points."""
+        if not self.rough:
+            return jnp.zeros(xy.shape[:-1])
+        sx, sy = self.hfield_size[0], self.hfield_size[1]
+        nrow, ncol = self.hfield_heights.shape
+        # MuJoCo's height field: columns along x, rows along y, both from -size to +size.
+        u = jnp.clip((xy[..., 0] - terrain_pos[0] + sx) / (2 * sx) * (ncol - 1), 0, ncol - 1.001)
+        v = jnp.clip((xy[..., 1] - terrain_pos[1] + sy) / (2 * sy) * (nrow - 1), 0, nrow - 1.001)
+        c0, r0 = jnp.floor(u).astype(jnp.int32), jnp.floor(v).astype(jnp.int32)
+        fu, fv = u - c0, v - r0
+        H = self.hfield_heights
+        z = ((1 - fu) * (1 - fv) * H[r0, c0] + fu * (1 - fv) * H[r0, c0 + 1]
+             + (1 - fu) * fv * H[r0 + 1, c0] + fu * fv * H[r0 + 1, c0 + 1])
+        return jnp.maximum(z + terrain_pos[2], 0.0)
 
     def _backlash_table(self, bm: BruceModel, n: int = 11) -> None:
         """Constraint impedances for ``n`` backlash values across the configured range.
@@ -134,25 +192,36 @@ class LocomotionEnv:
     def _motor_positions(self, sensordata):
         return jnp.stack([sensordata[a] for a, _ in self._act_pos])
 
+    def _motor_velocities(self, sensordata):
+        return jnp.stack([sensordata[a] for a, _ in self._act_vel])
+
     def _motor_forces(self, sensordata):
         return jnp.stack([sensordata[a] for a, _ in self._act_frc])
 
     # ------------------------------------------------------------------ randomisation
     def _randomize(self, key) -> Randomized:
-        r, lat = self.cfg.randomization, self.cfg.latency
-        k = jax.random.split(key, 8)
+        r, lat, dist = self.cfg.randomization, self.cfg.latency, self.cfg.disturbances
+        k = jax.random.split(key, 11)
         scale = jax.random.uniform(k[0], self.body_mass0.shape, minval=r.mass_scale[0], maxval=r.mass_scale[1])
         kp = self.kp0 + jax.random.uniform(k[1], (self.nu,), minval=r.kp_offset[0], maxval=r.kp_offset[1])
         com = self.base_com0 + jax.random.uniform(k[2], (3,), minval=-r.com_offset_m, maxval=r.com_offset_m)
         span = jnp.asarray(r.foot_contact_offset_m)
         feet = self.foot_pos0 + jax.random.uniform(k[3], (2, 3), minval=-1.0, maxval=1.0) * span
         delay = latency.sample_action_delay(k[4], lat.max_action_delay_steps)
-        tilt = jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0) * self.cfg.disturbances.imu_tilt_rad
+        tilt = jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0) * dist.imu_tilt_rad
+        offset = jax.random.uniform(k[8], (3,), minval=-1.0, maxval=1.0) * dist.imu_displacement_m
         row = jax.random.randint(k[6], (), 0, self.solimp_table.shape[0])
         tc = jax.random.uniform(k[7], minval=r.constraint_timeconst_scale[0], maxval=r.constraint_timeconst_scale[1])
         solref = self.fields0.eq_solref.at[:, 0].multiply(tc)
+        terrain = self.terrain_pos0
+        if self.rough:
+            top = float(self.hfield_size[2])
+            height = jnp.minimum(jax.random.uniform(k[9], minval=r.terrain_height_m[0], maxval=r.terrain_height_m[1]), top)
+            shift = jax.random.uniform(k[10], (2,), minval=-r.terrain_shift_m, maxval=r.terrain_shift_m)
+            terrain = jnp.concatenate([shift, (height - top)[None]])
         return Randomized(self.body_mass0 * scale, jnp.maximum(kp, 1.0), com, feet, delay, tilt, solref,
-                          self.solimp_table[row])
+                          self.solimp_table[row], jnp.asarray(self.backlash_grid, jnp.float32)[row], tc, terrain,
+                          offset)
 
     def _sample_command(self, key):
         c = self.cfg.commands
@@ -163,21 +232,48 @@ class LocomotionEnv:
         return jnp.where(jax.random.uniform(k2) < c.zero_probability, 0.0, cmd)
 
     # ------------------------------------------------------------------ observation
-    def _imu(self, sensordata, rnd: Randomized):
-        """Gyro and orientation as the (tilted) IMU reports them."""
+    def imu(self, sensordata, rnd: Randomized):
+        """Gyro, accelerometer and orientation as the tilted, displaced IMU reports them.
+
+        The IMU frame is the base site's turned by the tilt; the accelerometer sits ``imu_offset``
+        (site frame) from the site: ``a_r = a + alpha x r + omega x (omega x r)`` (rigid body).
+        """
+        site_quat = self._read(sensordata, "imu_quat")
+        omega = self._read(sensordata, "imu_gyro")                                   # site frame
+        alpha = _quat_rotate(_quat_conj(site_quat), self._read(sensordata, "imu_angacc"))  # world -> site
+        r = rnd.imu_offset
+        acc = self._read(sensordata, "imu_acc") + jnp.cross(alpha, r) + jnp.cross(omega, jnp.cross(omega, r))
         tilt = _rotvec_to_quat(rnd.imu_tilt)
-        quat = _quat_mul(self._read(sensordata, "imu_quat"), tilt)
-        gyro = _quat_rotate(_quat_conj(tilt), self._read(sensordata, "imu_gyro"))
-        return gyro, quat
+        quat = _quat_mul(site_quat, tilt)
+        to_imu = _quat_conj(tilt)
+        return _quat_rotate(to_imu, omega), _quat_rotate(to_imu, acc), quat
 
     def _frame(self, sensordata, rnd, command, last_action, key):
-        gyro, quat = self._imu(sensordata, rnd)
+        gyro, _, quat = self.imu(sensordata, rnd)
         f = observation.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action)
         n = self.cfg.disturbances.obs_noise
         noise = jax.random.uniform(key, f.shape, minval=-n, maxval=n)
-        # noise on the IMU and joint readings only, not on the command or the last action
-        mask = jnp.concatenate([jnp.ones(4), jnp.zeros(3), jnp.ones(16), jnp.zeros(16)])
-        return f + noise * mask
+        return f + noise * observation.SENSOR_MASK  # the command and the last action are exact
+
+    def _filter_frame(self, filter_state, previous, raw):
+        """Butterworth then deadband on the sensor part of a frame (config.Filters)."""
+        filter_state, smooth = self.obs_lpf.step(filter_state, raw)
+        smooth = filters.deadband(previous, smooth, self.cfg.filters.obs_deadband)
+        mask = observation.SENSOR_MASK
+        return filter_state, mask * smooth + (1 - mask) * raw
+
+    def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action):
+        """The critic's observation: ground truth the policy cannot see (asymmetric actor-critic)."""
+        foot_z = jnp.stack([self._read(sd, f"foot_pos_{s}")[2] for s in "rl"])
+        return jnp.concatenate([
+            self._read(sd, "imu_linvel"), self._read(sd, "imu_gyro"),
+            observation.projected_gravity(self._read(sd, "imu_quat")), self._read(sd, "base_pos")[2:3],
+            self._motor_positions(sd) - self.q_nom, self._motor_velocities(sd), 0.1 * self._motor_forces(sd),
+            contact, foot_z, jnp.sin(phase), jnp.cos(phase), command, last_action,
+            rnd.body_mass[self.base_id][None] / self.body_mass0[self.base_id], (rnd.kp - self.kp0) / 20.0,
+            (rnd.base_com - self.base_com0) / 0.015, rnd.action_delay[None].astype(jnp.float32),
+            rnd.backlash_deg[None], rnd.timeconst_scale[None], rnd.terrain_pos[2:3] * 50.0,
+        ])
 
     # ------------------------------------------------------------------ reset
     def reset(self, key) -> EnvState:
@@ -185,19 +281,29 @@ class LocomotionEnv:
         k_rnd, k_cmd, k_obs, k_next = jax.random.split(key, 4)
         rnd = self._randomize(k_rnd)
         m = self.model
-        physics = PhysicsState(self.qpos0, jnp.zeros(m.nv), jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
-                               self.sensordata0, jnp.zeros((), bool))
+        qpos, sensordata = self.qpos0, self.sensordata0
+        if self.rough:
+            # Stand on the highest point under the soles: the robot settles by a few mm at most
+            # instead of starting inside a bump.
+            lift = jnp.max(self.terrain_height(rnd.terrain_pos, self.sole_points)) - self.sole_clearance + 1e-3
+            lift = jnp.maximum(lift, 0.0)
+            adr = self._sens["base_pos"][0] + 2
+            qpos, sensordata = qpos.at[2].add(lift), sensordata.at[adr].add(lift)
+        physics = PhysicsState(qpos, jnp.zeros(m.nv), jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
+                               sensordata, jnp.zeros((), bool))
         command = self._sample_command(k_cmd)
         zeros = jnp.zeros(self.nu)
         frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs)
         history = jnp.broadcast_to(frame, (cfg.history, observation.FRAME_SIZE))
+        phase, contact = jnp.array([0.0, jnp.pi]), jnp.ones(2)
         metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
-        metrics["diverged"] = jnp.zeros(())
-        return EnvState(physics, history.reshape(-1), history, frame, zeros, self.q_nom,
-                        latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
-                        self.action_lpf.init(self.q_nom), command, jnp.array([0.0, jnp.pi]), jnp.zeros(2),
-                        jnp.ones(2), rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), jnp.zeros((), bool),
-                        metrics)
+        metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()))
+        false = jnp.zeros((), bool)
+        return EnvState(physics, history.reshape(-1),
+                        self._privileged(physics.sensordata, rnd, command, phase, contact, zeros), history, frame,
+                        zeros, self.q_nom, latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
+                        self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, jnp.zeros(2),
+                        contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics)
 
     # ------------------------------------------------------------------ step
     def _targets(self, state: EnvState, action):
@@ -212,9 +318,10 @@ class LocomotionEnv:
 
     def _fields(self, rnd: Randomized) -> ModelFields:
         nominal = self.fields0
-        return ModelFields(rnd.body_mass, nominal.body_ipos.at[self.base_id].set(rnd.base_com), rnd.kp,
-                           nominal.geom_pos.at[jnp.asarray(self.foot_geoms)].set(rnd.foot_pos), rnd.eq_solref,
-                           rnd.eq_solimp)
+        geom_pos = nominal.geom_pos.at[jnp.asarray(self.foot_geoms)].set(rnd.foot_pos)
+        body_pos = nominal.body_pos.at[self.terrain_body].set(rnd.terrain_pos) if self.rough else nominal.body_pos
+        return ModelFields(rnd.body_mass, nominal.body_ipos.at[self.base_id].set(rnd.base_com), body_pos, rnd.kp,
+                           geom_pos, rnd.eq_solref, rnd.eq_solimp)
 
     def step(self, state: EnvState, action) -> EnvState:
         cfg = self.cfg
@@ -227,7 +334,8 @@ class LocomotionEnv:
         physics = self._kick(physics, state.step + 1, k_kick, k_small)
 
         sd = physics.sensordata
-        frame_now = self._frame(sd, state.randomized, state.command, action, k_obs)
+        raw = self._frame(sd, state.randomized, state.command, action, k_obs)
+        obs_filter, frame_now = self._filter_frame(state.obs_filter, state.last_frame, raw)
         delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s)
         frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
         history = observation.push_history(state.history, frame)
@@ -245,7 +353,8 @@ class LocomotionEnv:
         base_z = self._read(sd, "base_pos")[2]
         fell = (base_z < cfg.min_base_height_m) | (gravity[2] > -jnp.cos(cfg.max_tilt_rad))
         step_count = state.step + 1
-        done = fell | physics.diverged | (step_count >= cfg.episode_steps)
+        timeout = step_count >= cfg.episode_steps
+        done = fell | physics.diverged | timeout
         terms = {
             "tracking_lin_vel": rewards.tracking_lin_vel(state.command[:2], v_local[:2], shape.tracking_sigma),
             "tracking_ang_vel": rewards.tracking_ang_vel(state.command[2], omega[2], shape.tracking_sigma),
@@ -268,15 +377,22 @@ class LocomotionEnv:
         reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
         metrics = {f"reward/{k}": v for k, v in scaled.items()}
         metrics["diverged"] = state.metrics["diverged"] + physics.diverged.astype(jnp.float32)
+        # set on the step an episode ends (zero otherwise), for episode statistics
+        metrics["episode_length"] = jnp.where(done, step_count, 0).astype(jnp.float32)
+        metrics["fell"] = (done & (fell | physics.diverged)).astype(jnp.float32)
+        truncated = timeout & ~fell & ~physics.diverged
 
         resample = jnp.mod(step_count, cfg.commands.resample_steps) == 0
         command = jnp.where(resample, self._sample_command(k_cmd), state.command)
-        new = EnvState(physics, history.reshape(-1), history, frame_now, action, target, buffer, filt, command, phase,
-                       air_time * (1.0 - contact), contact, state.randomized, step_count, key, reward, done, metrics)
+        new = EnvState(physics, history.reshape(-1),
+                       self._privileged(sd, state.randomized, command, phase, contact, action), history,
+                       frame_now, action, target, buffer, filt, obs_filter, command, phase, air_time * (1.0 - contact),
+                       contact, state.randomized, step_count, key, reward, done, truncated, metrics)
         # Environments that ended, fell or diverged start a new episode (new randomisation).
         fresh = self.reset(k_reset)
-        fresh = dataclasses.replace(fresh, reward=reward, done=done,
-                                    metrics={**fresh.metrics, "diverged": metrics["diverged"]})
+        carried = {k: metrics[k] for k in ("diverged", "episode_length", "fell")}
+        fresh = dataclasses.replace(fresh, reward=reward, done=done, truncated=truncated,
+                                    metrics={**fresh.metrics, **carried})
         return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, new)
 
     def _kick(self, physics: PhysicsState, step, k_big, k_small) -> PhysicsState:
@@ -299,8 +415,16 @@ class LocomotionEnv:
         return self.cfg.history * observation.FRAME_SIZE
 
     @property
+    def privileged_size(self) -> int:
+        return PRIVILEGED_SIZE
+
+    @property
     def action_size(self) -> int:
         return self.nu
+
+
+#: Size of the critic's observation (``LocomotionEnv._privileged``).
+PRIVILEGED_SIZE = 3 + 3 + 3 + 1 + 16 * 3 + 2 + 2 + 2 + 2 + 3 + 16 + 1 + 16 + 3 + 1 + 1 + 1 + 1
 
 
 # ---------------------------------------------------------------------- quaternion helpers

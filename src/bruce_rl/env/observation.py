@@ -10,10 +10,13 @@ JAX), so both compute exactly the same thing.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 #: Layout of one observation frame: name -> size.
 LAYOUT = (("yaw_rate", 1), ("projected_gravity", 3), ("command", 3), ("q_minus_q_nom", 16), ("last_action", 16))
 FRAME_SIZE = sum(n for _, n in LAYOUT)
+#: 1 on the entries a sensor measures (noise and filters act there), 0 on the command and last action.
+SENSOR_MASK = np.concatenate([np.ones(4), np.zeros(3), np.ones(16), np.zeros(16)]).astype(np.float32)
 
 
 def projected_gravity(quat_wxyz, xp=jnp):

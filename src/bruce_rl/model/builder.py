@@ -341,9 +341,18 @@ class _Builder:
         else:
             nrow = ncol = 161
             heights = _rough_terrain(nrow, ncol, o.terrain_seed)
+            # A flat floor at z = 0 with the bumps of a height field rising through it: lowering the
+            # height field by d (its geom's z, a per-environment model field) leaves bumps of
+            # max_height - d above the floor, and shifting it in x, y gives another patch, so each
+            # episode draws its own terrain without rebuilding the model (env.locomotion), through
+            # the position of the field's body.
+            _add_geom(world, mujoco.mjtGeom.mjGEOM_PLANE, [10, 10, 0.05], material="grid", name="floor", **_FLOOR)
             spec.add_hfield(name="terrain", size=[4.0, 4.0, max(o.terrain_max_height_m, 1e-4), 0.05],
                             nrow=nrow, ncol=ncol, userdata=heights.ravel().tolist())
-            _add_geom(world, mujoco.mjtGeom.mjGEOM_HFIELD, [1, 1, 1], material="grid", name="floor",
+            # On a body of its own: MuJoCo places the geoms of static bodies once, so a changed
+            # geom_pos would not move them; a changed body_pos does.
+            holder = world.add_body(name="terrain")
+            _add_geom(holder, mujoco.mjtGeom.mjGEOM_HFIELD, [1, 1, 1], material="grid", name="terrain",
                       hfieldname="terrain", **_FLOOR)
 
     def _base(self) -> mujoco.MjsBody:
@@ -588,6 +597,9 @@ class _Builder:
         sensor("base_pos", S.mjSENS_FRAMEPOS, O.mjOBJ_SITE, "imu")
         sensor("base_linvel", S.mjSENS_FRAMELINVEL, O.mjOBJ_SITE, "imu")
         sensor("base_angvel", S.mjSENS_FRAMEANGVEL, O.mjOBJ_SITE, "imu")
+        # angular acceleration (world frame): with the gyro it gives what an IMU displaced from the
+        # site would read, a_r = a + alpha x r + omega x (omega x r) (env: IMU displacement)
+        sensor("imu_angacc", S.mjSENS_FRAMEANGACC, O.mjOBJ_SITE, "imu")
         for name in ACTUATORS:
             sensor(f"{name}_pos", S.mjSENS_ACTUATORPOS, O.mjOBJ_ACTUATOR, name)
             sensor(f"{name}_vel", S.mjSENS_ACTUATORVEL, O.mjOBJ_ACTUATOR, name)

@@ -1,0 +1,193 @@
+"""Footstep planner: DCM (LIPM) dynamics over a 3-step horizon, step placement and timing, one QP.
+
+Westwood's stock BRUCE controller plans footholds, DCM offsets and the step duration with OSQP
+over 3 steps, replanned at 500 Hz (shared/bruce-facts.md, "Model-based baseline"). We pose the
+same problem in the linear form of Khadiv et al., "Walking control based on step timing
+adaptation" (IEEE T-RO 2020): with the LIPM's divergent component of motion (DCM)
+``xi = c + cdot/omega`` and a point foot ``u_0`` (the stance sole) the DCM evolves as
+``xi(t) = u_0 + (xi_0 - u_0) e^{omega t}``. Writing ``tau = e^{omega T}`` for the current step's
+duration ``T`` and ``b_i = xi(touchdown of step i) - u_i`` for the DCM offset, every relation is
+linear in the unknowns ``x = (u_1, b_1, u_2, b_2, u_3, b_3, tau)``:
+
+    u_1 + b_1 = u_0 + (xi - u_0) e^{-omega t} tau                        (current step, adaptive T)
+    u_{i+1} + b_{i+1} = u_i + e^{omega T_nom} b_i          i = 1, 2      (later steps, nominal T)
+
+The cost pulls each step towards the nominal step of the commanded velocity, each offset towards
+the periodic gait's offset and ``tau`` towards ``e^{omega T_nom}``; box constraints bound the
+step length / width (in the heading frame of the previous step) and the duration. Headings follow
+the commanded yaw rate step by step; they are fixed before the QP so the problem stays convex.
+
+Periodic gait (constant command, heading frame, ``E = e^{omega T_nom}``): a left step lands at
+``dy = +W + vy T``, a right step at ``-W + vy T``, ``dx = vx T``; its offsets are
+``b_x = dx/(E - 1)`` and ``b_y = (vy T)/(E - 1) - s W/(E + 1)`` with ``s = +1`` for a left landing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+GRAVITY = 9.81
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Defaults: BRUCE's stock controller (shared/bruce-facts.md) unless noted."""
+
+    com_height_m: float = 0.33
+    """Stock value 0.365 m is BRUCE-OP's (0.2 m shank); OG's legs (0.175 + 0.169 m) reach 0.365 m
+    only nearly straight (home_st CoM is ~0.36 m), so we walk 3.5 cm lower, knees bent (home: 0.323)."""
+    step_time_s: float = 0.24          # stock stance duration 0.24 s
+    step_time_min_s: float = 0.20      # stock range 0.20-0.28 s
+    step_time_max_s: float = 0.28
+    step_width_m: float = 0.152        # ASSUMED: the hip spacing (2 x 0.0759 m), feet under the hips
+    step_width_min_m: float = 0.10     # ASSUMED: keeps the feet (capsules, 2 cm wide) clear of each other
+    step_width_max_m: float = 0.26     # ASSUMED
+    step_length_max_m: float = 0.20    # stock: step length up to 0.20 m
+    horizon: int = 3                   # stock: 3 steps
+    w_step: float = 1.0
+    w_offset: float = 10.0
+    w_tau: float = 0.3
+
+    @property
+    def omega(self) -> float:
+        return float(np.sqrt(GRAVITY / self.com_height_m))
+
+
+def rot2(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    steps: np.ndarray     # (horizon, 2) footholds u_1..u_N
+    offsets: np.ndarray   # (horizon, 2) DCM offsets b_1..b_N
+    yaws: np.ndarray      # (horizon,) heading of each foothold
+    duration: float       # adapted duration T of the current step
+    status: str
+
+
+def nominal_step(cfg: PlannerConfig, command: np.ndarray, heading: float, left_lands: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Nominal step ``u_{i} - u_{i-1}`` and offset ``b_i`` in the world, for a step in ``heading``."""
+    vx, vy = float(command[0]), float(command[1])
+    T, W = cfg.step_time_s, cfg.step_width_m
+    E = np.exp(cfg.omega * T)
+    s = 1.0 if left_lands else -1.0
+    d = np.array([vx * T, s * W + vy * T])
+    b = np.array([vx * T / (E - 1.0), vy * T / (E - 1.0) - s * W / (E + 1.0)])
+    R = rot2(heading)
+    return R @ d, R @ b
+
+
+class FootstepPlanner:
+    """The QP of the module docstring, set up once (fixed sparsity) and updated each call."""
+
+    def __init__(self, cfg: PlannerConfig = PlannerConfig()):
+        self.cfg = cfg
+        N = cfg.horizon
+        self.n = 4 * N + 1
+        self._tau_col = 4 * N
+        self._prob: osqp.OSQP | None = None
+        self._A_mask: np.ndarray | None = None
+
+    def _u(self, i: int) -> slice:   # columns of u_{i+1}
+        return slice(4 * i, 4 * i + 2)
+
+    def _b(self, i: int) -> slice:
+        return slice(4 * i + 2, 4 * i + 4)
+
+    def plan(self, stance_pos: np.ndarray, stance_is_left: bool, xi: np.ndarray, t_in_step: float,
+             command: np.ndarray, heading: float) -> Plan:
+        """Plan from the stance foothold ``u_0`` (xy), the measured DCM ``xi`` (xy), time ``t`` in the step.
+
+        ``command = (vx, vy, yaw_rate)`` in the heading frame; ``heading`` is the stance foot's yaw.
+        """
+        cfg, N, n = self.cfg, self.cfg.horizon, self.n
+        w = cfg.omega
+        E = np.exp(w * cfg.step_time_s)
+        u0 = np.asarray(stance_pos, float)[:2]
+        xi = np.asarray(xi, float)[:2]
+        yaws = heading + float(command[2]) * cfg.step_time_s * np.arange(1, N + 1)
+        P = np.zeros((n, n))
+        q = np.zeros(n)
+        rows_A, lo, hi = [], [], []
+        left = not stance_is_left
+        prev_yaw = heading
+        for i in range(N):
+            d_nom, b_nom = nominal_step(cfg, command, yaws[i], left)
+            # step cost  w_step |u_i - u_{i-1} - d_nom|^2  (u_0 fixed)
+            a = np.zeros((2, n))
+            a[:, self._u(i)] = np.eye(2)
+            rhs = d_nom + (u0 if i == 0 else 0.0)
+            if i > 0:
+                a[:, self._u(i - 1)] = -np.eye(2)
+            P += cfg.w_step * a.T @ a
+            q += -cfg.w_step * a.T @ rhs
+            # offset cost
+            bsel = np.zeros((2, n))
+            bsel[:, self._b(i)] = np.eye(2)
+            P += cfg.w_offset * bsel.T @ bsel
+            q += -cfg.w_offset * bsel.T @ b_nom
+            # reach box in the previous foothold's heading frame: R(prev)^T (u_i - u_{i-1}) in box
+            Rt = rot2(prev_yaw).T
+            s = 1.0 if left else -1.0
+            wy = sorted((s * cfg.step_width_min_m, s * cfg.step_width_max_m))
+            rows_A.append(Rt @ a)
+            base = Rt @ (u0 if i == 0 else np.zeros(2))
+            lo += [-cfg.step_length_max_m + base[0], wy[0] + base[1]]
+            hi += [cfg.step_length_max_m + base[0], wy[1] + base[1]]
+            left, prev_yaw = not left, yaws[i]
+        P[self._tau_col, self._tau_col] += cfg.w_tau
+        q[self._tau_col] += -cfg.w_tau * E
+        # dynamics equalities
+        a = np.zeros((2, n))
+        a[:, self._u(0)] = np.eye(2)
+        a[:, self._b(0)] = np.eye(2)
+        a[:, self._tau_col] = -(xi - u0) * np.exp(-w * t_in_step)
+        rows_A.append(a)
+        lo += list(u0)
+        hi += list(u0)
+        for i in range(N - 1):
+            a = np.zeros((2, n))
+            a[:, self._u(i + 1)] = np.eye(2)
+            a[:, self._b(i + 1)] = np.eye(2)
+            a[:, self._u(i)] = -np.eye(2)
+            a[:, self._b(i)] = -E * np.eye(2)
+            rows_A.append(a)
+            lo += [0.0, 0.0]
+            hi += [0.0, 0.0]
+        # step duration: T in [T_min, T_max] and not in the past (a late step is at least "now + dt"):
+        # tau >= e^{omega max(T_min, t + dt)}; the controller puts a late foot down (controller.py)
+        a = np.zeros((1, n))
+        a[0, self._tau_col] = 1.0
+        rows_A.append(a)
+        lo.append(np.exp(w * max(cfg.step_time_min_s, t_in_step + 0.002)))
+        hi.append(max(np.exp(w * cfg.step_time_max_s), lo[-1]))
+        A = np.vstack(rows_A)
+        l, u = np.array(lo), np.array(hi)
+        x, status = self._solve(P, q, A, l, u)
+        steps = np.array([x[self._u(i)] for i in range(N)])
+        offsets = np.array([x[self._b(i)] for i in range(N)])
+        duration = float(np.log(max(x[self._tau_col], 1.0)) / w)
+        return Plan(steps, offsets, yaws, duration, status)
+
+    def _solve(self, P, q, A, l, u):
+        # Fixed structural pattern (dense blocks where a coefficient can be non-zero), so that OSQP is
+        # set up once and only updated (warm-started) at 500 Hz.
+        if self._prob is None:
+            self._A_mask = np.ones_like(A, dtype=bool)
+            self._P_mask = np.triu(np.ones_like(P, dtype=bool))
+            self._prob = osqp.OSQP()
+            self._prob.setup(sp.csc_matrix(np.where(self._P_mask, 1.0, 0.0)), q,
+                             sp.csc_matrix(np.ones_like(A)), l, u, verbose=False,
+                             eps_abs=1e-7, eps_rel=1e-7, polish=True, max_iter=4000)
+        self._prob.update(Px=np.triu(P).T[self._P_mask.T], Ax=A.T[self._A_mask.T], q=q, l=l, u=u)
+        res = self._prob.solve()
+        status = str(res.info.status)
+        if res.x is None or not np.all(np.isfinite(res.x)):
+            raise RuntimeError(f"footstep QP failed ({status}): the DCM is outside what 3 steps can capture")
+        return res.x, status

@@ -1,0 +1,168 @@
+"""Whole-body QP in output coordinates: accelerations + toe/heel forces -> output and motor torques.
+
+Westwood's stock low level is a QP at 500 Hz over the joint accelerations and toe/heel contact
+forces, friction 0.5, normal force up to 100 N (shared/bruce-facts.md). Here:
+
+    x = (qdd, f),  qdd: 22 reduced accelerations (base 6, leg outputs 10, arms 6)
+                    f:   world-frame forces at toe and heel of each foot (4 x 3)
+    min  sum_k w_k |A_k qdd - a_k|^2 + reg            (tasks: CoM, torso orientation, stance points,
+                                                        swing foot pose, posture)
+    s.t. M_b qdd + h_b = J_cb^T f                     (unactuated base rows of the dynamics)
+         |f_x|, |f_y| <= mu/sqrt(2) f_z               (pyramid inscribed in the friction cone)
+         0 <= f_z <= f_max on stance feet, f = 0 on swing feet
+         -u_max <= T (M_a qdd + h_a - J_ca^T f) <= u_max   (motor torque limits through J_m^T = T)
+
+``tau_out = M_a qdd + h_a - J_ca^T f`` are the output-space joint torques; ``u = T tau_out`` are
+the 16 motor torques. The torque limits are imposed on the motors, where the BEAR's current limit
+acts, not on the outputs (the differential shares two motors between roll and pitch).
+Task-space accelerations drop the ``Jdot qd`` terms (slow walking; the feedback absorbs them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from bruce_rl.control.robot import SIDES, ReducedState
+
+POINTS = ("toe", "heel")
+
+
+@dataclasses.dataclass(frozen=True)
+class WbcConfig:
+    friction: float = 0.5              # stock controller's friction coefficient
+    normal_force_max_n: float = 100.0  # stock controller's normal force bound
+    w_com: tuple[float, float, float] = (1000.0, 1000.0, 1000.0)
+    w_base: float = 100.0
+    w_stance: float = 1000.0
+    w_swing_pos: float = 300.0
+    w_swing_rot: float = 10.0
+    w_posture_leg: float = 0.05
+    w_posture_arm: float = 1.0
+    w_qdd: float = 1e-4
+    w_force: float = 1e-4
+    eps: float = 1e-6
+
+
+@dataclasses.dataclass
+class Tasks:
+    com_acc: np.ndarray                 # 3
+    base_ang_acc: np.ndarray            # 3 (world)
+    stance: dict                        # side -> bool
+    stance_acc: dict                    # side -> {"toe": 3, "heel": 3} (usually -Kd v)
+    swing_acc: dict                     # side -> 6 (linear of the sole site, angular of the foot)
+    posture_acc: np.ndarray             # 16, actuated outputs
+
+
+@dataclasses.dataclass
+class WbcSolution:
+    qdd: np.ndarray
+    forces: np.ndarray       # (12,) toe_r, heel_r, toe_l, heel_l, xyz each
+    tau_out: np.ndarray      # 16 output-space torques
+    u: np.ndarray            # 16 motor torques
+    status: str
+
+
+def force_slice(side: str, point: str) -> slice:
+    k = 2 * SIDES.index(side) + POINTS.index(point)
+    return slice(3 * k, 3 * k + 3)
+
+
+class WholeBodyQP:
+    def __init__(self, n_red: int, act_red: np.ndarray, u_max: np.ndarray, cfg: WbcConfig = WbcConfig()):
+        self.cfg = cfg
+        self.nr = n_red
+        self.nf = 12
+        self.n = n_red + self.nf
+        self.act = np.asarray(act_red)
+        self.u_max = np.asarray(u_max, float)
+        mu = cfg.friction / np.sqrt(2.0)
+        F = np.zeros((16, self.nf))
+        for k in range(4):
+            for j, (axis, sign) in enumerate(((0, 1), (0, -1), (1, 1), (1, -1))):
+                F[4 * k + j, 3 * k + axis] = sign
+                F[4 * k + j, 3 * k + 2] = -mu
+        self._F = F
+        self._prob: osqp.OSQP | None = None
+
+    def solve(self, rs: ReducedState, tasks: Tasks, T: np.ndarray) -> WbcSolution:
+        cfg, nr, n = self.cfg, self.nr, self.n
+        P = np.zeros((n, n))
+        q = np.zeros(n)
+
+        def add(A, b, w):
+            nonlocal P, q
+            W = np.broadcast_to(np.asarray(w, float), (A.shape[0],))
+            P[:nr, :nr] += A.T @ (W[:, None] * A)
+            q[:nr] -= A.T @ (W * b)
+
+        add(rs.J_com, tasks.com_acc, cfg.w_com)
+        add(rs.J_base_rot, tasks.base_ang_acc, cfg.w_base)
+        for s in SIDES:
+            if tasks.stance[s]:
+                for p in POINTS:
+                    add(rs.J_point[s][p], tasks.stance_acc[s][p], cfg.w_stance)
+            else:
+                add(rs.J_foot[s][:3], tasks.swing_acc[s][:3], cfg.w_swing_pos)
+                # orientation in the foot frame: pitch and yaw only. The sole is a capsule along
+                # the foot's x axis, so its roll does not change how it lands, and a 5-dof leg cannot
+                # set roll independently of the hip (asking for it fights the CoM and torso tasks).
+                Rf = rs.foot_R[s]
+                add(Rf.T @ rs.J_foot[s][3:], Rf.T @ tasks.swing_acc[s][3:], np.array([0.0, 1.0, 1.0]) * cfg.w_swing_rot)
+        Sel = np.zeros((len(self.act), nr))
+        Sel[np.arange(len(self.act)), self.act] = 1.0
+        w_post = np.full(len(self.act), cfg.w_posture_leg)
+        w_post[10:] = cfg.w_posture_arm
+        add(Sel, tasks.posture_acc, w_post)
+        P[:nr, :nr] += cfg.w_qdd * np.eye(nr)
+        P[nr:, nr:] += cfg.w_force * np.eye(self.nf)
+
+        # contact Jacobian (12 x nr) in the order of the force vector
+        Jc = np.vstack([rs.J_point[s][p] for s in SIDES for p in POINTS])
+        base = np.arange(6)
+        Ma, ha, Jca = rs.M[self.act], rs.h[self.act], Jc[:, self.act]
+        A_dyn = np.hstack([rs.M[base], -Jc[:, base].T])
+        A_fric = np.hstack([np.zeros((16, nr)), self._F])
+        A_fb = np.hstack([np.zeros((self.nf, nr)), np.eye(self.nf)])
+        A_tau = np.hstack([T @ Ma, -T @ Jca.T])
+        A = np.vstack([A_dyn, A_fric, A_fb, A_tau])
+        fmax = np.zeros(self.nf)
+        flo = np.zeros(self.nf)
+        for s in SIDES:
+            for p in POINTS:
+                sl = force_slice(s, p)
+                if tasks.stance[s]:
+                    fmax[sl] = [np.inf, np.inf, cfg.normal_force_max_n]
+                    flo[sl] = [-np.inf, -np.inf, 0.0]
+        Th = T @ ha
+        lo = np.r_[-rs.h[base], np.full(16, -np.inf), flo, -self.u_max - Th]
+        hi = np.r_[-rs.h[base], np.zeros(16), fmax, self.u_max - Th]
+        x, status = self._solve(P, q, A, lo, hi)
+        qdd, f = x[:nr], x[nr:]
+        tau_out = Ma @ qdd + ha - Jca.T @ f
+        return WbcSolution(qdd=qdd, forces=f, tau_out=tau_out, u=T @ tau_out, status=status)
+
+    def _solve(self, P, q, A, lo, hi):
+        if self._prob is None:
+            self._P_mask = np.triu(np.ones(P.shape, dtype=bool))
+            mask = np.ones(A.shape, dtype=bool)
+            nr = self.nr
+            mask[6:6 + 16 + self.nf, :nr] = False  # friction and force-bound rows never touch qdd
+            fr = np.zeros_like(mask[6:6 + 16 + self.nf, nr:])
+            fr[:16] = self._F != 0
+            fr[16:] = np.eye(self.nf, dtype=bool)
+            mask[6:6 + 16 + self.nf, nr:] = fr
+            self._A_mask = mask
+            self._prob = osqp.OSQP()
+            self._prob.setup(sp.csc_matrix(self._P_mask.astype(float)), q, sp.csc_matrix(mask.astype(float)),
+                             lo, hi, verbose=False, eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, polish=True,
+                             max_iter=10000, adaptive_rho=True)
+        self._prob.update(Px=np.triu(P).T[self._P_mask.T], Ax=A.T[self._A_mask.T], q=q, l=lo, u=hi)
+        res = self._prob.solve()
+        status = str(res.info.status)
+        if res.x is None or not np.all(np.isfinite(res.x)):
+            raise RuntimeError(f"whole-body QP failed ({status})")
+        return res.x, status

@@ -1,0 +1,141 @@
+"""Environment details checked against independent references: the terrain against MuJoCo's own
+ray casts, the displaced IMU against a MuJoCo accelerometer placed there, the observation filter
+against scipy, episode bookkeeping by hand."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from scipy import signal
+
+from bruce_rl.env import observation
+from bruce_rl.env.config import EnvConfig, Filters, stage
+from bruce_rl.env.locomotion import PRIVILEGED_SIZE, LocomotionEnv
+from bruce_rl.model import BuildOptions, build
+
+
+@pytest.fixture(scope="module")
+def rough():
+    bm = build(BuildOptions(terrain="rough"))
+    return LocomotionEnv(bm, stage("terrain"))
+
+
+def test_terrain_is_redrawn_per_episode_within_range(rough):
+    lo, hi = rough.cfg.randomization.terrain_height_m
+    top = rough.hfield_size[2]
+    pos = np.array([np.asarray(rough._randomize(jax.random.PRNGKey(i)).terrain_pos) for i in range(30)])
+    height = pos[:, 2] + top                      # bumps rise this far above the floor
+    assert np.all((height >= lo - 1e-7) & (height <= hi + 1e-7))
+    assert np.all(np.abs(pos[:, :2]) <= rough.cfg.randomization.terrain_shift_m)
+    assert len(np.unique(np.round(pos, 6), axis=0)) == 30
+
+
+def test_terrain_height_matches_mujoco_ray_casts(rough):
+    m = rough.model
+    d = mujoco.MjData(m)
+    body_pos = m.body_pos.copy()
+    try:
+        for seed in (7, 8):
+            rnd = rough._randomize(jax.random.PRNGKey(seed))
+            m.body_pos[rough.terrain_body] = np.asarray(rnd.terrain_pos)
+            mujoco.mj_forward(m, d)
+            xy = np.random.default_rng(seed).uniform(0.3, 1.5, (40, 2))  # clear of the robot
+            ours = np.asarray(rough.terrain_height(rnd.terrain_pos, jnp.asarray(xy, jnp.float32)))
+            geomid = np.zeros(1, np.int32)
+            for (x, y), z in zip(xy, ours):
+                dist = mujoco.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, geomid)
+                assert geomid[0] in (m.geom("floor").id, m.geom("terrain").id)
+                assert 1.0 - dist == pytest.approx(z, abs=1e-3)  # MuJoCo's triangles vs our bilinear, 5 cm grid
+    finally:
+        m.body_pos[:] = body_pos
+
+
+def test_reset_on_rough_terrain_starts_on_the_ground_not_inside_it(rough):
+    m = rough.model
+    d = mujoco.MjData(m)
+    body_pos = m.body_pos.copy()
+    feet = [m.geom("foot_r").id, m.geom("foot_l").id]
+    try:
+        for i in range(5):
+            s = rough.reset(jax.random.PRNGKey(100 + i))
+            m.body_pos[rough.terrain_body] = np.asarray(s.randomized.terrain_pos)
+            d.qpos[:] = np.asarray(s.physics.qpos)
+            mujoco.mj_forward(m, d)
+            pen = [d.contact.dist[j] for j in range(d.ncon) if set(feet) & set(d.contact.geom[j])]
+            assert min(pen, default=0.0) > -1.5e-3                              # not inside a bump
+            sole = min(d.geom_xpos[g][2] - m.geom_size[g][0] for g in feet)
+            ground = float(rough.terrain_height(s.randomized.terrain_pos, jnp.asarray(d.geom_xpos[feet][:, :2])).max())
+            assert sole - ground < 0.02                                         # and not high above it
+    finally:
+        m.body_pos[:] = body_pos
+
+
+def test_displaced_imu_reads_what_a_mujoco_accelerometer_there_reads():
+    bm = build()
+    env = LocomotionEnv(bm, EnvConfig())
+    r = np.array([0.006, -0.004, 0.005])
+    spec = bm.spec.copy()
+    imu = spec.site("imu")
+    body = spec.body("base_link")
+    site = body.add_site(name="imu_moved", pos=list(np.asarray(imu.pos) + r), quat=list(imu.quat))
+    del site
+    spec.add_sensor(name="acc_moved", type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname="imu_moved")
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    d.qvel[3:6] = [1.5, -2.0, 3.0]            # a fast spin of the base makes the lever arm matter
+    d.qvel[6:] = np.random.default_rng(1).normal(0, 0.5, m.nv - 6)
+    mujoco.mj_forward(m, d)
+    rnd = dataclasses.replace(env._randomize(jax.random.PRNGKey(0)), imu_offset=jnp.asarray(r, jnp.float32),
+                              imu_tilt=jnp.zeros(3))
+    _, acc, _ = env.imu(jnp.asarray(d.sensordata[:env.model.nsensordata], jnp.float32), rnd)
+    expected = d.sensor("acc_moved").data
+    centred = d.sensor("imu_acc").data
+    assert np.linalg.norm(expected - centred) > 0.05                     # the displacement is visible ...
+    np.testing.assert_allclose(np.asarray(acc), expected, atol=2e-3 * np.linalg.norm(expected))  # ... and exact
+
+
+def test_observation_filter_is_scipy_butterworth_on_the_sensor_part_only():
+    cfg = dataclasses.replace(EnvConfig(), filters=Filters(obs_cutoff_hz=5.0))
+    env = LocomotionEnv(build(), cfg)
+    rng = np.random.default_rng(0)
+    raw = rng.normal(size=(60, observation.FRAME_SIZE)).astype(np.float32)
+    state = env.obs_lpf.init(raw[0])
+    prev = jnp.asarray(raw[0])
+    out = []
+    for x in raw:
+        state, prev = env._filter_frame(state, prev, jnp.asarray(x))
+        out.append(np.asarray(prev))
+    out = np.array(out)
+    b, a = signal.butter(2, 5.0, fs=50.0)
+    zi = signal.lfilter_zi(b, a)[:, None] * raw[0]
+    expected, _ = signal.lfilter(b, a, raw, axis=0, zi=zi)
+    mask = observation.SENSOR_MASK.astype(bool)
+    np.testing.assert_allclose(out[:, mask], expected[:, mask], atol=1e-5)
+    np.testing.assert_array_equal(out[:, ~mask], raw[:, ~mask])          # command and last action pass
+
+
+def test_time_limit_truncates_and_a_fall_terminates():
+    cfg = dataclasses.replace(stage("stand"), episode_steps=3)
+    env = LocomotionEnv(build(), cfg)
+    step = jax.jit(env.step)
+    s = env.reset(jax.random.PRNGKey(0))
+    assert s.privileged.shape == (PRIVILEGED_SIZE,)
+    np.testing.assert_allclose(np.asarray(s.privileged[6:9]), [0, 0, -1], atol=1e-3)  # true gravity, upright
+    for i in range(3):
+        s = step(s, jnp.zeros(16))
+    assert bool(s.done) and bool(s.truncated)
+    assert float(s.metrics["episode_length"]) == 3 and float(s.metrics["fell"]) == 0
+    assert int(s.step) == 0                                               # a new episode has begun
+    # a fall: the base tipped over beyond max_tilt
+    s = env.reset(jax.random.PRNGKey(1))
+    q = s.physics.qpos.at[3:7].set(jnp.array([np.cos(0.7), np.sin(0.7), 0.0, 0.0]))  # 1.4 rad roll
+    s = dataclasses.replace(s, physics=dataclasses.replace(s.physics, qpos=q))
+    s = step(s, jnp.zeros(16))
+    assert bool(s.done) and not bool(s.truncated) and float(s.metrics["fell"]) == 1
