@@ -59,8 +59,11 @@ def test_randomization_in_range_and_resampled_per_episode(env):
     scale = np.array([np.asarray(d.body_mass) / np.asarray(env.body_mass0).clip(1e-12) for d in draws])
     real = np.asarray(env.body_mass0) > 0
     assert scale[:, real].min() >= cfg.mass_scale[0] - 1e-6 and scale[:, real].max() <= cfg.mass_scale[1] + 1e-6
-    kp_off = np.array([np.asarray(d.kp) - np.asarray(env.kp0) for d in draws])
-    assert kp_off.min() >= cfg.kp_offset[0] - 1e-4 and kp_off.max() <= cfg.kp_offset[1] + 1e-4
+    # the offset in units of the legs' kp 65: legs +-20 exactly, arms (kp 21.1) +-20 x 21.1 / 65
+    kp_off = np.array([(np.asarray(d.kp) - np.asarray(env.kp0)) * 65.0 / np.asarray(env.kp0) for d in draws])
+    assert kp_off.min() >= cfg.kp_offset[0] - 1e-3 and kp_off.max() <= cfg.kp_offset[1] + 1e-3
+    legs = np.asarray(env.kp0) == 65.0
+    assert np.abs(np.array([np.asarray(d.kp) - 65.0 for d in draws])[:, legs]).max() > 15.0  # the range is used
     com = np.array([np.asarray(d.base_com) - np.asarray(env.base_com0) for d in draws])
     assert np.abs(com).max() <= cfg.com_offset_m + 1e-7
     delays = {int(d.action_delay) for d in draws}

@@ -11,8 +11,9 @@ class UserError(Exception):
     """A problem with the user's input: the CLI prints it without a traceback and exits with 2."""
 
 
-def atomic_write(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder: never a partial file."""
+def atomic_write(path: str | Path, text: str | bytes) -> None:
+    """Write ``text`` (or bytes) to ``path`` via a temporary file in the same folder, flushed to disk
+    before the rename: never a partial file, even when the process is killed."""
     path = Path(path)
     if path.exists() and path.is_dir():
         raise UserError(f"{path} is a directory: give a file name inside it")
@@ -20,8 +21,10 @@ def atomic_write(path: str | Path, text: str) -> None:
         raise UserError(f"folder {path.parent} does not exist: create it first or choose another path")
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
+        with os.fdopen(fd, "wb" if isinstance(text, bytes) else "w") as f:
             f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

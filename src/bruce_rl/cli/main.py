@@ -167,12 +167,11 @@ def cmd_play(args: argparse.Namespace) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must be set before mujoco is imported
     from bruce_rl.env import play
 
-    print(f"running the {args.policy} policy for {args.seconds} s ({args.stage} stage, {args.engine} engine) ...",
-          flush=True)
+    print(f"running the {args.policy} policy for {args.seconds} s ({args.stage or 'its'} stage, {args.engine} "
+          f"engine) ...", flush=True)
     qpos, summary = play.rollout_qpos(args.policy, args.seconds, args.stage, args.engine, args.seed,
                                       progress=lambda msg: print(msg, flush=True))
-    print(f"{summary['steps']} control steps, {summary['episodes_ended']} episodes ended early, "
-          f"return {summary['return']:.3f}")
+    print(f"{summary['steps']} control steps, {summary['falls']} falls, return {summary['return']:.3f}")
     if args.output is None and os.environ.get("DISPLAY"):
         import time
 
@@ -190,6 +189,39 @@ def cmd_play(args: argparse.Namespace) -> int:
         return 0
     out = play.write_video(summary["model"], qpos, args.output or "play.mp4")
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # end-of-stage videos render offscreen
+    from bruce_rl.env.config import STAGES
+    from bruce_rl.training import config as tconfig
+    from bruce_rl.training.run import copy_policy, train
+
+    if args.steps is not None and args.minutes is not None:
+        raise UserError("give --steps or --minutes, not both")
+    settings = list(args.set or [])
+    if args.stage != "all":
+        stages = [s.strip() for s in args.stage.split(",")]
+        bad = [s for s in stages if s not in STAGES]
+        if bad:
+            raise UserError(f"--stage {args.stage}: unknown stage(s) {bad}; choose from {', '.join(STAGES)} or all")
+        settings.append("stages=" + json.dumps(stages))
+    if args.engine:
+        settings.append(f"engine={args.engine}")
+    if args.resume and (args.config or args.set):
+        raise UserError("--resume continues a run with the configuration it was started with: drop --config/--set")
+    cfg = tconfig.load(args.config, settings)
+    run_dir = Path(args.run_dir)
+    result = train(cfg, run_dir, resume=args.resume, steps=args.steps, minutes=args.minutes,
+                   say=lambda m: print(m, flush=True))
+    if args.export:
+        done = [s for s, r in result["stages"].items() if r.get("status") == "done"]
+        if not done:
+            raise UserError("--export: no stage has finished yet")
+        dest = copy_policy(run_dir, done[-1], Path(args.export))
+        print(f"exported the {done[-1]} policy to {dest}")
     return 0
 
 
@@ -241,13 +273,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_model_parity)
 
     p = groups.add_parser("play", help="run a policy in the environment: the viewer, or an MP4 when headless")
-    p.add_argument("--policy", default="zero", help="zero (hold the standing pose) or random")
-    p.add_argument("--stage", default="stand", choices=["stand", "kicks", "terrain", "walk"])
+    p.add_argument("--policy", default="zero",
+                   help="zero (hold the standing pose), random, or a trained policy folder (e.g. policies/walk)")
+    p.add_argument("--stage", default=None, choices=["stand", "kicks", "terrain", "walk"],
+                   help="disturbances of this stage (default: the policy's own, or stand)")
     p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx", "warp"])
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--output", help="MP4 to write (default when no display: play.mp4)")
     p.set_defaults(func=cmd_play)
+
+    p = groups.add_parser("train", help="curriculum PPO (Brax): stand, kicks, terrain, walk; resumable")
+    p.add_argument("--stage", default="all", help="stand, kicks, terrain, walk, a comma list of them, or all")
+    p.add_argument("--engine", default=None, choices=["mujoco", "mjx", "warp"], help="physics (default mujoco)")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--steps", type=int, help="env steps this invocation may spend (then --resume)")
+    budget.add_argument("--minutes", type=float, help="wall time this invocation may spend (then --resume)")
+    p.add_argument("--run-dir", default="runs/bruce", help="run folder (checkpoints, logs, plots, videos)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
+    p.add_argument("--config", help="JSON file of TrainConfig settings")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a setting, e.g. ppo.learning_rate=1e-4, kicks.max_steps=2e6, env.action_scale=0.3")
+    p.add_argument("--export", help="copy the last finished stage's policy to this folder (e.g. policies/walk)")
+    p.set_defaults(func=cmd_train)
+
+    from bruce_rl.control.cli import add_cli
+
+    add_cli(groups)
 
     bench = groups.add_parser("bench", help="benchmarks: commands that print numbers")
     bsub = bench.add_subparsers(dest="command", required=True)

@@ -29,7 +29,7 @@ import time
 import mujoco
 import numpy as np
 
-from bruce_rl.control.planner import FootstepPlanner, PlannerConfig, rot2
+from bruce_rl.control.planner import FootstepPlanner, PlannerConfig, nominal_step, rot2
 from bruce_rl.control.robot import SIDES, RobotIndex, motor_jacobian_mujoco, reduced_state
 from bruce_rl.control.swing import SwingConfig, quintic_step, swing_reference
 from bruce_rl.control.torque_map import torque_matrix
@@ -52,8 +52,8 @@ class ControllerConfig:
     kd_height: float = 25.0
     kp_base: float = 250.0
     kd_base: float = 30.0
-    kp_swing: float = 600.0
-    kd_swing: float = 50.0
+    kp_swing: float = 800.0
+    kd_swing: float = 56.0
     kp_swing_rot: float = 400.0
     kd_swing_rot: float = 40.0
     kd_stance: float = 20.0
@@ -62,6 +62,12 @@ class ControllerConfig:
     touchdown_force_n: float = 5.0
     touchdown_min_fraction: float = 0.5
     late_touchdown_s: float = 0.03     # ASSUMED: past T_max + this, switch support even without contact
+    # Step-level velocity integrator: at each touchdown the CoM's mean velocity over the step is
+    # compared with the command and the planner's nominal velocity is corrected. It absorbs the
+    # steady bias that the LIPM leaves (angular momentum of the heavy swing leg, a finite foot),
+    # which otherwise makes "in place" creep forward by several cm/s. ASSUMED gains.
+    velocity_ki: float = 0.3
+    velocity_bias_max: float = 0.15
     max_command: tuple[float, float, float] = (0.30, 0.15, 0.6)  # clip (vx, vy, yaw rate)
 
 
@@ -142,6 +148,7 @@ class Controller:
         self.steps_taken = 0
         self.com0 = rs.com.copy()
         self.shift_from = None
+        self.v_bias = np.zeros(2)
         return self
 
     # ------------------------------------------------------------------ one tick
@@ -157,6 +164,7 @@ class Controller:
         stance = {s: True for s in SIDES}
         swing_acc = {}
         com_acc = np.zeros(3)
+        cop = None
         mid = 0.5 * (rs.foot_pos["r"] + rs.foot_pos["l"])
         if self.phase in ("stand", "stand_only", "shift"):
             if self.phase == "shift":
@@ -171,7 +179,6 @@ class Controller:
                 self.shift_from = rs.com[:2].copy()
                 u0 = rs.foot_pos[self.stance][:2]
                 # DCM at rest over the periodic offset of the stance foot: the first step starts periodic
-                from bruce_rl.control.planner import nominal_step
                 _, b0 = nominal_step(cfg.planner, cmd * 0.0, self.heading, left_lands=self.stance == "l")
                 self.shift_to = u0 + b0
             elif self.phase == "shift" and self.t >= cfg.stand_time_s + cfg.shift_time_s:
@@ -181,7 +188,9 @@ class Controller:
             sw = "l" if self.stance == "r" else "r"
             u0 = rs.foot_pos[self.stance][:2]
             xi = rs.com[:2] + rs.com_vel[:2] / w
-            self.plan = self.planner.plan(u0, self.stance == "l", xi, self.step_t, cmd, self.stance_yaw)
+            cmd_plan = cmd.copy()
+            cmd_plan[:2] += self.v_bias
+            self.plan = self.planner.plan(u0, self.stance == "l", xi, self.step_t, cmd_plan, self.stance_yaw)
             frac = self.step_t / max(self.plan.duration, 1e-3)
             if frac < 1.0 - cfg.swing.freeze_fraction or self.swing_target is None:
                 self.swing_target = self.plan.steps[0].copy()
@@ -200,9 +209,13 @@ class Controller:
             swing_acc[sw] = np.r_[lin, ang]
             stance[sw] = False
             com_acc[:2] = w**2 * (rs.com[:2] - u0)       # LIPM: the CMP sits on the stance foot
+            cop = u0
             touched = rs.touch[sw] > cfg.touchdown_force_n and frac > cfg.touchdown_min_fraction
             late = self.step_t >= cfg.planner.step_time_max_s + cfg.late_touchdown_s
             if touched or late:  # late: the foot is pressed down (swing.py), count it as landed
+                v_step = rot2(self.stance_yaw).T @ (rs.com[:2] - self.step_com0) / max(self.step_t, 1e-3)
+                self.v_bias = np.clip(self.v_bias + cfg.velocity_ki * (cmd[:2] - v_step),
+                                      -cfg.velocity_bias_max, cfg.velocity_bias_max)
                 self._touchdown(rs, sw)
             ground_z = ground
         else:
@@ -215,7 +228,7 @@ class Controller:
                           for k in idx.act_red])
         posture = cfg.kp_posture * (self.q_nom - q_act) - cfg.kd_posture * rs.qd[idx.act_red]
         tasks = Tasks(com_acc=com_acc, base_ang_acc=base_acc, stance=stance, stance_acc=stance_acc,
-                      swing_acc=swing_acc, posture_acc=posture)
+                      swing_acc=swing_acc, posture_acc=posture, cop=cop)
         T = torque_matrix(self.kin, data.qpos, idx.qposadr)
         sol = self.wbc.solve(rs, tasks, T)
         u = np.clip(sol.u, -self.u_max, self.u_max)
@@ -238,6 +251,7 @@ class Controller:
         sw = "l" if self.stance == "r" else "r"
         self.swing_start = rs.foot_pos[sw].copy()
         self.swing_ref = (self.swing_start[:2].copy(), np.zeros(2), np.zeros(2))
+        self.step_com0 = rs.com[:2].copy()
         self.swing_target = None
         self.step_t = 0.0
 

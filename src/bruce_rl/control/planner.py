@@ -184,9 +184,9 @@ class FootstepPlanner:
             self._prob = osqp.OSQP()
             self._prob.setup(sp.csc_matrix(np.where(self._P_mask, 1.0, 0.0)), q,
                              sp.csc_matrix(np.ones_like(A)), l, u, verbose=False,
-                             eps_abs=1e-7, eps_rel=1e-7, polish=True, max_iter=4000)
+                             eps_abs=1e-7, eps_rel=1e-7, polishing=True, max_iter=1000)
         self._prob.update(Px=np.triu(P).T[self._P_mask.T], Ax=A.T[self._A_mask.T], q=q, l=l, u=u)
-        res = self._prob.solve()
+        res = self._prob.solve(raise_error=False)
         status = str(res.info.status)
         if res.x is None or not np.all(np.isfinite(res.x)):
             raise RuntimeError(f"footstep QP failed ({status}): the DCM is outside what 3 steps can capture")

@@ -35,13 +35,14 @@ POINTS = ("toe", "heel")
 class WbcConfig:
     friction: float = 0.5              # stock controller's friction coefficient
     normal_force_max_n: float = 100.0  # stock controller's normal force bound
-    w_com: tuple[float, float, float] = (1000.0, 1000.0, 1000.0)
-    w_base: float = 100.0
+    w_com: tuple[float, float, float] = (300.0, 300.0, 300.0)
+    w_base: float = 10.0
     w_stance: float = 1000.0
     w_swing_pos: float = 300.0
     w_swing_rot: float = 10.0
     w_posture_leg: float = 0.05
     w_posture_arm: float = 1.0
+    w_cop: float = 1e4
     w_qdd: float = 1e-4
     w_force: float = 1e-4
     eps: float = 1e-6
@@ -55,6 +56,7 @@ class Tasks:
     stance_acc: dict                    # side -> {"toe": 3, "heel": 3} (usually -Kd v)
     swing_acc: dict                     # side -> 6 (linear of the sole site, angular of the foot)
     posture_acc: np.ndarray             # 16, actuated outputs
+    cop: np.ndarray | None = None       # desired centre of pressure (xy) in single support
 
 
 @dataclasses.dataclass
@@ -117,6 +119,16 @@ class WholeBodyQP:
         w_post = np.full(len(self.act), cfg.w_posture_leg)
         w_post[10:] = cfg.w_posture_arm
         add(Sel, tasks.posture_acc, w_post)
+        if tasks.cop is not None:
+            # The LIPM/DCM plan assumes the CoP at the stance foothold; left free, the QP would slide
+            # it to the heel or toe to buy angular momentum, and the CoM would run off the plan.
+            # sum_i f_z,i (p_i - cop) = 0 (both axes; toe and heel lie on the ground), linear in f.
+            row = np.zeros((2, self.nf))
+            for s in SIDES:
+                if tasks.stance[s]:
+                    for p in POINTS:
+                        row[:, force_slice(s, p).start + 2] = rs.point_pos[s][p][:2] - tasks.cop[:2]
+            P[nr:, nr:] += cfg.w_cop * row.T @ row
         P[:nr, :nr] += cfg.w_qdd * np.eye(nr)
         P[nr:, nr:] += cfg.w_force * np.eye(self.nf)
 
@@ -158,10 +170,10 @@ class WholeBodyQP:
             self._A_mask = mask
             self._prob = osqp.OSQP()
             self._prob.setup(sp.csc_matrix(self._P_mask.astype(float)), q, sp.csc_matrix(mask.astype(float)),
-                             lo, hi, verbose=False, eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, polish=True,
-                             max_iter=10000, adaptive_rho=True)
+                             lo, hi, verbose=False, eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, polishing=True,
+                             max_iter=1000, adaptive_rho=True)
         self._prob.update(Px=np.triu(P).T[self._P_mask.T], Ax=A.T[self._A_mask.T], q=q, l=lo, u=hi)
-        res = self._prob.solve()
+        res = self._prob.solve(raise_error=False)
         status = str(res.info.status)
         if res.x is None or not np.all(np.isfinite(res.x)):
             raise RuntimeError(f"whole-body QP failed ({status})")

@@ -18,7 +18,8 @@ class Randomization:
     """
 
     mass_scale: tuple[float, float] = (0.8, 1.2)  # [P] (1 ± 0.2) x nominal, every body
-    kp_offset: tuple[float, float] = (-20.0, 20.0)  # [P] actuator Kp offset in [-20, 20]
+    kp_offset: tuple[float, float] = (-20.0, 20.0)  # [P] actuator Kp offset in [-20, 20] ...
+    kp_reference: float = 65.0                    # ... of the legs' servo gain; others scale alike
     foot_contact_offset_m: tuple[float, float, float] = (0.006, 0.003, 0.003)  # [P] (±x, ±y, ±z)
     com_offset_m: float = 0.015                   # [P] COM translation ±0.015 m (xyz)
     backlash_deg: tuple[float, float] = (0.0, 1.0)  # ASSUMED: play of each mechanism per episode

@@ -171,18 +171,12 @@ class LocomotionEnv:
         """Constraint impedances for ``n`` backlash values across the configured range.
 
         The deadband -> solimp derivation (mechanisms/backlash.py) needs each constraint's inverse
-        weight, so it runs on the host, once: the same robot is built for every grid value and an
-        episode draws one row of the table.
+        weight, so it runs on the host, once per model and range: the same robot is built for
+        every grid value and an episode draws one row of the table.
         """
-        from bruce_rl.model import build
-
         lo, hi = self.cfg.randomization.backlash_deg
         self.backlash_grid = np.linspace(lo, hi, n)
-        rows = []
-        for deg in self.backlash_grid:
-            opts = dataclasses.replace(bm.options, backlash_deg={k: float(deg) for k in bm.options.mechanisms})
-            rows.append(build(opts, bm.params).model.eq_solimp.copy())
-        self.solimp_table = jnp.asarray(np.array(rows), jnp.float32)   # [n, neq, 5]
+        self.solimp_table = jnp.asarray(_solimp_table(bm.options, bm.params, float(lo), float(hi), n), jnp.float32)
 
     # ------------------------------------------------------------------ sensors
     def _read(self, sensordata, name):
@@ -203,13 +197,16 @@ class LocomotionEnv:
         r, lat, dist = self.cfg.randomization, self.cfg.latency, self.cfg.disturbances
         k = jax.random.split(key, 11)
         scale = jax.random.uniform(k[0], self.body_mass0.shape, minval=r.mass_scale[0], maxval=r.mass_scale[1])
-        kp = self.kp0 + jax.random.uniform(k[1], (self.nu,), minval=r.kp_offset[0], maxval=r.kp_offset[1])
+        # The table's offset is in the units of the legs' BEAR servos (kp 65): the arms' Dynamixels
+        # (kp 21) get the same relative change, not one that would leave them limp.
+        offset = jax.random.uniform(k[1], (self.nu,), minval=r.kp_offset[0], maxval=r.kp_offset[1])
+        kp = self.kp0 * (1.0 + offset / r.kp_reference)
         com = self.base_com0 + jax.random.uniform(k[2], (3,), minval=-r.com_offset_m, maxval=r.com_offset_m)
         span = jnp.asarray(r.foot_contact_offset_m)
         feet = self.foot_pos0 + jax.random.uniform(k[3], (2, 3), minval=-1.0, maxval=1.0) * span
         delay = latency.sample_action_delay(k[4], lat.max_action_delay_steps)
         tilt = jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0) * dist.imu_tilt_rad
-        offset = jax.random.uniform(k[8], (3,), minval=-1.0, maxval=1.0) * dist.imu_displacement_m
+        imu_offset = jax.random.uniform(k[8], (3,), minval=-1.0, maxval=1.0) * dist.imu_displacement_m
         row = jax.random.randint(k[6], (), 0, self.solimp_table.shape[0])
         tc = jax.random.uniform(k[7], minval=r.constraint_timeconst_scale[0], maxval=r.constraint_timeconst_scale[1])
         solref = self.fields0.eq_solref.at[:, 0].multiply(tc)
@@ -221,7 +218,7 @@ class LocomotionEnv:
             terrain = jnp.concatenate([shift, (height - top)[None]])
         return Randomized(self.body_mass0 * scale, jnp.maximum(kp, 1.0), com, feet, delay, tilt, solref,
                           self.solimp_table[row], jnp.asarray(self.backlash_grid, jnp.float32)[row], tc, terrain,
-                          offset)
+                          imu_offset)
 
     def _sample_command(self, key):
         c = self.cfg.commands
@@ -270,7 +267,7 @@ class LocomotionEnv:
             observation.projected_gravity(self._read(sd, "imu_quat")), self._read(sd, "base_pos")[2:3],
             self._motor_positions(sd) - self.q_nom, self._motor_velocities(sd), 0.1 * self._motor_forces(sd),
             contact, foot_z, jnp.sin(phase), jnp.cos(phase), command, last_action,
-            rnd.body_mass[self.base_id][None] / self.body_mass0[self.base_id], (rnd.kp - self.kp0) / 20.0,
+            rnd.body_mass[self.base_id][None] / self.body_mass0[self.base_id], rnd.kp / self.kp0 - 1.0,
             (rnd.base_com - self.base_com0) / 0.015, rnd.action_delay[None].astype(jnp.float32),
             rnd.backlash_deg[None], rnd.timeconst_scale[None], rnd.terrain_pos[2:3] * 50.0,
         ])
@@ -389,10 +386,9 @@ class LocomotionEnv:
                        frame_now, action, target, buffer, filt, obs_filter, command, phase, air_time * (1.0 - contact),
                        contact, state.randomized, step_count, key, reward, done, truncated, metrics)
         # Environments that ended, fell or diverged start a new episode (new randomisation).
-        fresh = self.reset(k_reset)
-        carried = {k: metrics[k] for k in ("diverged", "episode_length", "fell")}
-        fresh = dataclasses.replace(fresh, reward=reward, done=done, truncated=truncated,
-                                    metrics={**fresh.metrics, **carried})
+        # The step's reward, flags and metrics describe the episode that just ended.
+        fresh = dataclasses.replace(self.reset(k_reset), reward=reward, done=done, truncated=truncated,
+                                    metrics=metrics)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, new)
 
     def _kick(self, physics: PhysicsState, step, k_big, k_small) -> PhysicsState:
@@ -425,6 +421,24 @@ class LocomotionEnv:
 
 #: Size of the critic's observation (``LocomotionEnv._privileged``).
 PRIVILEGED_SIZE = 3 + 3 + 3 + 1 + 16 * 3 + 2 + 2 + 2 + 2 + 3 + 16 + 1 + 16 + 3 + 1 + 1 + 1 + 1
+
+
+_SOLIMP_TABLES: dict[str, np.ndarray] = {}
+
+
+def _solimp_table(options, params, lo: float, hi: float, n: int) -> np.ndarray:
+    """``[n, neq, 5]`` eq_solimp of the robot built with every mechanism's backlash at each grid value
+    (cached: every stage and evaluation of a run builds the same table)."""
+    from bruce_rl.model import build
+
+    key = repr((options, params, lo, hi, n))
+    if key not in _SOLIMP_TABLES:
+        rows = []
+        for deg in np.linspace(lo, hi, n):
+            opts = dataclasses.replace(options, backlash_deg={k: float(deg) for k in options.mechanisms})
+            rows.append(build(opts, params).model.eq_solimp.copy())
+        _SOLIMP_TABLES[key] = np.array(rows)
+    return _SOLIMP_TABLES[key]
 
 
 # ---------------------------------------------------------------------- quaternion helpers

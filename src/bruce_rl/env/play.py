@@ -16,21 +16,42 @@ import numpy as np
 POLICIES = ("zero", "random")
 
 
-def rollout_qpos(policy: str, seconds: float, stage: str = "stand", engine: str = "mujoco", seed: int = 0,
-                 progress: Callable[[str], None] = print) -> tuple[np.ndarray, dict]:
-    """qpos of one environment at every control step, and a summary (steps, falls, reward)."""
+def rollout_qpos(policy: str | Path, seconds: float, stage: str | None = None, engine: str = "mujoco",
+                 seed: int = 0, progress: Callable[[str], None] = print, env=None) -> tuple[np.ndarray, dict]:
+    """qpos of one environment at every control step, and a summary (steps, falls, reward).
+
+    ``policy``: ``zero`` (servos hold the nominal pose), ``random``, or a trained policy folder
+    (``policy.json`` + ``policy.msgpack``; its stage is the default ``stage``). ``env``: an
+    environment to use instead of building one (its configuration then wins).
+    """
     import jax
     import jax.numpy as jnp
 
+    from bruce_rl.env.config import EnvConfig
     from bruce_rl.env.config import stage as stage_config
     from bruce_rl.env.locomotion import LocomotionEnv
-    from bruce_rl.model import build
+    from bruce_rl.model import BuildOptions, build
 
-    if policy not in POLICIES:
-        raise ValueError(f"--policy must be one of {', '.join(POLICIES)} (trained policies arrive with training), "
-                         f"got {policy!r}")
-    cfg = stage_config(stage)
-    env = LocomotionEnv(build(), cfg, engine=engine)
+    act = None
+    if str(policy) not in POLICIES:
+        path = Path(policy)
+        if not (path / "policy.json").is_file() and not path.with_suffix(".json").is_file():
+            raise ValueError(f"--policy must be one of {', '.join(POLICIES)} or a trained policy folder "
+                             f"(with policy.json), got {policy!r}")
+        from bruce_rl.training.checkpoint import load_policy
+        from bruce_rl.training.config import from_dict
+        from bruce_rl.training.ppo import deterministic_policy
+
+        network, params, meta = load_policy(path)
+        act = jax.jit(deterministic_policy(network, params))
+        cfg = from_dict(EnvConfig, meta["env"]) if stage is None else stage_config(stage)
+        stage = stage or meta["stage"]
+    else:
+        stage = stage or "stand"
+        cfg = stage_config(stage)
+    if env is None:
+        env = LocomotionEnv(build(BuildOptions(terrain=cfg.terrain)), cfg, engine=engine)
+    cfg = env.cfg
     reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
     key = jax.random.PRNGKey(seed)
     state = reset(key[None])
@@ -38,16 +59,20 @@ def rollout_qpos(policy: str, seconds: float, stage: str = "stand", engine: str 
     frames, falls, total = [], 0, 0.0
     for i in range(steps):
         key, k = jax.random.split(key)
-        action = jnp.zeros((1, env.action_size)) if policy == "zero" else jax.random.uniform(
-            k, (1, env.action_size), minval=-1.0, maxval=1.0)
+        if act is not None:
+            action = act(state.obs)
+        elif policy == "zero":
+            action = jnp.zeros((1, env.action_size))
+        else:
+            action = jax.random.uniform(k, (1, env.action_size), minval=-1.0, maxval=1.0)
         state = step(state, action)
-        falls += int(state.done[0] & (state.step[0] == 0) & (i + 1 < cfg.episode_steps))
+        falls += int(state.metrics["fell"][0] > 0)
         total += float(state.reward[0])
         frames.append(np.asarray(state.physics.qpos[0], dtype=np.float64))
         if (i + 1) % 50 == 0:
             progress(f"  {i + 1}/{steps} control steps")
-    return np.array(frames), {"steps": steps, "episodes_ended": falls, "return": total, "stage": stage,
-                              "policy": policy, "model": env.model}
+    return np.array(frames), {"steps": steps, "falls": falls, "return": total, "stage": stage,
+                              "policy": str(policy), "model": env.model}
 
 
 def write_video(model, qpos: np.ndarray, path: str | Path, fps: int = 50, width: int = 640, height: int = 480) -> Path:

@@ -133,8 +133,6 @@ class BruceParams:
     #: Range of the ankle crank (foot pitch relative to the thigh, rad) the four-bar must cover.
     four_bar_output_range: tuple[float, float] = (-0.9, 1.35)
 
-    #: ASSUMED backlash of each mechanism when "backlash on" is asked for without a value (deg of
-    #: output): the cable differential is nearly free of play [paper]; the linkages' bearings less so.
     #: Output torque at which a configured backlash deadband is exact (the static play under this
     #: load equals the deadband; see mechanisms/backlash.py): about the ankle torque of standing.
     backlash_reference_torque_nm: float = 1.0

@@ -1,0 +1,227 @@
+"""PPO from Brax (``brax.training.agents.ppo``) over the locomotion environment, one iteration at a time.
+
+Brax's ``ppo.train`` runs its whole loop inside one call: it restores parameters but not the
+optimiser state (brax issue #655), cannot stop on wall time and hands back no state to resume
+from. So the loop is ours and every piece of the algorithm is Brax's: the networks
+(``ppo_networks.make_ppo_networks``, asymmetric: the policy reads ``state``, the critic
+``privileged_state``), the clipped-surrogate loss with GAE (``ppo_losses.compute_ppo_loss``), the
+gradient step (``gradients.gradient_update_fn``), the rollout (``acting.generate_unroll``) and
+the observation normaliser (``running_statistics``). ``Learner.iteration`` is one Brax training
+step (rollout, normaliser update, ``num_updates_per_batch`` epochs of minibatch SGD), pmapped
+over the local devices like Brax's (``jax.distributed.initialize()`` before building the
+learner extends it over hosts).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from brax.envs.base import State as BraxState
+from brax.training import acting, gradients
+from brax.training.acme import specs
+from brax.training.acme import running_statistics
+from brax.training.agents.ppo import losses as ppo_losses
+from brax.training.agents.ppo import networks as ppo_networks
+
+from bruce_rl.env.locomotion import LocomotionEnv
+from bruce_rl.training.config import PPOConfig
+
+AXIS = "devices"
+POLICY_KEY, CRITIC_KEY = "state", "privileged_state"
+
+
+class BraxEnv:
+    """The batched environment as Brax's acting functions expect it (``reset``, ``step`` -> State)."""
+
+    def __init__(self, env: LocomotionEnv):
+        self.env = env
+        self._reset, self._step = jax.vmap(env.reset), jax.vmap(env.step)
+
+    @staticmethod
+    def wrap(s) -> BraxState:
+        f = jnp.float32
+        return BraxState(pipeline_state=s, obs={POLICY_KEY: s.obs, CRITIC_KEY: s.privileged}, reward=s.reward,
+                         done=s.done.astype(f), metrics={},
+                         info={"truncation": s.truncated.astype(f), "metrics": s.metrics})
+
+    def reset(self, keys) -> BraxState:
+        return self.wrap(self._reset(keys))
+
+    def step(self, state: BraxState, action) -> BraxState:
+        return self.wrap(self._step(state.pipeline_state, action))
+
+    @property
+    def observation_size(self) -> dict:
+        return {POLICY_KEY: (self.env.observation_size,), CRITIC_KEY: (self.env.privileged_size,)}
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+
+@flax.struct.dataclass
+class TrainingState:
+    """Everything a run needs to continue exactly: checkpointed whole."""
+
+    params: ppo_losses.PPONetworkParams
+    optimizer_state: optax.OptState
+    normalizer_params: running_statistics.RunningStatisticsState
+    key: jax.Array
+    env_steps: jax.Array
+
+
+def make_networks(cfg: PPOConfig, obs_size: int, privileged_size: int, action_size: int):
+    return ppo_networks.make_ppo_networks(
+        {POLICY_KEY: (obs_size,), CRITIC_KEY: (privileged_size,)}, action_size,
+        preprocess_observations_fn=running_statistics.normalize if cfg.normalize_observations
+        else (lambda x, _: x),
+        policy_hidden_layer_sizes=cfg.policy_hidden, value_hidden_layer_sizes=cfg.value_hidden,
+        policy_obs_key=POLICY_KEY, value_obs_key=CRITIC_KEY, distribution_type=cfg.distribution,
+        noise_std_type="log", init_noise_std=cfg.init_noise_std,
+        # A near-zero last layer: the first policy is (almost) the zero action, the servos holding
+        # the nominal pose, instead of random offsets of up to the whole action range.
+        mean_kernel_init_fn=jax.nn.initializers.variance_scaling,
+        mean_kernel_init_kwargs={"scale": 0.01, "mode": "fan_in", "distribution": "uniform"})
+
+
+def obs_spec(obs_size: int, privileged_size: int) -> dict:
+    return {POLICY_KEY: specs.Array((obs_size,), jnp.dtype("float32")),
+            CRITIC_KEY: specs.Array((privileged_size,), jnp.dtype("float32"))}
+
+
+def fresh_policy_tree(network, obs_size: int, privileged_size: int) -> dict:
+    """An initial ``{"normalizer", "policy"}`` tree: the template a policy file is restored into."""
+    return {"normalizer": running_statistics.init_state(obs_spec(obs_size, privileged_size)),
+            "policy": network.policy_network.init(jax.random.PRNGKey(0))}
+
+
+def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate))
+
+
+class Learner:
+    def __init__(self, env: LocomotionEnv, cfg: PPOConfig):
+        self.cfg, self.env = cfg, env
+        self.benv = BraxEnv(env)
+        self.devices = jax.local_devices()
+        n = len(self.devices)
+        if cfg.num_envs % n:
+            raise ValueError(f"ppo.num_envs ({cfg.num_envs}) must be a multiple of the {n} local devices")
+        self.network = make_networks(cfg, env.observation_size, env.privileged_size, env.action_size)
+        self.make_policy = ppo_networks.make_inference_fn(self.network)
+        self.optimizer = make_optimizer(cfg)
+        loss_fn = functools.partial(
+            ppo_losses.compute_ppo_loss, ppo_network=self.network, entropy_cost=cfg.entropy_cost,
+            discounting=cfg.discounting, reward_scaling=cfg.reward_scaling, gae_lambda=cfg.gae_lambda,
+            clipping_epsilon=cfg.clipping_epsilon, normalize_advantage=True)
+        self._update = gradients.gradient_update_fn(loss_fn, self.optimizer, pmap_axis_name=AXIS, has_aux=True)
+        self._pmapped = jax.pmap(self._iteration, axis_name=AXIS, donate_argnums=(0, 1))
+        self._reset = jax.pmap(self.benv.reset, axis_name=AXIS)
+        self._place = jax.pmap(lambda tree: tree, axis_name=AXIS)
+
+    # ------------------------------------------------------------------ state
+    def init(self, seed: int) -> TrainingState:
+        key = jax.random.PRNGKey(seed)
+        k_policy, k_value, k_run = jax.random.split(key, 3)
+        params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(k_policy),
+                                             value=self.network.value_network.init(k_value))
+        spec = obs_spec(self.env.observation_size, self.env.privileged_size)
+        return TrainingState(params, self.optimizer.init(params), running_statistics.init_state(spec), k_run,
+                             jnp.zeros((), jnp.int32))
+
+    def replicate(self, ts: TrainingState):
+        """One copy per device, placed as the iteration's own outputs are (through a pmap of the same
+        axis name): arrays of ``jax.device_put_replicated`` carry another mesh and would make the
+        second iteration compile again."""
+        n = len(self.devices)
+        stacked = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x), (n,) + np.shape(x)), ts)
+        return self._place(_strip_weak_type(stacked))
+
+    def unreplicate(self, ts):
+        return jax.tree_util.tree_map(lambda x: x.addressable_shards[0].data.squeeze(0), ts)
+
+    def iteration(self, ts: TrainingState, env_state: BraxState):
+        """One training step on every device: ``(state, env_state) -> (state, env_state, stats)``."""
+        # as Brax does around each call: weak types in or out would make the next call recompile
+        return _strip_weak_type(self._pmapped(*_strip_weak_type((ts, env_state))))
+
+    def reset_envs(self, key):
+        keys = jax.random.split(key, self.cfg.num_envs).reshape(len(self.devices), -1, 2)
+        return _strip_weak_type(self._reset(keys))
+
+    def policy_params(self, ts: TrainingState):
+        return ts.normalizer_params, ts.params.policy
+
+    # ------------------------------------------------------------------ one Brax training step
+    def _sgd_epoch(self, carry, _, data, normalizer_params):
+        optimizer_state, params, key = carry
+        key, key_perm, key_grad = jax.random.split(key, 3)
+        mb = self.cfg.num_minibatches
+
+        def shuffle(x):
+            return jax.random.permutation(key_perm, x).reshape((mb, -1) + x.shape[1:])
+
+        def minibatch(carry, batch):
+            optimizer_state, params, key = carry
+            key, key_loss = jax.random.split(key)
+            (_, metrics), params, optimizer_state = self._update(params, normalizer_params, batch, key_loss,
+                                                                 optimizer_state=optimizer_state)
+            return (optimizer_state, params, key), metrics
+
+        (optimizer_state, params, _), metrics = jax.lax.scan(
+            minibatch, (optimizer_state, params, key_grad), jax.tree_util.tree_map(shuffle, data), length=mb)
+        return (optimizer_state, params, key), metrics
+
+    def _iteration(self, ts: TrainingState, env_state: BraxState):
+        cfg = self.cfg
+        key_sgd, key_unroll, key_next = jax.random.split(ts.key, 3)
+        policy = self.make_policy((ts.normalizer_params, ts.params.policy))
+        rollouts = cfg.batch_size * cfg.num_minibatches // cfg.num_envs
+
+        def unroll(carry, _):
+            state, key = carry
+            key, key_next = jax.random.split(key)
+            state, data = acting.generate_unroll(self.benv, state, policy, key, cfg.unroll_length,
+                                                 extra_fields=("truncation", "metrics"))
+            return (state, key_next), data
+
+        (env_state, _), data = jax.lax.scan(unroll, (env_state, key_unroll), (), length=rollouts)
+        # [rollouts, T, envs, ...] -> [rollouts * envs, T, ...]
+        data = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1, cfg.unroll_length) + x.shape[3:]),
+                                      data)
+        normalizer = ts.normalizer_params
+        if cfg.normalize_observations:
+            normalizer = running_statistics.update(normalizer, data.observation, pmap_axis_name=AXIS)
+        (optimizer_state, params, _), loss = jax.lax.scan(
+            functools.partial(self._sgd_epoch, data=data, normalizer_params=normalizer),
+            (ts.optimizer_state, ts.params, key_sgd), (), length=cfg.num_updates_per_batch)
+
+        m = data.extras["state_extras"]["metrics"]
+        ended = jax.lax.psum(jnp.sum(data.discount == 0.0), AXIS)
+        stats = {
+            "episodes": ended,
+            "falls": jax.lax.psum(jnp.sum(m["fell"]), AXIS),
+            "episode_length_sum": jax.lax.psum(jnp.sum(m["episode_length"]), AXIS),
+            "diverged_total": jax.lax.psum(jnp.sum(env_state.pipeline_state.metrics["diverged"]), AXIS),
+            "reward_per_step": jax.lax.pmean(jnp.mean(data.reward), AXIS),
+            **{k: jax.lax.pmean(jnp.mean(v), AXIS) for k, v in m.items() if k.startswith("reward/")},
+            **{f"loss/{k}": jax.lax.pmean(jnp.mean(v), AXIS) for k, v in loss.items()},
+        }
+        new = TrainingState(params, optimizer_state, normalizer, key_next, ts.env_steps + cfg.steps_per_iteration)
+        return new, env_state, stats
+
+
+def _strip_weak_type(tree):
+    """Weakly-typed leaves (Python scalars) of a first state would make the second call recompile."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
+
+
+def deterministic_policy(network, params):
+    """``obs [..., obs_size] -> action`` of the policy's mode (tanh of the mean): evaluation, export."""
+    policy = ppo_networks.make_inference_fn(network)(params, deterministic=True)
+    return lambda obs: policy({POLICY_KEY: obs}, jax.random.PRNGKey(0))[0]

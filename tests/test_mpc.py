@@ -1,0 +1,203 @@
+"""Model-based baseline (src/bruce_rl/control): torque maps, footstep QP, whole-body QP, a short walk.
+
+Every expectation is independent of the code under test: finite differences of the closed-form
+position kinematics, static equilibrium in MuJoCo, hand-computed LIPM/DCM numbers, the friction
+cone and the motor torque limits as stated physical bounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+
+from bruce_rl.control.controller import Controller, ControllerConfig, torque_actuated
+from bruce_rl.control.planner import FootstepPlanner, PlannerConfig
+from bruce_rl.control.robot import SIDES, RobotIndex, reduced_state
+from bruce_rl.control.torque_map import leg_torque_matrix, torque_matrix
+from bruce_rl.control.wbc import POINTS, WbcConfig, WholeBodyQP, force_slice
+from bruce_rl.model import BuildOptions, build
+
+
+@pytest.fixture(scope="module")
+def bruce():
+    return build(BuildOptions())
+
+
+# ------------------------------------------------------------------ torque maps
+@pytest.mark.parametrize("pose", [(0.0, 0.5, 1.2, -0.7), (0.15, 0.2, 0.6, -0.3), (-0.1, 0.9, 1.7, -1.0)])
+def test_leg_torque_map_is_virtual_work_of_closed_form_kinematics(bruce, pose):
+    """u = (dq_out/dq_motor)^T tau_out, with the Jacobian from finite differences of positions."""
+    kin = bruce.kinematics
+    roll, pitch, knee, ankle = pose
+    names = ("hip_motor1", "hip_motor2", "knee_motor", "ankle_motor")
+
+    def motors(x):
+        m = kin.motors_from_outputs(*x)
+        return np.array([m[n] for n in names])
+
+    x0 = np.array(pose)
+    h = 1e-6
+    D = np.column_stack([(motors(x0 + h * e) - motors(x0 - h * e)) / (2 * h) for e in np.eye(4)])
+    expected = np.linalg.inv(D).T                       # u = D^{-T} tau  (virtual work)
+    m0 = kin.motors_from_outputs(*pose)
+    T = leg_torque_matrix(kin, knee, m0["ankle_crank"], m0["ankle_motor"])
+    np.testing.assert_allclose(T[1:, 1:], expected, atol=1e-6)
+    assert T[0, 0] == 1.0 and np.all(T[0, 1:] == 0) and np.all(T[1:, 0] == 0)  # yaw: direct drive
+
+
+def test_motor_torques_reproduce_output_torques_in_static_simulation(bruce):
+    """Apply u = J^T tau_out on the motors and -tau_out on the output joints: nothing may move.
+
+    Fixed base, no gravity, no dry friction (it would hold an imbalance): the closed chains are the
+    only path between the motors and the outputs, so equilibrium means the chains deliver tau_out.
+    The serial shortcut (motor torque = output torque) must visibly fail the same check.
+    """
+    bm = build(BuildOptions(fixed_base=True))
+    m = torque_actuated(bm.model)
+    m.opt.gravity[:] = 0.0
+    m.dof_frictionloss[:] = 0.0
+    d = mujoco.MjData(m)
+    outputs = ("hip_yaw", "hip_roll", "hip_pitch", "knee_pitch", "ankle_pitch")
+    tau_leg = np.array([0.2, -0.6, 0.8, 1.5, -0.7])   # N m at the outputs (hand-picked, all joints loaded)
+    out_dofs = [m.jnt_dofadr[m.joint(f"{j}_{s}").id] for s in SIDES for j in outputs]
+    out_qpos = [m.jnt_qposadr[m.joint(f"{j}_{s}").id] for s in SIDES for j in outputs]
+    act = [m.actuator(f"{n}_{s}").id for s in SIDES for n in ("hip_yaw", "hip_motor1", "hip_motor2",
+                                                                "knee_motor", "ankle_motor")]
+    qadr = {m.joint(j).name: int(m.jnt_qposadr[j]) for j in range(m.njnt)}
+
+    def drift(serial: bool) -> float:
+        mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+        q0 = d.qpos[out_qpos].copy()
+        for _ in range(250):  # 0.5 s
+            T = np.eye(10) if serial else torque_matrix(bm.kinematics, d.qpos, qadr)[:10, :10]
+            d.ctrl[:] = 0.0
+            d.ctrl[act] = T @ np.tile(tau_leg, 2)
+            d.qfrc_applied[:] = 0.0
+            d.qfrc_applied[out_dofs] = -np.tile(tau_leg, 2)
+            mujoco.mj_step(m, d)
+        return float(np.abs(d.qpos[out_qpos] - q0).max())
+
+    assert drift(serial=False) < 2e-3          # rad after 0.5 s (constraint softness only)
+    assert drift(serial=True) > 5e-2           # the shortcut is not an equilibrium
+
+
+def test_library_map_matches_model_transmissions(bruce):
+    """Controller.reset cross-checks the library's J^T against MuJoCo's moment arms; a wrong map must fail."""
+    m = torque_actuated(bruce.model)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    Controller().reset(m, d)  # passes on the real model
+    bad = torque_actuated(bruce.model)
+    bad.actuator_gear[bad.actuator("knee_motor_r").id, 0] = 2.0   # a transmission the library does not know
+    db = mujoco.MjData(bad)
+    mujoco.mj_resetDataKeyframe(bad, db, bad.key("home").id)
+    with pytest.raises(ValueError, match="torque map disagrees"):
+        Controller().reset(bad, db)
+
+
+# ------------------------------------------------------------------ footstep planner
+# Hand-computed for the defaults (h = 0.33 m, T = 0.24 s, W = 0.152 m):
+#   omega = sqrt(9.81 / 0.33) = 5.45227 1/s,  E = exp(omega T) = exp(1.308545) = 3.70105
+#   vx = 0.1: step 0.024 m, b_x = 0.024 / (E - 1) = 0.0088854 m;  b_y = W / (E + 1) = 0.0323331 m
+_BX, _BY, _L, _W = 0.0088854, 0.0323331, 0.024, 0.152
+
+
+def test_plan_for_constant_command_is_periodic_and_symmetric():
+    cfg = PlannerConfig()
+    planner = FootstepPlanner(cfg)
+    u0 = np.array([0.3, -_W / 2])                         # right stance foot
+    xi = u0 + np.array([_BX, _BY])                        # DCM at touchdown of a right step, periodic gait
+    plan = planner.plan(u0, False, xi, 0.0, np.array([0.1, 0.0, 0.0]), 0.0)
+    assert plan.duration == pytest.approx(0.24, abs=1e-4)
+    expected_steps = np.array([[0.3 + _L, _W / 2], [0.3 + 2 * _L, -_W / 2], [0.3 + 3 * _L, _W / 2]])
+    np.testing.assert_allclose(plan.steps, expected_steps, atol=1e-4)
+    np.testing.assert_allclose(plan.offsets, [[_BX, -_BY], [_BX, _BY], [_BX, -_BY]], atol=1e-4)
+    # mirror: left stance at +W/2 with the mirrored DCM gives the mirrored plan
+    mirror = np.array([1.0, -1.0])
+    plan_l = FootstepPlanner(cfg).plan(u0 * mirror, True, xi * mirror, 0.0, np.array([0.1, 0.0, 0.0]), 0.0)
+    np.testing.assert_allclose(plan_l.steps, expected_steps * mirror, atol=1e-4)
+    np.testing.assert_allclose(plan_l.offsets, plan.offsets * mirror, atol=1e-4)
+    # mid-step, on the LIPM trajectory: the DCM has moved as e^{omega t}; the plan must not change
+    t = 0.1
+    xi_t = u0 + (xi - u0) * np.exp(cfg.omega * t)
+    plan_t = planner.plan(u0, False, xi_t, t, np.array([0.1, 0.0, 0.0]), 0.0)
+    np.testing.assert_allclose(plan_t.steps, expected_steps, atol=1e-4)
+    assert plan_t.duration == pytest.approx(0.24, abs=1e-4)
+
+
+def test_planner_reacts_to_a_push_with_a_longer_step():
+    planner = FootstepPlanner()
+    u0 = np.array([0.0, -_W / 2])
+    xi = u0 + np.array([0.05, _BY])                      # pushed forward, in-place command
+    plan = planner.plan(u0, False, xi, 0.0, np.zeros(3), 0.0)
+    assert plan.steps[0, 0] > 0.03                       # steps forward to catch the DCM
+    assert abs(plan.steps[0, 0]) <= PlannerConfig().step_length_max_m + 1e-6
+
+
+# ------------------------------------------------------------------ whole-body QP
+@pytest.fixture(scope="module")
+def recorded(bruce):
+    """States of a short run (stand, weight shift, four steps in place) and the controller's tasks."""
+    m = torque_actuated(bruce.model)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    ctl = Controller(ControllerConfig()).reset(m, d)
+    states = []
+    for k in range(int(2.0 / m.opt.timestep)):
+        d.ctrl[:] = ctl.control(m, d, (0.0, 0.0, 0.0))
+        if k % 20 == 0:
+            states.append((d.qpos.copy(), d.qvel.copy(), ctl.last["tasks"]))
+        mujoco.mj_step(m, d)
+    assert ctl.steps_taken >= 3 and d.qpos[2] > 0.3
+    return m, ctl, states
+
+
+@pytest.mark.parametrize("u_scale", [1.0, 0.35])
+def test_wbc_solution_satisfies_friction_cones_and_torque_limits(recorded, u_scale):
+    m, ctl, states = recorded
+    d = mujoco.MjData(m)
+    idx = RobotIndex.from_model(m)
+    u_max = m.actuator_forcerange[idx.actuators, 1] * u_scale   # 0.35: the limits bind (2.8 N m BEARs)
+    cfg = WbcConfig()
+    qp = WholeBodyQP(idx.n_red, idx.act_red, u_max, cfg)
+    binding = 0
+    for qpos, qvel, tasks in states:
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        mujoco.mj_forward(m, d)
+        rs = reduced_state(m, d, idx)
+        T = torque_matrix(ctl.kin, d.qpos, idx.qposadr)
+        sol = qp.solve(rs, tasks, T)
+        tol = 1e-4
+        for s in SIDES:
+            for p in POINTS:
+                f = sol.forces[force_slice(s, p)]
+                if tasks.stance[s]:
+                    assert -tol <= f[2] <= 100.0 + tol
+                    assert np.hypot(f[0], f[1]) <= 0.5 * f[2] + tol      # friction 0.5 (stock)
+                else:
+                    assert np.all(np.abs(f) <= tol)
+        u = sol.u
+        assert np.all(np.abs(u) <= u_max + 1e-3)
+        binding += int(np.any(np.abs(u) > u_max - 1e-2))
+        # Newton-Euler of the base: the QP's accelerations and forces obey the unactuated dynamics
+        Jc = np.vstack([rs.J_point[s][p] for s in SIDES for p in POINTS])
+        np.testing.assert_allclose(rs.M[:6] @ sol.qdd + rs.h[:6], Jc[:, :6].T @ sol.forces, atol=1e-3)
+    if u_scale < 1.0:
+        assert binding > 0   # the tightened limits were actually active somewhere
+
+
+# ------------------------------------------------------------------ closed loop
+def test_walks_in_place_for_three_seconds(bruce):
+    m = torque_actuated(bruce.model)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    ctl = Controller(dataclasses.replace(ControllerConfig())).reset(m, d)
+    for _ in range(int(3.0 / m.opt.timestep)):
+        d.ctrl[:] = ctl.control(m, d, (0.0, 0.0, 0.0))
+        mujoco.mj_step(m, d)
+    assert d.qpos[2] > 0.33                 # base still up (0.377 m at home)
+    assert ctl.steps_taken >= 6             # it stepped (0.24 s steps after 1 s of standing/shift)
+    assert np.linalg.norm(d.qpos[:2]) < 0.3

@@ -1,0 +1,178 @@
+"""Curriculum training: short runs on the CPU engines, checkpoints, kill -9 and resume, warm starts,
+bad checkpoints and settings. Tiny networks and batches: the point is the machinery, not learning."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import flax.serialization
+import jax
+import numpy as np
+import pytest
+
+from bruce_rl.files import UserError
+from bruce_rl.training import checkpoint
+from bruce_rl.training.config import TrainConfig, apply_overrides, env_config, from_dict
+from bruce_rl.training.run import _build_env, train
+
+TINY = ["ppo.num_envs=8", "ppo.unroll_length=10", "ppo.batch_size=8", "ppo.num_minibatches=2",
+        "ppo.num_updates_per_batch=2", "ppo.policy_hidden=[16, 16]", "ppo.value_hidden=[16, 16]",
+        "env.episode_steps=40", "eval_episodes=4", "video_seconds=0", "checkpoint_every_s=0"]
+ITER = 8 * 2 * 10  # env steps per iteration of TINY
+
+
+def tiny(*more: str) -> TrainConfig:
+    return apply_overrides(TrainConfig(), TINY + list(more))
+
+
+def _adam_count(state) -> int:
+    return int(np.asarray(state.optimizer_state[1][0].count))
+
+
+def _leaves(tree):
+    return jax.tree_util.tree_leaves(jax.device_get(tree))
+
+
+def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path):
+    """kill -9 mid-run, then --resume: the next iteration starts from exactly the checkpoint."""
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "bruce_rl.cli.main", "train", "--stage", "stand", "--run-dir", str(run)]
+    for s in TINY + ["stand.max_steps=1000000", "stand.min_steps=1000000"]:
+        cmd += ["--set", s]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    ckpts = run / "stand" / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if len(list(ckpts.glob("step_*.json"))) >= 2:
+            break
+        time.sleep(0.5)
+    assert proc.poll() is None, proc.stderr.read()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+    last = checkpoint.latest(ckpts)
+    cfg = from_dict(TrainConfig, json.loads((run / "config.json").read_text()))  # what the run trains with
+    assert cfg.ppo.num_envs == 8 and cfg.stages == ("stand",)
+    env = _build_env(cfg, "stand")
+    from bruce_rl.training.ppo import Learner
+
+    learner = Learner(env, cfg.ppo)
+    state, meta = checkpoint.load(last, learner.init(0))            # a valid checkpoint survived the kill
+    steps = int(state.env_steps)
+    assert steps > 0 and steps % ITER == 0 and meta["stage"] == "stand" and meta["git"]
+
+    # what one more iteration from that checkpoint gives, computed here ...
+    expected, _, _ = learner.iteration(learner.replicate(state),
+                                       learner.reset_envs(jax.random.PRNGKey(cfg.ppo.seed + steps)))
+    # ... and what the resumed run computes
+    train(cfg, run, resume=True, steps=1, say=lambda _m: None)
+    resumed, _ = checkpoint.load(checkpoint.latest(ckpts), learner.init(0))
+    assert int(resumed.env_steps) == steps + ITER
+    assert _adam_count(resumed) == _adam_count(state) + 2 * 2          # the optimiser continued, not restarted
+    for a, b in zip(_leaves(learner.unreplicate(expected)), _leaves(resumed)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_path):
+    run = tmp_path / "run"
+    cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={2 * ITER}",
+               "stand.min_steps=0", "kicks.min_steps=0", "eval_episodes=2", "video_seconds=0.1")
+    logs = []
+    result = train(cfg, run, say=logs.append)
+    assert [result["stages"][s]["status"] for s in ("stand", "kicks")] == ["done", "done"]
+    assert "step budget" in result["stages"]["stand"]["reason"]
+    assert any("warm start from stand" in m for m in logs)
+    template = _template(cfg)
+    stand, _ = checkpoint.load(checkpoint.latest(run / "stand" / "checkpoints"), template)
+    kicks, _ = checkpoint.load(checkpoint.latest(run / "kicks" / "checkpoints"), template)
+    # kicks continued stand's Adam (2 iterations x 2 epochs x 2 minibatches on top of stand's 4)
+    assert _adam_count(stand) == 4 and _adam_count(kicks) == 4 + 8
+    # and its normaliser: it has seen stand's samples too
+    count = lambda s: int(np.asarray(s.normalizer_params.count.lo))  # noqa: E731 (a UInt64)
+    assert count(kicks) > count(stand) > 0
+    for stage in ("stand", "kicks"):
+        d = run / stage
+        rows = (d / "metrics.csv").read_text().splitlines()
+        assert len(rows) == 1 + result["stages"][stage]["steps"] // ITER
+        assert "reward/feet_phase" in rows[0] and "diverged_total" in rows[0] and "steps_per_s" in rows[0]
+        assert (d / "curves.png").stat().st_size > 1000
+        assert (d / "policy" / "policy.json").is_file()
+        ev = result["stages"][stage]["eval"]
+        assert ev["policy"]["episodes"] == 2 and 0.0 <= ev["zero_action"]["survival"] <= 1.0
+    assert (run / "kicks" / "video.mp4").stat().st_size > 1000
+    assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
+    meta = json.loads((run / "kicks" / "policy" / "policy.json").read_text())
+    assert meta["provenance"]["stage_steps"] == 2 * ITER and meta["actuators"][0] == "hip_yaw_r"
+
+
+def test_short_run_on_mjx_writes_a_valid_checkpoint(tmp_path):
+    cfg = tiny("engine=mjx", f"stand.max_steps={ITER}", "stand.min_steps=0", "eval_episodes=0",
+               "ppo.num_envs=4", "ppo.batch_size=4", "ppo.unroll_length=5")
+    result = train(cfg, tmp_path / "run", say=lambda _m: None)
+    assert result["stages"]["stand"]["status"] == "done"
+    state, meta = checkpoint.load(checkpoint.latest(tmp_path / "run" / "stand" / "checkpoints"), _template(cfg))
+    assert meta["engine"] == "mjx" and int(state.env_steps) == 4 * 2 * 5
+    assert all(np.all(np.isfinite(x)) for x in _leaves(state.params))
+
+
+def _template(cfg):
+    from bruce_rl.training.ppo import Learner
+
+    return Learner(_build_env(cfg, "stand"), cfg.ppo).init(0)
+
+
+def test_corrupt_or_mismatched_checkpoints_are_refused_clearly(tmp_path):
+    cfg = tiny()
+    template = _template(cfg)
+    path = checkpoint.save(tmp_path, template, {"stage": "stand"})
+    # corrupt: one byte changed
+    blob = bytearray(path.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / path.name).write_bytes(bytes(blob))
+    (bad / path.with_suffix(".json").name).write_text(path.with_suffix(".json").read_text())
+    with pytest.raises(UserError, match="corrupt"):
+        checkpoint.load(bad / path.name, template)
+    # mismatched: a checkpoint of another network size
+    other = _template(tiny("ppo.policy_hidden=[32, 16]"))
+    with pytest.raises(UserError, match=r"does not match this configuration.*shape"):
+        checkpoint.load(path, other)
+    # missing, and metadata that is not JSON
+    with pytest.raises(UserError, match="not found"):
+        checkpoint.load(tmp_path / "nothing.msgpack", template)
+    path.with_suffix(".json").write_text("{not json")
+    with pytest.raises(UserError, match="not valid JSON"):
+        checkpoint.load(path, template)
+    # the round trip itself restores every array
+    good = checkpoint.save(tmp_path / "ok", template, {})
+    restored, _ = checkpoint.load(good, template)
+    assert flax.serialization.to_bytes(jax.device_get(restored)) == flax.serialization.to_bytes(jax.device_get(template))
+
+
+def test_settings_are_checked():
+    with pytest.raises(UserError, match="unknown setting 'ppo.learnin_rate'"):
+        apply_overrides(TrainConfig(), ["ppo.learnin_rate=1"])
+    with pytest.raises(UserError, match="multiple of ppo.num_envs"):
+        apply_overrides(TrainConfig(), ["ppo.num_envs=100"])
+    with pytest.raises(UserError, match="unknown environment setting env.action_scal"):
+        env_config(apply_overrides(TrainConfig(), ["env.action_scal=0.3"]), "stand")
+    cfg = apply_overrides(TrainConfig(), ["env.randomization.com_offset_m=0.01", "kicks.max_steps=2e6"])
+    assert env_config(cfg, "kicks").randomization.com_offset_m == 0.01 and cfg.kicks.max_steps == 2e6
+
+
+def test_cli_refuses_a_second_run_in_the_same_folder_and_resume_without_a_run(tmp_path):
+    from bruce_rl.cli.main import main
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text("{}")
+    assert main(["train", "--run-dir", str(tmp_path / "run"), "--steps", "1"]) == 2
+    assert main(["train", "--run-dir", str(tmp_path / "none"), "--resume"]) == 2
+    assert main(["train", "--stage", "jump", "--run-dir", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
