@@ -31,7 +31,8 @@ def tiny(*more: str) -> TrainConfig:
 
 
 def _adam_count(state) -> int:
-    return int(np.asarray(state.optimizer_state[1][0].count))
+    """Adam's step count inside chain(clip, inject_hyperparams(adam))."""
+    return int(np.asarray(state.optimizer_state[1].inner_state[0].count))
 
 
 def _leaves(tree):

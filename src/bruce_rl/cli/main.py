@@ -163,7 +163,7 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
 
 
 def cmd_play(args: argparse.Namespace) -> int:
-    if args.output is not None or not os.environ.get("DISPLAY"):
+    if args.output is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must be set before mujoco is imported
     from bruce_rl.env import play
 
@@ -193,8 +193,6 @@ def cmd_play(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    if not os.environ.get("DISPLAY"):
-        os.environ.setdefault("MUJOCO_GL", "egl")  # end-of-stage videos render offscreen
     from bruce_rl.env.config import STAGES
     from bruce_rl.training import config as tconfig
     from bruce_rl.training.run import copy_policy, train
@@ -210,7 +208,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         settings.append("stages=" + json.dumps(stages))
     if args.engine:
         settings.append(f"engine={args.engine}")
-    if args.resume and (args.config or args.set):
+    if args.init_from:
+        settings.append("init_from=" + json.dumps(str(args.init_from)))
+    if args.resume and (args.config or args.set or args.init_from):
         raise UserError("--resume continues a run with the configuration it was started with: drop --config/--set")
     cfg = tconfig.load(args.config, settings)
     run_dir = Path(args.run_dir)
@@ -295,11 +295,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a setting, e.g. ppo.learning_rate=1e-4, kicks.max_steps=2e6, env.action_scale=0.3")
     p.add_argument("--export", help="copy the last finished stage's policy to this folder (e.g. policies/walk)")
+    p.add_argument("--init-from", help="warm-start the first stage from this checkpoint (a step_*.msgpack, a "
+                                       "checkpoints folder or a stage folder of another run)")
     p.set_defaults(func=cmd_train)
 
-    from bruce_rl.control.cli import add_cli
+    from bruce_rl.control.cli import add_cli as add_mpc_cli
+    from bruce_rl.deploy.cli import add_bench_cli, add_cli as add_deploy_cli
 
-    add_cli(groups)
+    add_mpc_cli(groups)
+    add_deploy_cli(groups)
 
     bench = groups.add_parser("bench", help="benchmarks: commands that print numbers")
     bsub = bench.add_subparsers(dest="command", required=True)
@@ -337,10 +341,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench_env)
+    add_bench_cli(bsub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    if not os.environ.get("DISPLAY"):
+        # Offscreen rendering (videos) on a headless machine; must be set before mujoco is imported.
+        os.environ.setdefault("MUJOCO_GL", "egl")
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

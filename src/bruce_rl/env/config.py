@@ -23,7 +23,10 @@ class Randomization:
     foot_contact_offset_m: tuple[float, float, float] = (0.006, 0.003, 0.003)  # [P] (±x, ±y, ±z)
     com_offset_m: float = 0.015                   # [P] COM translation ±0.015 m (xyz)
     backlash_deg: tuple[float, float] = (0.0, 1.0)  # ASSUMED: play of each mechanism per episode
-    constraint_timeconst_scale: tuple[float, float] = (1.0, 2.0)  # ASSUMED: constraint stiffness
+    # ASSUMED: constraint stiffness (solref time constant; 1 = 2 dt, MuJoCo's stiffest stable).
+    # The backlash play grows with its square (mechanisms/backlash.py), so the range is kept narrow:
+    # (1, 2) let 1 deg become 4 and was the main cause of falls of the zero action (corr. +0.47).
+    constraint_timeconst_scale: tuple[float, float] = (1.0, 1.25)
     terrain_height_m: tuple[float, float] = (0.0, 0.02)  # [P] height map Δh in [0, 0.02] m
     terrain_shift_m: float = 2.0                  # ASSUMED: patch of the 8 m x 8 m field, ±x, ±y
 

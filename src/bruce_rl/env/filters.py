@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as np
-from scipy import signal
+
+from bruce_rl.env.observation import _xp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,30 +31,43 @@ class Butterworth:
             raise ValueError(f"Butterworth cutoff must be in (0, {0.5 * rate_hz}) Hz (below Nyquist), got {cutoff_hz}")
         if order != 2:
             raise ValueError(f"only the paper's second-order filter is implemented, got order {order}")
+        from scipy import signal
+
         b, a = signal.butter(order, cutoff_hz, btype="low", fs=rate_hz)
         return cls(tuple(float(x) for x in b), tuple(float(x) for x in a))
 
-    def init(self, x0) -> jnp.ndarray:
-        """Filter state ``[2, ...]`` at rest on the constant input ``x0`` (no start-up transient)."""
-        zi = signal.lfilter_zi(np.array(self.b), np.array(self.a))
-        x0 = jnp.asarray(x0)
-        return jnp.stack([zi[0] * x0, zi[1] * x0])
+    def init(self, x0, xp=None):
+        """Filter state ``[2, ...]`` at rest on the constant input ``x0`` (no start-up transient).
 
-    def step(self, state: jnp.ndarray, x: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        ``xp``: the array module (default ``jax.numpy``; ``numpy`` in the deployment runtime)."""
+        xp = _xp(xp)
+        # The recursion at rest on x = 1 with unit DC gain (y = 1): z2 = b2 - a2, z1 = b1 - a1 + z2
+        # (scipy.signal.lfilter_zi's values, by hand so the runtime needs no scipy).
+        _, b1, b2 = self.b
+        _, a1, a2 = self.a
+        z2 = b2 - a2
+        z1 = b1 - a1 + z2
+        zi = np.array([z1, z2])
+        x0 = xp.asarray(x0)
+        return xp.stack([zi[0] * x0, zi[1] * x0])
+
+    def step(self, state, x, xp=None):
         """One sample: ``(state, x) -> (state', y)`` (scipy.signal.lfilter's recursion, a[0] = 1)."""
+        xp = _xp(xp)
         b0, b1, b2 = self.b
         _, a1, a2 = self.a
         y = b0 * x + state[0]
         z1 = b1 * x - a1 * y + state[1]
         z2 = b2 * x - a2 * y
-        return jnp.stack([z1, z2]), y
+        return xp.stack([z1, z2]), y
 
 
-def deadband(previous: jnp.ndarray, x: jnp.ndarray, width: float) -> jnp.ndarray:
+def deadband(previous, x, width: float, xp=None):
     """Play operator: the output follows the input only once it moves more than ``width`` away.
 
     ``y_t = y_{t-1}`` while ``|x_t - y_{t-1}| <= width``, else ``x_t - sign(x_t - y_{t-1}) width``:
     small jitter is suppressed without the jumps of a plain threshold. ``width = 0`` is identity.
     """
+    xp = _xp(xp)
     d = x - previous
-    return jnp.where(jnp.abs(d) <= width, previous, x - jnp.sign(d) * width)
+    return xp.where(xp.abs(d) <= width, previous, x - xp.sign(d) * width)

@@ -9,7 +9,6 @@ JAX), so both compute exactly the same thing.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
 #: Layout of one observation frame: name -> size.
@@ -19,18 +18,30 @@ FRAME_SIZE = sum(n for _, n in LAYOUT)
 SENSOR_MASK = np.concatenate([np.ones(4), np.zeros(3), np.ones(16), np.zeros(16)]).astype(np.float32)
 
 
-def projected_gravity(quat_wxyz, xp=jnp):
+def _xp(xp):
+    """``xp`` or, by default, ``jax.numpy`` (imported only then: the deployment runtime has no JAX)."""
+    if xp is not None:
+        return xp
+    import jax.numpy as jnp
+
+    return jnp
+
+
+def projected_gravity(quat_wxyz, xp=None):
     """Gravity direction in the IMU frame, ``R^T (0, 0, -1) = -(third row of R)``, from a unit quaternion."""
+    xp = _xp(xp)
     w, x, y, z = quat_wxyz[..., 0], quat_wxyz[..., 1], quat_wxyz[..., 2], quat_wxyz[..., 3]
     return -xp.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
 
 
-def frame(gyro, quat_wxyz, command, q_motor, q_nom, last_action, xp=jnp):
+def frame(gyro, quat_wxyz, command, q_motor, q_nom, last_action, xp=None):
     """One observation frame ``o_t`` (``[FRAME_SIZE]``)."""
+    xp = _xp(xp)
     return xp.concatenate([gyro[..., 2:3], projected_gravity(quat_wxyz, xp), command, q_motor - q_nom, last_action],
                           axis=-1)
 
 
-def push_history(history, new_frame, xp=jnp):
+def push_history(history, new_frame, xp=None):
     """``[H, FRAME_SIZE]`` history with ``new_frame`` first: the stacked ``O_t``, newest first."""
+    xp = _xp(xp)
     return xp.concatenate([new_frame[None], history[:-1]], axis=0)

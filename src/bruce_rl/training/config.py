@@ -26,7 +26,11 @@ class PPOConfig:
     batch_size: int = 128            # sequences of unroll_length per minibatch
     num_minibatches: int = 4         # env steps per iteration: batch_size * num_minibatches * unroll_length
     num_updates_per_batch: int = 4   # epochs over each batch
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4      # the first one: ADAPTIVE_KL then adapts it
+    learning_rate_schedule: str = "ADAPTIVE_KL"  # Brax's LRSchedule: NONE | ADAPTIVE_KL
+    desired_kl: float = 0.01         # rsl_rl / legged_gym's value
+    min_learning_rate: float = 1e-5
+    max_learning_rate: float = 1e-2
     entropy_cost: float = 0.0        # exploration comes from the learned std alone (see below)
     discounting: float = 0.99        # a 2 s horizon at 50 Hz: a fall is seen coming
     gae_lambda: float = 0.95
@@ -49,6 +53,8 @@ class PPOConfig:
         if seqs % self.num_envs:
             raise ValueError(f"ppo.batch_size x ppo.num_minibatches ({seqs}) must be a multiple of ppo.num_envs "
                              f"({self.num_envs}): each iteration rolls out every environment the same number of times")
+        if self.learning_rate_schedule not in ("NONE", "ADAPTIVE_KL"):
+            raise ValueError(f"ppo.learning_rate_schedule must be NONE or ADAPTIVE_KL, got {self.learning_rate_schedule!r}")
         if self.distribution not in ("normal", "tanh_normal"):
             raise ValueError(f"ppo.distribution must be normal or tanh_normal, got {self.distribution!r}")
         for name in ("num_envs", "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch"):
@@ -92,6 +98,7 @@ class TrainConfig:
     eval_episodes: int = 100             # end-of-stage evaluation in MuJoCo C (20 s each)
     video_seconds: float = 10.0          # end-of-stage MP4 (0: none)
     env: dict = dataclasses.field(default_factory=dict)  # overrides of every stage's EnvConfig, "a.b": value
+    init_from: str | None = None         # warm-start the first stage from this checkpoint (file or folder)
 
     def __post_init__(self) -> None:
         bad = [s for s in self.stages if s not in STAGES]

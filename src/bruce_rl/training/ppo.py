@@ -5,7 +5,8 @@ optimiser state (brax issue #655), cannot stop on wall time and hands back no st
 from. So the loop is ours and every piece of the algorithm is Brax's: the networks
 (``ppo_networks.make_ppo_networks``, asymmetric: the policy reads ``state``, the critic
 ``privileged_state``), the clipped-surrogate loss with GAE (``ppo_losses.compute_ppo_loss``), the
-gradient step (``gradients.gradient_update_fn``), the rollout (``acting.generate_unroll``) and
+gradients (``gradients.loss_and_pgrad``), the adaptive-KL learning rate
+(``ppo.optimizer.adaptive_kl_learning_rate``), the rollout (``acting.generate_unroll``) and
 the observation normaliser (``running_statistics``). ``Learner.iteration`` is one Brax training
 step (rollout, normaliser update, ``num_updates_per_batch`` epochs of minibatch SGD), pmapped
 over the local devices like Brax's (``jax.distributed.initialize()`` before building the
@@ -27,6 +28,7 @@ from brax.training.acme import specs
 from brax.training.acme import running_statistics
 from brax.training.agents.ppo import losses as ppo_losses
 from brax.training.agents.ppo import networks as ppo_networks
+from brax.training.agents.ppo import optimizer as ppo_optimizer
 
 from bruce_rl.env.locomotion import LocomotionEnv
 from bruce_rl.training.config import PPOConfig
@@ -101,7 +103,10 @@ def fresh_policy_tree(network, obs_size: int, privileged_size: int) -> dict:
 
 
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.learning_rate))
+    # inject_hyperparams keeps the learning rate in the optimiser state, where Brax's adaptive-KL
+    # schedule changes it (and a checkpoint keeps it)
+    adam = optax.inject_hyperparams(optax.adam)(learning_rate=cfg.learning_rate)
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
 
 
 class Learner:
@@ -119,7 +124,7 @@ class Learner:
             ppo_losses.compute_ppo_loss, ppo_network=self.network, entropy_cost=cfg.entropy_cost,
             discounting=cfg.discounting, reward_scaling=cfg.reward_scaling, gae_lambda=cfg.gae_lambda,
             clipping_epsilon=cfg.clipping_epsilon, normalize_advantage=True)
-        self._update = gradients.gradient_update_fn(loss_fn, self.optimizer, pmap_axis_name=AXIS, has_aux=True)
+        self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         self._pmapped = jax.pmap(self._iteration, axis_name=AXIS, donate_argnums=(0, 1))
         self._reset = jax.pmap(self.benv.reset, axis_name=AXIS)
         self._place = jax.pmap(lambda tree: tree, axis_name=AXIS)
@@ -169,9 +174,18 @@ class Learner:
         def minibatch(carry, batch):
             optimizer_state, params, key = carry
             key, key_loss = jax.random.split(key)
-            (_, metrics), params, optimizer_state = self._update(params, normalizer_params, batch, key_loss,
-                                                                 optimizer_state=optimizer_state)
-            return (optimizer_state, params, key), metrics
+            (_, metrics), grads = self._loss_and_grad(params, normalizer_params, batch, key_loss)
+            if self.cfg.learning_rate_schedule == "ADAPTIVE_KL":
+                # Brax's schedule (as rsl_rl's): divide the rate by 1.5 when the update moved the
+                # policy by more than twice the desired KL, multiply when by less than half
+                optimizer_state, lr = ppo_optimizer.adaptive_kl_learning_rate(
+                    optimizer_state, jax.lax.pmean(metrics["kl_mean"], AXIS), self.cfg.desired_kl,
+                    min_learning_rate=self.cfg.min_learning_rate, max_learning_rate=self.cfg.max_learning_rate)
+            else:
+                lr = optimizer_state[-1].hyperparams["learning_rate"]
+            metrics["learning_rate"] = lr
+            updates, optimizer_state = self.optimizer.update(grads, optimizer_state)
+            return (optimizer_state, optax.apply_updates(params, updates), key), metrics
 
         (optimizer_state, params, _), metrics = jax.lax.scan(
             minibatch, (optimizer_state, params, key_grad), jax.tree_util.tree_map(shuffle, data), length=mb)
@@ -194,12 +208,17 @@ class Learner:
         # [rollouts, T, envs, ...] -> [rollouts * envs, T, ...]
         data = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1, cfg.unroll_length) + x.shape[3:]),
                                       data)
+        # With the adaptive-KL schedule the normaliser is updated after SGD (as in Brax), so the KL
+        # compares the policy before and after the update on the same normalised inputs.
+        adaptive = cfg.learning_rate_schedule == "ADAPTIVE_KL"
         normalizer = ts.normalizer_params
-        if cfg.normalize_observations:
+        if cfg.normalize_observations and not adaptive:
             normalizer = running_statistics.update(normalizer, data.observation, pmap_axis_name=AXIS)
         (optimizer_state, params, _), loss = jax.lax.scan(
             functools.partial(self._sgd_epoch, data=data, normalizer_params=normalizer),
             (ts.optimizer_state, ts.params, key_sgd), (), length=cfg.num_updates_per_batch)
+        if cfg.normalize_observations and adaptive:
+            normalizer = running_statistics.update(normalizer, data.observation, pmap_axis_name=AXIS)
 
         m = data.extras["state_extras"]["metrics"]
         ended = jax.lax.psum(jnp.sum(data.discount == 0.0), AXIS)

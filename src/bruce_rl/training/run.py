@@ -81,11 +81,21 @@ def open_run(run_dir: Path, cfg: TrainConfig, resume: bool) -> TrainConfig:
     return cfg
 
 
-def _build_env(cfg: TrainConfig, stage: str, engine: str | None = None):
+def _build_env(cfg: TrainConfig, stage: str, engine: str | None = None, run_dir: Path | None = None):
+    """The stage's environment. In a run folder its EnvConfig is frozen at the stage's start
+    (``<stage>/env.json``), so a resumed run trains on the same task even if the defaults change."""
+    from bruce_rl.env.config import EnvConfig
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.model import BuildOptions, build
 
-    ecfg = env_config(cfg, stage)
+    snapshot = run_dir / stage / "env.json" if run_dir is not None else None
+    if snapshot is not None and snapshot.is_file():
+        ecfg = from_dict(EnvConfig, json.loads(snapshot.read_text()), "env.")
+    else:
+        ecfg = env_config(cfg, stage)
+        if snapshot is not None:
+            snapshot.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(snapshot, json.dumps(to_dict(ecfg), indent=1))
     bm = build(BuildOptions(terrain=ecfg.terrain))
     return LocomotionEnv(bm, ecfg, engine=engine or cfg.engine)
 
@@ -198,7 +208,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     stage_dir = run_dir / stage
     ckpt_dir = stage_dir / "checkpoints"
     stage_dir.mkdir(parents=True, exist_ok=True)
-    env = _build_env(cfg, stage)
+    env = _build_env(cfg, stage, run_dir=run_dir)
     learner = Learner(env, cfg.ppo)
     ts = learner.init(cfg.ppo.seed)
     own = checkpoint.latest(ckpt_dir)
@@ -212,6 +222,16 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
         ts, _ = checkpoint.load(prev, ts)
         ts = ts.replace(env_steps=np.zeros((), np.int32))  # the stage's own count starts at 0
         say(f"[{stage}] warm start from {previous} ({prev.name}): parameters, value, normaliser, optimiser state")
+    elif cfg.init_from:
+        src = Path(cfg.init_from)
+        for folder in (src, src / "checkpoints"):
+            if folder.is_dir() and checkpoint.latest(folder) is not None:
+                src = checkpoint.latest(folder)
+                break
+        ts, _ = checkpoint.load(src, ts)
+        ts = ts.replace(env_steps=np.zeros((), np.int32))
+        previous = str(src)
+        say(f"[{stage}] warm start from {src}: parameters, value, normaliser, optimiser state")
     rec.update(status="running", warm_start=previous)
     progress.save()
 
@@ -282,7 +302,8 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     rec.update(status="done", steps=steps, wall_s=wall, reason=reason,
                steps_per_s=steps / max(wall, 1e-9))
     progress.save()
-    _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env if cfg.engine == "mujoco" else None)
+    _end_of_stage(cfg, stage, stage_dir, rec, progress, say,
+                  env if cfg.engine == "mujoco" else _build_env(cfg, stage, "mujoco", run_dir))
     return True
 
 
@@ -310,7 +331,7 @@ def _actuators():
     return ACTUATORS
 
 
-def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env=None) -> None:
+def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env) -> None:
     """Evaluation in MuJoCo C (policy and zero action under the stage's disturbances) and a video."""
     from bruce_rl.training import evaluate
     from bruce_rl.training.checkpoint import load_policy
@@ -318,7 +339,6 @@ def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env=None) -> None:
 
     network, params, _ = load_policy(stage_dir / "policy")
     policy = deterministic_policy(network, params)
-    env = env or _build_env(cfg, stage, engine="mujoco")
     if cfg.eval_episodes > 0:
         say(f"[{stage}] evaluating {cfg.eval_episodes} episodes of {env.cfg.episode_steps * env.cfg.control_dt_s:.0f} s "
             f"in MuJoCo C ...")

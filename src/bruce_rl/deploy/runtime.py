@@ -1,0 +1,141 @@
+"""The deployment runtime: raw sensor readings -> policy observation -> motor targets (§IV-B, §V-B).
+
+Per IMU sample (``imu_hz`` of the metadata, 500 Hz): the Madgwick filter integrates gyro and
+accelerometer. Per control tick (50 Hz): the observation frame is built by the environment's own
+builder (``bruce_rl.env.observation.frame`` with ``xp=np``, the Madgwick quaternion in place of
+the simulator's orientation), passed through the same Butterworth and deadband as in training
+(``bruce_rl.env.filters``, coefficients from the metadata) and pushed into the ``H``-frame
+history; the policy's action becomes ``q_nom + action_scale * clip(a, -1, 1)``, clipped to the
+servos' range and low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the
+robot brings itself (observation noise and delay, action delay) is not reproduced here.
+
+Only numpy and onnxruntime (through ``policy.py``) run here: no JAX, no MuJoCo.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from bruce_rl.deploy.madgwick import Madgwick
+from bruce_rl.deploy.policy import DeployConfig
+from bruce_rl.deploy.robot import RobotInterface, SensorReading
+from bruce_rl.env import filters, observation
+from bruce_rl.files import UserError
+
+
+class Controller:
+    """The state the runtime carries between ticks, as ``EnvState`` carries it in training."""
+
+    def __init__(self, policy: Callable[[np.ndarray], np.ndarray], config: DeployConfig, command=(0.0, 0.0, 0.0)):
+        self.policy, self.cfg = policy, config
+        self.command = np.asarray(command, np.float32)
+        self.madgwick = Madgwick(config.madgwick_beta)
+        self.action_lpf = filters.Butterworth(config.action_filter.b, config.action_filter.a)
+        self.obs_lpf = filters.Butterworth(config.obs_filter.b, config.obs_filter.a)
+        self.mask = observation.SENSOR_MASK
+        self.inference_s: list[float] = []
+
+    def reset(self, r: SensorReading) -> None:
+        """At rest: orientation from gravity, history filled with the first frame and the filters
+        at rest on it, targets at the nominal pose (as ``LocomotionEnv.reset``)."""
+        cfg = self.cfg
+        self.madgwick.reset(r.acc)
+        self.last_action = np.zeros(cfg.action_size, np.float32)
+        frame = self._raw_frame(r)
+        self.history = np.broadcast_to(frame, (cfg.history, cfg.frame_size)).copy()
+        self.last_frame = frame
+        self.obs_filter = self.obs_lpf.init(frame, xp=np)
+        self.action_filter = self.action_lpf.init(cfg.q_nom, xp=np)
+        self.last_target = cfg.q_nom.copy()
+
+    def imu_update(self, r: SensorReading, dt: float) -> None:
+        self.madgwick.update(r.gyro, r.acc, dt)
+
+    def _raw_frame(self, r: SensorReading) -> np.ndarray:
+        return observation.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
+                                 self.cfg.q_nom, self.last_action, xp=np).astype(np.float32)
+
+    def observe(self, r: SensorReading) -> np.ndarray:
+        """The policy input ``O_t`` (newest frame first), advancing the filters and the history."""
+        raw = self._raw_frame(r)
+        self.obs_filter, smooth = self.obs_lpf.step(self.obs_filter, raw, xp=np)
+        smooth = filters.deadband(self.last_frame, smooth, self.cfg.obs_filter.deadband, xp=np)
+        frame = (self.mask * smooth + (1 - self.mask) * raw).astype(np.float32)
+        self.last_frame = frame
+        self.history = observation.push_history(self.history, frame, xp=np)
+        return self.history.reshape(-1)
+
+    def act(self, action: np.ndarray, q_motor: np.ndarray) -> np.ndarray:
+        """Action -> motor targets, the pipeline of ``LocomotionEnv.step`` without the delay."""
+        cfg = self.cfg
+        a = np.clip(np.asarray(action, np.float32).reshape(-1), -1.0, 1.0)
+        base = {"position": cfg.q_nom, "residual": np.asarray(q_motor, np.float32),
+                "residual_previous": self.last_target}[cfg.action_space]
+        q = np.clip(base + cfg.action_scale * a, cfg.ctrl_lo, cfg.ctrl_hi)
+        self.action_filter, q = self.action_lpf.step(self.action_filter, q, xp=np)
+        q = filters.deadband(self.last_target, q, cfg.action_filter.deadband, xp=np)
+        self.last_action, self.last_target = a, q
+        return q
+
+    def control_step(self, r: SensorReading) -> np.ndarray:
+        obs = self.observe(r)
+        t0 = time.perf_counter()
+        action = self.policy(obs)
+        self.inference_s.append(time.perf_counter() - t0)
+        return self.act(action, r.q_motor)
+
+
+@dataclasses.dataclass
+class RunLog:
+    ticks: int = 0                 # control steps done
+    overruns: int = 0              # control ticks missed because a step took longer than its period
+    imu_samples: int = 0
+    stopped_early: bool = False
+    seconds: float = 0.0
+
+
+def run(robot: RobotInterface, controller: Controller, seconds: float,
+        stop: Callable[[], bool] | None = None, on_tick: Callable[[SensorReading, np.ndarray], None] | None = None
+        ) -> RunLog:
+    """Drive ``robot`` for ``seconds``: the IMU filter at ``imu_hz``, the policy every ``control_dt_s``.
+
+    ``stop`` is polled after every sample (a fall detector, an e-stop); ``on_tick`` sees each
+    control step's reading and targets.
+    """
+    cfg = controller.cfg
+    if tuple(robot.actuators) != tuple(cfg.actuators):
+        raise UserError(f"the robot's motors {list(robot.actuators)} are not the policy's {list(cfg.actuators)} "
+                        f"(same names, same order): fix the driver's actuator order")
+    imu_dt, ctrl_dt = 1.0 / cfg.imu_rate_hz, cfg.control_dt_s
+    eps = 1e-6
+    log = RunLog()
+    r = robot.read()
+    controller.reset(r)
+    t0 = t_prev = r.time_s
+    next_control = t0
+    while r.time_s - t0 < seconds - eps:
+        if r.time_s > t_prev:
+            controller.imu_update(r, r.time_s - t_prev)
+            log.imu_samples += 1
+        t_prev = r.time_s
+        if r.time_s >= next_control - eps:
+            targets = controller.control_step(r)
+            robot.send(targets)
+            log.ticks += 1
+            if on_tick is not None:
+                on_tick(r, targets)
+            next_control += ctrl_dt
+            while robot.time() >= next_control + eps:   # too slow for a tick: skip it, do not catch up
+                next_control += ctrl_dt
+                log.overruns += 1
+        if stop is not None and stop():
+            log.stopped_early = True
+            break
+        robot.sleep_until(min(t_prev + imu_dt, next_control))
+        r = robot.read()
+    log.seconds = r.time_s - t0
+    return log
