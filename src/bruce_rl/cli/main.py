@@ -165,8 +165,22 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
 def cmd_play(args: argparse.Namespace) -> int:
     if args.output is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must be set before mujoco is imported
+    import numpy as np
+
     from bruce_rl.env import play
 
+    if args.controller == "mpc":
+        from bruce_rl.control.controller import ControllerConfig
+        from bruce_rl.control.sim import make_sim, run
+
+        print(f"running the model-based controller for {args.seconds} s at vx={args.vx} m/s ...", flush=True)
+        model, data = make_sim()
+        frames: list = []
+        res = run(args.seconds, (args.vx, 0.0, 0.0), ControllerConfig(), model=model, data=data, frames=frames)
+        print(f"{res.steps} steps, fell at {res.fell_at} s, {res.compute_ms_mean:.2f} ms per 2 ms step")
+        out = play.write_video(model, np.asarray(frames), args.output or "play.mp4")
+        print(f"wrote {out}")
+        return 0
     print(f"running the {args.policy} policy for {args.seconds} s ({args.stage or 'its'} stage, {args.engine} "
           f"engine) ...", flush=True)
     qpos, summary = play.rollout_qpos(args.policy, args.seconds, args.stage, args.engine, args.seed,
@@ -277,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="zero (hold the standing pose), random, or a trained policy folder (e.g. policies/walk)")
     p.add_argument("--stage", default=None, choices=["stand", "kicks", "terrain", "walk"],
                    help="disturbances of this stage (default: the policy's own, or stand)")
+    p.add_argument("--controller", default="policy", choices=["policy", "mpc"],
+                   help="mpc: film the model-based baseline (footstep QP + whole-body QP) instead")
+    p.add_argument("--vx", type=float, default=0.1, help="forward command of --controller mpc (m/s)")
     p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx", "warp"])
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=0)
@@ -301,9 +318,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     from bruce_rl.control.cli import add_cli as add_mpc_cli
     from bruce_rl.deploy.cli import add_bench_cli, add_cli as add_deploy_cli
+    from bruce_rl.evaluation.cli import add_cli as add_eval_cli
 
     add_mpc_cli(groups)
     add_deploy_cli(groups)
+    add_eval_cli(groups)
 
     bench = groups.add_parser("bench", help="benchmarks: commands that print numbers")
     bsub = bench.add_subparsers(dest="command", required=True)

@@ -35,7 +35,9 @@ def make_sim(options: BuildOptions | None = None, keyframe: str = "home") -> tup
 
 def run(seconds: float, command: Callable[[float], tuple[float, float, float]] | tuple = (0.0, 0.0, 0.0),
         config: ControllerConfig = ControllerConfig(), progress: bool = True, fall_height_m: float = 0.22,
-        model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> RunResult:
+        model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None,
+        frames: list | None = None) -> RunResult:
+    """Run the controller for ``seconds``; ``frames``: a list that receives qpos at 50 Hz (videos)."""
     if model is None:
         model, data = make_sim()
     cmd_fn = command if callable(command) else (lambda t, c=tuple(command): c)
@@ -55,6 +57,8 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
         if walk_start is None and ctl.phase == "walk":
             walk_start, x_walk0 = k, com_x[k]
         mujoco.mj_step(model, data)
+        if frames is not None and k % int(round(0.02 / dt)) == 0:
+            frames.append(data.qpos.copy())
         if data.qpos[2] < fall_height_m:
             fell = float(data.time)
             break

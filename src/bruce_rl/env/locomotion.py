@@ -30,6 +30,7 @@ see ``config.Randomization``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -409,6 +410,12 @@ class LocomotionEnv:
     @property
     def observation_size(self) -> int:
         return self.cfg.history * observation.FRAME_SIZE
+
+    @functools.cached_property
+    def batched(self):
+        """``(reset, step)`` jitted over a batch, compiled once per batch size and shared by every
+        caller (evaluation, videos): each new ``jax.jit`` of them would compile again."""
+        return jax.jit(jax.vmap(self.reset)), jax.jit(jax.vmap(self.step))
 
     @property
     def privileged_size(self) -> int:

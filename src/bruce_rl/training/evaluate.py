@@ -17,16 +17,23 @@ from bruce_rl.env.locomotion import LocomotionEnv
 
 
 def survival(env: LocomotionEnv, policy: Callable | None, episodes: int = 100, seed: int = 1234,
-             progress: Callable[[str], None] | None = None) -> dict:
-    """``policy``: batched ``obs -> action`` (None: the zero action, the servos holding the nominal pose)."""
+             progress: Callable[[str], None] | None = None, record_steps: int = 0) -> dict:
+    """``policy``: batched ``obs -> action`` (None: the zero action, the servos holding the nominal pose).
+
+    ``record_steps``: also return the first environment's qpos over that many control steps
+    (``"frames"``), for a video of the same rollout.
+    """
     cfg = env.cfg
-    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    reset, step = env.batched
     act = jax.jit(policy) if policy is not None else (lambda obs: jnp.zeros((obs.shape[0], env.action_size)))
     s = reset(jax.random.split(jax.random.PRNGKey(seed), episodes))
     fell_at = np.full(episodes, -1)
     t0 = time.time()
+    frames = []
     for i in range(cfg.episode_steps):
         s = step(s, act(s.obs))
+        if i < record_steps:
+            frames.append(np.asarray(s.physics.qpos[0], dtype=np.float64))
         fell = np.asarray(s.metrics["fell"]) > 0
         fell_at[(fell_at < 0) & fell] = i + 1
         if progress and (i + 1) % 250 == 0:
@@ -35,4 +42,4 @@ def survival(env: LocomotionEnv, policy: Callable | None, episodes: int = 100, s
     return {"episodes": episodes, "seconds": cfg.episode_steps * cfg.control_dt_s, "survival": float(ok.mean()),
             "falls": int((~ok).sum()),
             "mean_time_to_fall_s": float(fell_at[~ok].mean() * cfg.control_dt_s) if (~ok).any() else None,
-            "wall_s": time.time() - t0}
+            "wall_s": time.time() - t0, **({"frames": np.array(frames)} if record_steps else {})}

@@ -339,20 +339,23 @@ def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env) -> None:
 
     network, params, _ = load_policy(stage_dir / "policy")
     policy = deterministic_policy(network, params)
+    video_steps = min(int(round(cfg.video_seconds / env.cfg.control_dt_s)), env.cfg.episode_steps)
+    if cfg.eval_episodes <= 0 and video_steps <= 0:
+        return
+    n = max(cfg.eval_episodes, 1)
+    say(f"[{stage}] evaluating {n} episodes of {env.cfg.episode_steps * env.cfg.control_dt_s:.0f} s in MuJoCo C ...")
+    result = evaluate.survival(env, policy, n, progress=say, record_steps=video_steps)
+    frames = result.pop("frames", None)
     if cfg.eval_episodes > 0:
-        say(f"[{stage}] evaluating {cfg.eval_episodes} episodes of {env.cfg.episode_steps * env.cfg.control_dt_s:.0f} s "
-            f"in MuJoCo C ...")
-        rec["eval"] = {"policy": evaluate.survival(env, policy, cfg.eval_episodes, progress=say),
-                       "zero_action": evaluate.survival(env, None, cfg.eval_episodes, progress=say)}
+        rec["eval"] = {"policy": result, "zero_action": evaluate.survival(env, None, n, progress=say)}
         say(f"[{stage}] survival: policy {rec['eval']['policy']['survival']:.0%}, "
             f"zero action {rec['eval']['zero_action']['survival']:.0%}")
         progress.save()
-    if cfg.video_seconds > 0:
+    if frames is not None:
         try:
-            from bruce_rl.env.play import rollout_qpos, write_video
+            from bruce_rl.env.play import write_video
 
-            qpos, _ = rollout_qpos(stage_dir / "policy", cfg.video_seconds, progress=lambda _m: None, env=env)
-            write_video(env.model, qpos, stage_dir / "video.mp4")
+            write_video(env.model, frames, stage_dir / "video.mp4")  # the first evaluation episode
             say(f"[{stage}] video: {stage_dir / 'video.mp4'}")
         except Exception as e:  # a machine without an OpenGL context still trains
             say(f"[{stage}] no video ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa")

@@ -1,0 +1,5 @@
+import sys
+
+from bruce_rl.evaluation.cli import main
+
+sys.exit(main())

@@ -1,0 +1,69 @@
+"""``bruce-rl eval`` and ``bruce-rl report`` (``add_cli(subparsers)``; also ``python -m bruce_rl.evaluation``)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")   # videos render offscreen (before mujoco renders)
+    from bruce_rl.evaluation.suite import evaluate
+
+    only = tuple(args.only.split(",")) if args.only else None
+    from bruce_rl.evaluation.scenarios import SCENARIOS
+    from bruce_rl.files import UserError
+
+    if only and any(o not in SCENARIOS for o in only):
+        raise UserError(f"--only takes a comma list of {', '.join(SCENARIOS)}, got {args.only!r}")
+    evaluate(policy=args.policy, engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
+             controller=args.controller, engine_gap_engine=args.engine_gap, only=only or SCENARIOS,
+             videos=not args.no_video)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from bruce_rl.evaluation.report import write_report
+
+    path = write_report(Path(args.dir), Path(args.output) if args.output else None)
+    print(f"wrote {path}")
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="sim-to-sim evaluation suite of a policy (the paper's §V experiments)")
+    p.add_argument("--policy", default="zero", help="policy folder (policy.json + policy.msgpack) or 'zero'")
+    p.add_argument("--controller", default="rl", choices=["rl", "mpc"],
+                   help="rl: the policy; mpc: the model-based baseline through the same scenarios")
+    p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx"], help="physics engine (default MuJoCo C)")
+    p.add_argument("--engine-gap", default=None, choices=["mjx", "mujoco"],
+                   help="also run the training-floor scenarios on this engine and tabulate the differences "
+                        "(MJX compiles for minutes on a CPU)")
+    p.add_argument("--suite", default="paper", choices=["paper", "quick"])
+    p.add_argument("--episodes", type=int, default=None, help="episodes per scenario (paper 10, quick 1)")
+    p.add_argument("--only", default=None, help="comma list of scenarios: surfaces,push,one_leg,walking,sweep,robustness")
+    p.add_argument("--no-video", action="store_true")
+    p.add_argument("--out", default="eval", help="output folder (results.json, results.md, runs.csv, PNG, MP4)")
+    p.set_defaults(func=cmd_eval)
+    r = subparsers.add_parser("report", help="one self-contained HTML page of an evaluation or a training run")
+    r.add_argument("dir", help="an eval folder (results.json) or a run folder (runs/NAME)")
+    r.add_argument("--output", default=None, help="HTML file (default DIR/report.html)")
+    r.set_defaults(func=cmd_report)
+
+
+def main(argv=None) -> int:
+    import sys
+
+    from bruce_rl.files import UserError
+
+    parser = argparse.ArgumentParser(prog="python -m bruce_rl.evaluation")
+    add_cli(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2

@@ -1,0 +1,311 @@
+"""Runs the jobs of a suite and records their trajectories at the control rate (50 Hz).
+
+RL policies run through ``LocomotionEnv`` itself (one observation builder, with its latency,
+filters and noise, for training, evaluation and deployment): the jobs share one batch of
+"slots", each slot running its jobs one after the other, so the whole suite costs one compile of
+the batched step (~20 s here) however many scenarios it holds. Per job, on top of the env:
+
+* the command is written into ``EnvState.command`` before every step (the env would resample it);
+* pushes are added to the free joint's linear velocity after the step that ends at their time;
+* the floor's contact parameters are per slot, written into the MuJoCo C batch's per-simulation
+  model fields (``SurfaceEngine``; ``ModelFields`` has no geom friction);
+* nominal jobs replace the episode's randomisation with the nominal robot (``nominal_randomized``).
+
+The env is built with its kicks off (the randomised robustness jobs get the stage's kicks as
+explicit pushes, ``scenarios.training_kicks``) and an episode longer than any job (no timeout).
+
+The model-based baseline (``--controller mpc``) runs in a plain MuJoCo C loop at 500 Hz, sampled
+every 10 physics steps, with the same pushes, surfaces and fall test.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from bruce_rl.engines.base import MujocoEngine
+from bruce_rl.env import observation
+from bruce_rl.env.config import EnvConfig
+from bruce_rl.env.locomotion import LocomotionEnv, Randomized
+from bruce_rl.evaluation import metrics
+from bruce_rl.evaluation import surfaces as surf
+from bruce_rl.evaluation.scenarios import Job
+
+
+def say(message: str) -> None:
+    """Progress to the screen, flushed (the output is often a log file)."""
+    print(message, flush=True)
+
+
+@dataclasses.dataclass
+class Trajectory:
+    """One job's record: sample 0 is the start, sample k follows control step k (``t = k dt``)."""
+
+    job: Job
+    dt: float
+    qpos: np.ndarray             # [T, nq] (base position qpos[:3], quaternion qpos[3:7])
+    vel: np.ndarray              # [T, 6] free joint velocity after the step's push (world linear, local angular)
+    contact: np.ndarray          # [T, 2] touch sensor > 1 N, right, left
+    sensor_vel: np.ndarray       # [T, 3] MuJoCo's base_linvel sensor at the end of the step (before its push)
+    fell_at: float | None        # s; None: no fall within the job (or the controller's failure time)
+    engine: str = "mujoco"
+    failure: str | None = None   # what ended the run early besides a fall (the MPC's QP failing)
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.arange(len(self.qpos)) * self.dt
+
+
+class SurfaceEngine(MujocoEngine):
+    """MuJoCo C with per-simulation floor contact parameters (friction, solref, solimp, priority)."""
+
+    def set_surface(self, nsim: int, row: int, surface: surf.Surface) -> None:
+        b = self._batch(nsim)
+        g = surf.floor_id(self.model)
+        b.expand("geom_friction")[row, g] = surface.friction
+        b.expand("geom_solref")[row, g] = surface.solref
+        b.expand("geom_solimp")[row, g] = surface.solimp
+        b.expand("geom_priority")[row, g] = surface.priority
+
+
+def eval_config(cfg: EnvConfig, longest_steps: int) -> EnvConfig:
+    """The policy's config for evaluation: what reaches the observation (history, scales, filters,
+    noise, latency) unchanged; kicks off (jobs push explicitly), flat floor, no timeout."""
+    return dataclasses.replace(cfg, terrain="flat", episode_steps=longest_steps + 10,
+                               disturbances=dataclasses.replace(cfg.disturbances, kicks=False, small_kicks=False))
+
+
+def nominal_randomized(env: LocomotionEnv, like: Randomized) -> Randomized:
+    """The nominal robot: the model as built, no IMU tilt or displacement, an action delay of one
+    control step (20 ms, the middle of training's Uniform{0,1,2}; ASSUMED for the hardware)."""
+    delay = min(1, env.cfg.latency.max_action_delay_steps)
+    backlash = env.bm.options.backlash_deg
+    return Randomized(env.body_mass0, env.kp0, env.base_com0, env.foot_pos0,
+                      jnp.asarray(delay, like.action_delay.dtype), jnp.zeros(3), env.fields0.eq_solref,
+                      env.fields0.eq_solimp, jnp.asarray(float(np.mean(list(backlash.values()))) if backlash else 0.0),
+                      jnp.asarray(1.0), env.terrain_pos0, jnp.zeros(3))
+
+
+def _restart_one(env: LocomotionEnv, state, rnd: Randomized, command, key):
+    """``state`` (fresh from ``env.reset``) with randomisation ``rnd`` and ``command``: the reset's
+    observation, history, filter state and privileged observation rebuilt from them (as
+    ``LocomotionEnv.reset`` builds them; flat floor, at rest in the keyframe)."""
+    zeros = jnp.zeros(env.nu)
+    sd = state.physics.sensordata
+    frame = env._frame(sd, rnd, command, zeros, key)
+    history = jnp.broadcast_to(frame, (env.cfg.history, observation.FRAME_SIZE))
+    return dataclasses.replace(
+        state, randomized=rnd, command=command, obs=history.reshape(-1), history=history, last_frame=frame,
+        obs_filter=env.obs_lpf.init(frame),
+        privileged=env._privileged(sd, rnd, command, state.phase, state.contact, zeros))
+
+
+class Runner:
+    """The batched step and restart of ``nslots`` environments (compiled once)."""
+
+    def __init__(self, env: LocomotionEnv, policy: Callable | None, nslots: int):
+        self.env, self.n = env, nslots
+        self.dt = env.cfg.control_dt_s
+        sens = env._sens
+        touch = [sens[f"foot_touch_{s}"][0] for s in "rl"]
+        lv = sens["base_linvel"][0]
+        act = policy if policy is not None else (lambda obs: jnp.zeros((obs.shape[0], env.action_size)))
+
+        def step(state, command, dv):
+            state = dataclasses.replace(state, command=command)
+            state = jax.vmap(env.step)(state, act(state.obs))
+            qvel = state.physics.qvel.at[:, :2].add(dv)
+            state = dataclasses.replace(state, physics=dataclasses.replace(state.physics, qvel=qvel))
+            contact = state.physics.sensordata[:, jnp.asarray(touch)] > metrics.CONTACT_N
+            sensor_vel = state.physics.sensordata[:, lv:lv + 3]
+            return state, (state.physics.qpos, qvel[:, :6], contact, sensor_vel, state.metrics["fell"] > 0)
+
+        def restart(state, mask, keys, nominal, command):
+            fresh = jax.vmap(env.reset)(keys)
+            nom = nominal_randomized(env, jax.tree_util.tree_map(lambda x: x[0], fresh.randomized))
+            rnd = jax.tree_util.tree_map(
+                lambda r, n: jnp.where(nominal.reshape((-1,) + (1,) * (r.ndim - 1)), n[None], r), fresh.randomized, nom)
+            obs_keys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
+            fresh = jax.vmap(lambda s, r, c, k: _restart_one(env, s, r, c, k))(fresh, rnd, command, obs_keys)
+            return jax.tree_util.tree_map(
+                lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
+
+        self._step, self._restart = jax.jit(step), jax.jit(restart)
+        self._reset = jax.jit(jax.vmap(env.reset))
+        self.touch0 = np.asarray(env.sensordata0)[touch] > metrics.CONTACT_N
+
+    def run(self, jobs: list[Job], progress: Callable[[str], None] | None = None) -> list[Trajectory]:
+        env, n, dt = self.env, self.n, self.dt
+        progress = progress or say
+        surface_engine = isinstance(env.engine, SurfaceEngine)
+        for j in jobs:
+            if j.surface.name != "training" and not surface_engine:
+                raise ValueError(f"job {j.label}: surfaces other than the training floor need the MuJoCo C engine")
+        # Longest job first onto the least loaded slot (LPT): the suite lasts about its longest job.
+        queues: list[list[int]] = [[] for _ in range(n)]
+        load = np.zeros(n)
+        for i in sorted(range(len(jobs)), key=lambda i: -jobs[i].steps(dt)):
+            s = int(np.argmin(load))
+            queues[s].append(i)
+            load[s] += jobs[i].steps(dt)
+        total = int(load.max())
+        out: list[Trajectory | None] = [None] * len(jobs)
+        current = [-1] * n
+        start = np.zeros(n, int)
+        bufs: dict[int, dict] = {}
+        state = self._reset(jax.random.split(jax.random.PRNGKey(0), n))
+        command = np.zeros((n, 3), np.float32)
+
+        def begin(slots, g):
+            nonlocal state
+            mask = np.zeros(n, bool)
+            keys = np.zeros((n, 2), np.uint32)
+            nominal = np.ones(n, bool)
+            for s in slots:
+                if not queues[s]:
+                    current[s] = -1
+                    continue
+                i = queues[s].pop(0)
+                j = jobs[i]
+                current[s], start[s], mask[s] = i, g, True
+                keys[s] = np.asarray(jax.random.PRNGKey(j.seed))
+                nominal[s] = not j.randomized
+                command[s] = j.command
+                if surface_engine:
+                    env.engine.set_surface(n, s, j.surface)
+                T = j.steps(dt) + 1
+                bufs[i] = {"qpos": np.zeros((T, env.model.nq), np.float32), "vel": np.zeros((T, 6), np.float32),
+                           "contact": np.zeros((T, 2), bool), "sensor_vel": np.zeros((T, 3), np.float32), "k": 1, "fell": None, "push": j.push_steps(dt)}
+            if mask.any():
+                state = self._restart(state, jnp.asarray(mask), jnp.asarray(keys), jnp.asarray(nominal),
+                                      jnp.asarray(command))
+                q = np.asarray(state.physics.qpos)
+                for s in np.flatnonzero(mask):
+                    b = bufs[current[s]]
+                    b["qpos"][0], b["contact"][0] = q[s], self.touch0
+
+        def finish(i):
+            b = bufs.pop(i)
+            k = b["k"]
+            out[i] = Trajectory(jobs[i], dt, b["qpos"][:k], b["vel"][:k], b["contact"][:k], b["sensor_vel"][:k], b["fell"],
+                                env.engine.name)
+
+        begin(range(n), 0)
+        g, t0, last = 0, time.time(), time.time()
+        done_jobs = 0
+        while any(c >= 0 for c in current):
+            dv = np.zeros((n, 2), np.float32)
+            for s in range(n):
+                if current[s] >= 0:
+                    dv[s] = bufs[current[s]]["push"].get(g - start[s] + 1, 0.0)
+            state, rec = self._step(state, jnp.asarray(command), jnp.asarray(dv))
+            qpos, vel, contact, svel, fell = map(np.asarray, rec)
+            g += 1
+            ended = []
+            for s in range(n):
+                i = current[s]
+                if i < 0:
+                    continue
+                b = bufs[i]
+                k = b["k"]
+                if fell[s]:
+                    b["fell"] = k * dt        # the env has already reset this slot: sample k is not recorded
+                else:
+                    b["qpos"][k], b["vel"][k], b["contact"][k], b["sensor_vel"][k] = qpos[s], vel[s], contact[s], svel[s]
+                    b["k"] = k + 1
+                if fell[s] or b["k"] == len(b["qpos"]):
+                    finish(i)
+                    done_jobs += 1
+                    ended.append(s)
+            if ended:
+                begin(ended, g)
+            if time.time() - last > 10:
+                last = time.time()
+                progress(f"  [eval {env.engine.name}] step {g}/{total}, {done_jobs}/{len(jobs)} runs done, "
+                         f"{time.time() - t0:.0f} s")
+        return [o for o in out if o is not None]
+
+
+def run_policy(env: LocomotionEnv, policy: Callable | None, jobs: list[Job], max_slots: int = 48,
+               progress: Callable[[str], None] | None = None) -> list[Trajectory]:
+    """All ``jobs`` in one batch of slots (enough that the longest job sets the wall time)."""
+    progress = progress or say
+    dt = env.cfg.control_dt_s
+    total = sum(j.steps(dt) for j in jobs)
+    longest = max(j.steps(dt) for j in jobs)
+    nslots = int(min(len(jobs), max_slots, max(1, np.ceil(total / longest))))
+    progress(f"  [eval {env.engine.name}] {len(jobs)} runs, {total * dt:.0f} s simulated, {nslots} parallel slots "
+             f"(compiling the batched step first)")
+    return Runner(env, policy, nslots).run(jobs, progress)
+
+
+def make_env(bm, cfg: EnvConfig, engine: str) -> LocomotionEnv:
+    env = LocomotionEnv(bm, cfg, engine=engine)
+    if engine == "mujoco":
+        # the same MuJoCo C engine with per-slot floors (replaced before anything is traced)
+        env.engine = SurfaceEngine(env.model, cfg.substeps)
+    return env
+
+
+# ---------------------------------------------------------------------- model-based baseline
+def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[str], None] | None = None) -> list[Trajectory]:
+    """The model-based baseline (``bruce_rl.control``) through the same jobs, one at a time, each
+    capped at ``max_s``. Randomised jobs are skipped (the controller has no randomisation path)."""
+    from bruce_rl.control.controller import Controller, ControllerConfig
+    from bruce_rl.control.sim import make_sim
+
+    progress = progress or say
+    base, _ = make_sim()
+    out = []
+    for j in jobs:
+        if j.randomized:
+            continue
+        model = copy.deepcopy(base)
+        surf.apply(model, j.surface)
+        data = mujoco.MjData(model)
+        mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+        ctl = Controller(ControllerConfig()).reset(model, data)
+        sub = int(round(cfg.control_dt_s / model.opt.timestep))
+        steps = min(j.steps(cfg.control_dt_s), int(round(max_s / cfg.control_dt_s)))
+        pushes = j.push_steps(cfg.control_dt_s)
+        touch = [model.sensor(f"foot_touch_{s}").id for s in "rl"]
+        qpos = np.zeros((steps + 1, model.nq), np.float32)
+        vel = np.zeros((steps + 1, 6), np.float32)
+        contact = np.zeros((steps + 1, 2), bool)
+        svel = np.zeros((steps + 1, 3), np.float32)
+        mujoco.mj_forward(model, data)
+        qpos[0], vel[0] = data.qpos, data.qvel[:6]
+        contact[0] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
+        fell, k, t0, failure = None, 0, time.time(), None
+        for k in range(1, steps + 1):
+            try:
+                for _ in range(sub):
+                    data.ctrl[:] = ctl.control(model, data, j.command)
+                    mujoco.mj_step(model, data)
+            except RuntimeError as e:   # a QP the controller cannot solve: it cannot go on, a failure
+                fell, failure = k * cfg.control_dt_s, str(e)
+                break
+            svel[k] = data.sensor("base_linvel").data
+            if k in pushes:
+                data.qvel[:2] += pushes[k]
+            mujoco.mj_forward(model, data)
+            # the environment's fall test: the IMU site's height and tilt
+            gz = observation.projected_gravity(np.asarray(data.sensor("imu_quat").data), np)[2]
+            if data.sensor("base_pos").data[2] < cfg.min_base_height_m or gz > -np.cos(cfg.max_tilt_rad) or not np.isfinite(data.qpos).all():
+                fell = k * cfg.control_dt_s
+                break
+            qpos[k], vel[k] = data.qpos, data.qvel[:6]
+            contact[k] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
+        n = k + 1 if fell is None else k
+        out.append(Trajectory(dataclasses.replace(j, duration_s=steps * cfg.control_dt_s), cfg.control_dt_s,
+                              qpos[:n], vel[:n], contact[:n], svel[:n], fell, "mpc", failure))
+        end = "no fall" if fell is None else (f"failed at {fell:.2f} s: {failure}" if failure else f"fell at {fell:.2f} s")
+        progress(f"  [eval mpc] {j.label} #{j.episode}: {end} ({time.time() - t0:.0f} s wall)")
+    return out

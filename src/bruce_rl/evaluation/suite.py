@@ -1,0 +1,408 @@
+"""Run a suite on a policy (or the MPC) and write its results: ``results.json``, ``results.md``,
+``runs.csv`` (one row per run), PNG plots and MP4 videos in one folder.
+
+Every scenario's success is "no fall" within its duration (``metrics.survived``); the paper's
+numbers are kept beside ours in ``PAPER`` (hardware, §V-C).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from bruce_rl.evaluation import metrics, plots, scenarios
+from bruce_rl.evaluation import surfaces as surf
+from bruce_rl.files import UserError, atomic_write
+
+#: The paper's reported values (§V-C, on hardware), for the tables.
+PAPER = {
+    "surfaces": {"rl": {"synthetic_grass": True, "foam": True, "smooth_concrete": True},
+                 "mpc": {"synthetic_grass": True, "foam": False, "smooth_concrete": False}},
+    "push_forward": {"velocity_mps": 0.38, "time_s": 0.66, "recovery_s": 5.0, "steps": 2},
+    "one_leg_air_s": 1.07,
+    "gait_frequency_hz": {"set": 1.9, "measured": 1.91},
+    "peak_forward_speed_mps": {"rl": 0.18, "mpc": 0.25},
+}
+
+
+def load(policy: str):
+    """``(batched policy fn or None, EnvConfig, meta)`` of ``zero`` or a policy folder."""
+    from bruce_rl.env.config import EnvConfig, stage
+    from bruce_rl.training.config import from_dict
+
+    if policy == "zero":
+        return None, stage("stand"), {"stage": "stand", "policy": "zero"}
+    path = Path(policy)
+    if not (path / "policy.json").is_file():
+        raise UserError(f"--policy {policy}: no policy.json there. Give a policy folder (e.g. runs/NAME/stand/policy, "
+                        f"written at the end of a training stage) or 'zero'")
+    from bruce_rl.training.checkpoint import load_policy
+    from bruce_rl.training.ppo import deterministic_policy
+
+    network, params, meta = load_policy(path)
+    return deterministic_policy(network, params), from_dict(EnvConfig, meta["env"]), meta
+
+
+# ---------------------------------------------------------------------- summaries
+def _mean(xs):
+    xs = [x for x in xs if x is not None]
+    return float(np.mean(xs)) if xs else None
+
+
+def _by_label(trajs):
+    out = defaultdict(list)
+    for tr in trajs:
+        out[tr.job.label].append(tr)
+    return dict(out)
+
+
+def _run_row(tr) -> dict:
+    j = tr.job
+    t_push = j.pushes[0][0] if j.pushes and j.scenario != "robustness" else 0.0
+    return {"label": j.label, "episode": j.episode, "engine": tr.engine, "seconds": round(float(tr.t[-1]), 3),
+            "fell_at_s": None if tr.fell_at is None else round(tr.fell_at, 3), "success": metrics.survived(tr.fell_at),
+            "steps_taken": metrics.steps_taken(tr.contact, tr.dt, t_push),
+            "gait_frequency_hz": metrics.gait_frequency_both(tr.contact, tr.dt), "failure": tr.failure or ""}
+
+
+def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
+    """Every scenario's figures from its trajectories (plain numbers, JSON-ready)."""
+    lab = _by_label(trajs)
+    res: dict = {}
+    sc = {}
+    for name in s.surfaces.surfaces:
+        tr = lab.get(f"surfaces/{name}", [])
+        if tr:
+            sc[name] = {"episodes": len(tr), "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
+                        "seconds": float(np.mean([t.t[-1] for t in tr])),
+                        "fell_at_s": [t.fell_at for t in tr],
+                        "steps_taken_mean": _mean([metrics.steps_taken(t.contact, t.dt) for t in tr]),
+                        "gait_frequency_hz": _mean([metrics.gait_frequency_both(t.contact, t.dt) for t in tr])}
+    if sc:
+        res["surfaces"] = sc
+    pu = {}
+    for p in s.pushes:
+        tr = lab.get(f"push/{p.name}", [])
+        if not tr:
+            continue
+        rec = [metrics.recovery_time(t.t, t.vel[:, :2], p.time_s, p.settle_threshold_mps) if t.fell_at is None else None
+               for t in tr]
+        rec = [None if r is None else round(r, 3) for r in rec]
+        k = int(round(p.time_s / tr[0].dt))
+        pu[p.name] = {"push_mps": list(p.velocity_mps), "time_s": p.time_s, "episodes": len(tr),
+                      "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
+                      "recovery_time_s": rec, "recovery_time_s_mean": _mean(rec),
+                      "never_settled": int(sum(r is None and t.fell_at is None for r, t in zip(rec, tr))),
+                      "steps_taken_mean": _mean([metrics.steps_taken(t.contact, t.dt, p.time_s) for t in tr]),
+                      "velocity_jump_mps": _mean([float(np.linalg.norm(t.vel[k, :2] - t.vel[k - 1, :2]))
+                                                  for t in tr if len(t.vel) > k]),
+                      "peak_speed_after_mps": _mean([float(np.max(np.linalg.norm(t.vel[k:, :2], axis=1)))
+                                                     for t in tr if len(t.vel) > k])}
+    if pu:
+        res["push"] = pu
+    tr = lab.get("one_leg", [])
+    if tr:
+        o = s.one_leg
+        air = [metrics.longest_air_time(t.contact, t.dt, o.time_s) for t in tr]
+        res["one_leg"] = {"push_mps": list(o.velocity_mps), "time_s": o.time_s, "episodes": len(tr),
+                          "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
+                          "air_time_s": air, "air_time_s_mean": _mean(air), "air_time_s_max": float(max(air))}
+    tr = lab.get("walking", [])
+    if tr:
+        w = s.walking
+        freq, peak, mean_v, steps = [], [], [], []
+        for t in tr:
+            keep = t.t >= w.settle_s
+            freq.append(metrics.gait_frequency_both(t.contact[keep], t.dt))
+            yaw = np.unwrap(metrics.yaw_of(t.qpos[:, 3:7]))
+            fwd = np.cumsum(metrics.heading_velocity(t.vel[:, :2], yaw)[:, 0]) * t.dt   # distance along the heading
+            if t.fell_at is not None:       # a falling base is fast but not walking: drop the last second
+                fwd = fwd[:max(0, len(fwd) - int(round(1.0 / t.dt)))]
+            peak.append(metrics.peak_speed(fwd, t.dt))
+            mean_v.append(metrics.tracking(t.t, t.vel[:, :2], t.qpos[:, 3:7], t.job.command, w.settle_s)["measured"])
+            steps.append(metrics.steps_taken(t.contact, t.dt, w.settle_s))
+        res["walking"] = {"command_vx_mps": tr[0].job.command[0], "set_gait_frequency_hz": gait_hz,
+                          "episodes": len(tr), "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
+                          "fell_at_s": [t.fell_at for t in tr], "gait_frequency_hz": freq, "gait_frequency_hz_mean": _mean(freq),
+                          "peak_forward_speed_mps": _mean(peak),
+                          "mean_forward_speed_mps": _mean([m[0] if m else None for m in mean_v]),
+                          "steps_taken_mean": _mean(steps), "measured_s": w.measure_s}
+    rows = []
+    for c in s.sweep.commands:
+        tr = lab.get(f"sweep/{c[0]:+.2f},{c[1]:+.2f},{c[2]:+.2f}", [])
+        if not tr:
+            continue
+        m = [metrics.tracking(t.t, t.vel[:, :2], t.qpos[:, 3:7], c, s.sweep.settle_s) for t in tr if t.fell_at is None]
+        meas = np.mean([x["measured"] for x in m if x["measured"]], axis=0).tolist() if m and all(x["measured"] for x in m) else None
+        rows.append({"command": list(c), "episodes": len(tr), "falls": int(sum(t.fell_at is not None for t in tr)),
+                     "fell_at_s": [t.fell_at for t in tr],
+                     "measured": meas, "error_lin_mps": _mean([x["error_lin"] for x in m]),
+                     "error_yaw_rad_s": _mean([x["error_yaw"] for x in m]), "rms_lin_mps": _mean([x["rms_lin"] for x in m])})
+    if rows:
+        errs = [r["rms_lin_mps"] for r in rows if r["rms_lin_mps"] is not None]
+        res["sweep"] = {"commands": rows, "rms_lin_mps_mean": _mean(errs)}
+    rb = {}
+    for label, tr in lab.items():
+        if label.startswith("robustness/"):
+            rb[label.split("/", 1)[1]] = {"episodes": len(tr),
+                                          "survival": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
+                                          "mean_time_to_fall_s": _mean([t.fell_at for t in tr]),
+                                          "seconds": float(max(t.job.duration_s for t in tr))}
+    if rb:
+        res["robustness"] = rb
+    return res
+
+
+def engine_gap(a, b) -> dict:
+    """Per run label, the figures in two engines and how far the base drifts apart (same jobs,
+    seeds and pushes: the difference is the physics)."""
+    la, lb = _by_label(a), _by_label(b)
+    out = {}
+    for label in sorted(set(la) & set(lb)):
+        ra, rb_ = [_run_row(t) for t in la[label]], [_run_row(t) for t in lb[label]]
+        drift, when = [], []
+        for ta, tb in zip(la[label], lb[label]):
+            n = min(len(ta.qpos), len(tb.qpos))
+            d = np.linalg.norm(ta.qpos[:n, :3] - tb.qpos[:n, :3], axis=1)
+            drift.append(float(d.max()))
+            when.append(float(np.argmax(d) * ta.dt))
+
+        def side(rows, trs):
+            return {"success_rate": _mean([r["success"] for r in rows]), "steps": _mean([r["steps_taken"] for r in rows]),
+                    "gait_frequency_hz": _mean([r["gait_frequency_hz"] for r in rows]),
+                    "fell_at_s": _mean([t.fell_at for t in trs])}
+
+        out[label] = {a[0].engine: side(ra, la[label]), b[0].engine: side(rb_, lb[label]),
+                      "max_base_position_difference_m": _mean(drift), "at_s": _mean(when)}
+    return out
+
+
+# ---------------------------------------------------------------------- markdown
+def _f(x, fmt="{:.2f}"):
+    if x is None:
+        return "—"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    return fmt.format(x)
+
+
+def markdown(results: dict) -> str:
+    r, sc = results, results["scenarios"]
+    who = "mpc" if r["controller"] == "mpc" else "rl"
+    lines = [f"# Evaluation: {r['policy']} ({r['controller']}, stage {r['stage']}), suite {r['suite']}, "
+             f"engine {r['engine']}", "",
+             f"{r['episodes']} episode(s) per scenario; wall time {r['wall_s']:.0f} s; {r['host']}.", ""]
+    if "surfaces" in sc:
+        lines += ["## In-place stepping success (paper: Table \"In-place stepping success\")", "",
+                  "| surface | success rate | seconds | steps taken | paper (hardware) |", "|---|---|---|---|---|"]
+        for name, v in sc["surfaces"].items():
+            paper = PAPER["surfaces"][who].get(name)
+            lines.append(f"| {name} | {v['success_rate']:.0%} ({v['episodes']}) | {v['seconds']:.0f} | "
+                         f"{_f(v['steps_taken_mean'], '{:.1f}')} | {'✓' if paper else '✗'} |")
+        lines.append("")
+    if "push" in sc:
+        lines += ["## Standstill pushes (paper: Fig. \"Perturbation disturbance rejection\": 0.38 m/s at 0.66 s, "
+                  "steady after 5 s, two steps)", "",
+                  "| push | velocity (m/s) | at (s) | measured jump (m/s) | success | recovery (s) | steps | peak speed (m/s) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for name, v in sc["push"].items():
+            lines.append(f"| {name} | {v['push_mps']} | {v['time_s']} | {_f(v['velocity_jump_mps'])} | "
+                         f"{v['success_rate']:.0%} | {_f(v['recovery_time_s_mean'])}"
+                         f"{' (%d never settled)' % v['never_settled'] if v['never_settled'] else ''} | "
+                         f"{_f(v['steps_taken_mean'], '{:.1f}')} | {_f(v['peak_speed_after_mps'])} |")
+        lines.append("")
+    if "one_leg" in sc:
+        v = sc["one_leg"]
+        lines += ["## One-leg balance after a sideways push (paper: left leg in the air 1.07 s)", "",
+                  f"push {v['push_mps']} m/s at {v['time_s']} s: success {v['success_rate']:.0%}, longest single-foot "
+                  f"support {_f(v['air_time_s_mean'])} s mean, {_f(v['air_time_s_max'])} s max.", ""]
+    if "walking" in sc:
+        v = sc["walking"]
+        lines += ["## Walking (paper: set 1.9 Hz, measured 1.91 Hz; peak forward speed 0.18 m/s on hardware)", "",
+                  f"command vx = {v['command_vx_mps']:.2f} m/s for {v['measured_s']:.0f} s after settling: success "
+                  f"{v['success_rate']:.0%}, gait frequency {_f(v['gait_frequency_hz_mean'])} Hz (set "
+                  f"{_f(v['set_gait_frequency_hz'], '{}')} Hz; '—' = no periodic stepping), peak forward speed "
+                  f"{_f(v['peak_forward_speed_mps'], '{:.3f}')} m/s, mean {_f(v['mean_forward_speed_mps'], '{:.3f}')} m/s, "
+                  f"{_f(v['steps_taken_mean'], '{:.1f}')} steps"
+                  + (f"; falls at {', '.join(f'{x:.2f}' for x in v['fell_at_s'] if x is not None)} s" if v["success_rate"] < 1 else "")
+                  + ".", ""]
+    if "sweep" in sc:
+        lines += ["## Velocity tracking over a command sweep", "",
+                  "| command (vx, vy, yaw) | falls | measured (vx, vy, yaw) | error of mean (m/s) | RMS 1-s error (m/s) |",
+                  "|---|---|---|---|---|"]
+        for row in sc["sweep"]["commands"]:
+            meas = "—" if row["measured"] is None else ", ".join(f"{x:+.3f}" for x in row["measured"])
+            lines.append(f"| {', '.join(f'{x:+.2f}' for x in row['command'])} | {row['falls']}/{row['episodes']} | "
+                         f"{meas} | {_f(row['error_lin_mps'], '{:.3f}')} | {_f(row['rms_lin_mps'], '{:.3f}')} |")
+        lines.append("")
+    if "robustness" in sc:
+        lines += ["## Robustness (survival)", "", "| condition | episodes | survival | mean time to fall (s) |",
+                  "|---|---|---|---|"]
+        for name, v in sc["robustness"].items():
+            lines.append(f"| {name} | {v['episodes']} | {v['survival']:.0%} | {_f(v['mean_time_to_fall_s'])} |")
+        lines.append("")
+    if r.get("engine_gap"):
+        engines = [k for k in next(iter(r["engine_gap"].values())) if isinstance(next(iter(r["engine_gap"].values()))[k], dict)]
+        e0, e1 = engines
+        lines += ["## Engine gap (same runs, seeds and pushes on both engines)", "",
+                  f"| run | success {e0} | success {e1} | fall {e0} (s) | fall {e1} (s) | steps {e0} | steps {e1} | "
+                  f"max base position difference (m) | at (s) |", "|---|---|---|---|---|---|---|---|---|"]
+        for label, v in r["engine_gap"].items():
+            a, b = v[e0], v[e1]
+            lines.append(f"| {label} | {_f(a['success_rate'])} | {_f(b['success_rate'])} | {_f(a['fell_at_s'])} | "
+                         f"{_f(b['fell_at_s'])} | {_f(a['steps'], '{:.1f}')} | {_f(b['steps'], '{:.1f}')} | "
+                         f"{_f(v['max_base_position_difference_m'], '{:.5f}')} | {_f(v['at_s'])} |")
+        lines.append("")
+    for note in r.get("notes", []):
+        lines.append(f"* {note}")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------- driver
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(path, buf.getvalue())
+
+
+def _figures(trajs, s, out: Path, results: dict) -> list[str]:
+    lab = _by_label(trajs)
+    files = []
+    for p in s.pushes:
+        if f"push/{p.name}" in lab:
+            files.append(plots.push_velocity(lab[f"push/{p.name}"], f"Push {p.name}: {p.velocity_mps} m/s at "
+                                             f"{p.time_s} s ({trajs[0].engine})", out / f"push_{p.name}.png").name)
+    by_surface = {n: lab[f"surfaces/{n}"] for n in s.surfaces.surfaces if f"surfaces/{n}" in lab}
+    if by_surface:
+        files.append(plots.surfaces(by_surface, out / "surfaces.png").name)
+    if "one_leg" in lab:
+        files.append(plots.contacts(lab["one_leg"][0], "One-leg balance after a sideways push: foot contacts",
+                                    out / "one_leg.png").name)
+    if "walking" in lab:
+        files.append(plots.walking(lab["walking"][0], out / "walking.png").name)
+    if "sweep" in results["scenarios"]:
+        files.append(plots.sweep(results["scenarios"]["sweep"]["commands"], out / "sweep.png").name)
+    return files
+
+
+def _videos(trajs, model, out: Path, progress, max_s: float = 10.0) -> list[str]:
+    """MP4 of the runs marked ``video``, their first ``max_s`` (software rendering: ~25 frames/s here)."""
+    from bruce_rl.env.play import write_video
+
+    files = []
+    for tr in trajs:
+        if not tr.job.video:
+            continue
+        name = tr.job.label.replace("/", "_") + ".mp4"
+        n = int(round(max_s / tr.dt)) + 1
+        # every second control step at 25 fps is real time; 320x240 keeps software rendering short
+        write_video(model, tr.qpos[:n:2].astype(np.float64), out / name, fps=25, width=320, height=240)
+        files.append(name)
+        progress(f"  video {name}")
+    return files
+
+
+def evaluate(policy: str = "zero", engine: str = "mujoco", suite_name: str = "quick", episodes: int | None = None,
+             out: str | Path = "eval", controller: str = "rl", engine_gap_engine: str | None = None,
+             only: tuple[str, ...] = scenarios.SCENARIOS, videos: bool = True,
+             progress: Callable[[str], None] | None = None, trajectories: list | None = None) -> dict:
+    """Run suite ``suite_name`` and write everything into ``out``; return the results dict
+    (``trajectories``: a list that receives every run's ``rollout.Trajectory``)."""
+    import platform
+
+    from bruce_rl.evaluation import rollout
+    from bruce_rl.model import build
+
+    progress = progress or rollout.say
+    t0 = time.time()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = scenarios.suite(suite_name, episodes)
+    if not videos:
+        s = dataclasses.replace(s, videos=False)
+    if controller not in ("rl", "mpc"):
+        raise UserError(f"--controller must be rl or mpc, got {controller!r}")
+    act, cfg, meta = load(policy) if controller == "rl" else (None, None, {"stage": "-"})
+    if cfg is None:
+        from bruce_rl.env.config import stage
+
+        cfg = stage("stand")
+    dt = cfg.control_dt_s
+    notes = []
+    job_list = scenarios.jobs(s, cfg.commands.vx_mps[1], cfg.disturbances, dt, only)
+    if engine != "mujoco" and controller == "rl":
+        skipped = [j for j in job_list if j.surface.name != "training"]
+        if skipped:
+            notes.append(f"{len(skipped)} runs on other surfaces skipped on {engine}: per-run floor contact parameters "
+                         f"are set in the MuJoCo C batch only")
+        job_list = [j for j in job_list if j.surface.name == "training"]
+    if not job_list:
+        raise UserError(f"nothing to run: --only {','.join(only)} on engine {engine} leaves no runs (surfaces run on "
+                        f"mujoco only)")
+    longest = max(j.steps(dt) for j in job_list)
+    bm = build()
+    progress(f"[eval] {controller} {policy} (stage {meta.get('stage')}), suite {s.name}, {s.episodes} episode(s), "
+             f"engine {engine if controller == 'rl' else 'mujoco (500 Hz loop)'}")
+    gap = None
+    if controller == "rl":
+        env = rollout.make_env(bm, rollout.eval_config(cfg, longest), engine)
+        trajs = rollout.run_policy(env, act, job_list, progress=progress)
+        if engine_gap_engine:
+            other = [dataclasses.replace(j, video=False) for j in job_list if j.surface.name == "training"]
+            env2 = rollout.make_env(bm, rollout.eval_config(cfg, max(j.steps(dt) for j in other)), engine_gap_engine)
+            progress(f"[eval] engine gap: the {len(other)} runs on the training floor again on {engine_gap_engine}")
+            trajs2 = rollout.run_policy(env2, act, other, progress=progress)
+            gap = engine_gap([t for t in trajs if t.job.surface.name == "training"], trajs2)
+        model = env.model
+    else:
+        trajs = rollout.run_mpc(job_list, s.mpc_max_s, cfg, progress)
+        for tr in trajs:
+            if tr.failure:
+                notes.append(f"MPC {tr.job.label} #{tr.job.episode}: counted as a failure at {tr.fell_at:.2f} s, "
+                             f"{tr.failure}")
+        notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each (its Python QPs run slower than real time); "
+                     f"randomised runs are skipped (no randomisation path in the controller)")
+        model = bm.model
+    if trajectories is not None:
+        trajectories.extend(trajs)
+    if act is None and controller == "rl":
+        notes.append("policy 'zero': the servos hold the nominal pose (a fresh policy's behaviour)")
+    if act is not None and meta.get("stage") in ("stand", "kicks"):
+        notes.append(f"stage-{meta.get('stage')} policy: trained with zero commands and no stepping reward, so the "
+                     f"walking, sweep and in-place stepping scenarios measure what it does (it may not step)")
+    results = {"policy": str(policy), "controller": controller, "stage": meta.get("stage"), "engine": engine if controller == "rl" else "mujoco",
+               "suite": s.name, "episodes": s.episodes, "host": f"{platform.node()} {platform.processor() or platform.machine()}",
+               "scenarios": summarize(trajs, s, cfg.reward_shape.gait_frequency_hz if controller == "rl" else None), "paper": PAPER,
+               "config": {"suite": dataclasses.asdict(s), "surfaces": {k: surf.as_dict(v) for k, v in surf.SURFACES.items()},
+                          "nominal_action_delay_steps": min(1, cfg.latency.max_action_delay_steps)},
+               "engine_gap": gap, "notes": notes, "policy_meta": {k: v for k, v in meta.items() if k in ("stage", "provenance")}}
+    progress("[eval] figures and videos")
+    results["figures"] = _figures(trajs, s, out, results)
+    results["videos"] = _videos(trajs, model, out, progress) if s.videos else []
+    results["wall_s"] = time.time() - t0
+    _write_csv(out / "runs.csv", [_run_row(t) for t in trajs])
+    atomic_write(out / "results.json", json.dumps(results, indent=1, default=_json_default))
+    md = markdown(results)
+    atomic_write(out / "results.md", md)
+    progress(md)
+    progress(f"[eval] wrote {out}/results.json, results.md, runs.csv, {len(results['figures'])} PNG, "
+             f"{len(results['videos'])} MP4 in {results['wall_s']:.0f} s")
+    return results
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x)}")
