@@ -159,9 +159,6 @@ class Learner:
         keys = jax.random.split(key, self.cfg.num_envs).reshape(len(self.devices), -1, 2)
         return _strip_weak_type(self._reset(keys))
 
-    def policy_params(self, ts: TrainingState):
-        return ts.normalizer_params, ts.params.policy
-
     # ------------------------------------------------------------------ one Brax training step
     def _sgd_epoch(self, carry, _, data, normalizer_params):
         optimizer_state, params, key = carry
