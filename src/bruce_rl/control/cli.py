@@ -41,15 +41,3 @@ def run_cli(args) -> int:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
     return 0 if res.fell_at is None else 1
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bruce_rl.control.cli")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_cli(sub)
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

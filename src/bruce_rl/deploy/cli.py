@@ -1,12 +1,10 @@
 """Command line of the deployment: ``bruce-rl export``, ``bruce-rl bench inference`` and a
 sim-as-hardware run. ``add_cli`` / ``add_bench_cli`` register them on ``bruce-rl``'s parsers;
-``python -m bruce_rl.deploy.cli`` runs them stand-alone."""
+``bruce-rl`` runs them stand-alone."""
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
@@ -96,21 +94,3 @@ def add_bench_cli(bench_subparsers) -> None:
     p.add_argument("--core", type=int, default=None, help="pin to this CPU core (Linux)")
     p.add_argument("--json", help="write the figures to this JSON file")
     p.set_defaults(func=cmd_bench_inference)
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bruce_rl.deploy.cli")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_cli(sub)
-    bench = sub.add_parser("bench").add_subparsers(dest="bench", required=True)
-    add_bench_cli(bench)
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""``bruce-rl eval`` and ``bruce-rl report`` (``add_cli(subparsers)``; also ``python -m bruce_rl.evaluation``)."""
+"""``bruce-rl eval`` and ``bruce-rl report`` (registered by ``add_cli(subparsers)``)."""
 
 from __future__ import annotations
 
@@ -52,18 +52,3 @@ def add_cli(subparsers) -> None:
     r.add_argument("dir", help="an eval folder (results.json) or a run folder (runs/NAME)")
     r.add_argument("--output", default=None, help="HTML file (default DIR/report.html)")
     r.set_defaults(func=cmd_report)
-
-
-def main(argv=None) -> int:
-    import sys
-
-    from bruce_rl.files import UserError
-
-    parser = argparse.ArgumentParser(prog="python -m bruce_rl.evaluation")
-    add_cli(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2

@@ -161,15 +161,20 @@ def apply_overrides(cfg: TrainConfig, settings: list[str]) -> TrainConfig:
         if key.startswith("env."):
             data["env"][key[4:]] = value  # checked against EnvConfig when a stage is built
             continue
-        node, parts = data, key.split(".")
-        for p in parts[:-1]:
-            if not isinstance(node.get(p), dict):
-                raise UserError(f"unknown setting {key!r}: {p!r} is not a group of settings")
-            node = node[p]
-        if parts[-1] not in node:
-            raise UserError(f"unknown setting {key!r}: valid keys here are {', '.join(sorted(node))}")
-        node[parts[-1]] = value
+        _set_path(data, key, value, f"unknown setting {key!r}")
     return from_dict(TrainConfig, data)
+
+
+def _set_path(tree: dict, key: str, value, unknown: str) -> None:
+    """``tree["a"]["b"] = value`` for ``key="a.b"``, refusing keys the tree does not have."""
+    node, parts = tree, key.split(".")
+    for p in parts[:-1]:
+        if not isinstance(node.get(p), dict):
+            raise UserError(f"{unknown}: {p!r} is not a group of settings")
+        node = node[p]
+    if parts[-1] not in node:
+        raise UserError(f"{unknown}: valid keys here are {', '.join(sorted(node))}")
+    node[parts[-1]] = value
 
 
 def load(path: str | Path | None, settings: list[str]) -> TrainConfig:
@@ -192,12 +197,5 @@ def env_config(cfg: TrainConfig, stage: str):
 
     base = to_dict(stage_config(stage))
     for key, value in cfg.env.items():
-        node, parts = base, key.split(".")
-        for p in parts[:-1]:
-            if not isinstance(node.get(p), dict):
-                raise UserError(f"unknown environment setting env.{key}")
-            node = node[p]
-        if parts[-1] not in node:
-            raise UserError(f"unknown environment setting env.{key}: valid keys here are {', '.join(sorted(node))}")
-        node[parts[-1]] = value
+        _set_path(base, key, value, f"unknown environment setting env.{key}")
     return from_dict(EnvConfig, base, "env.")

@@ -1,5 +1,0 @@
-import sys
-
-from bruce_rl.evaluation.cli import main
-
-sys.exit(main())
