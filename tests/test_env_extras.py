@@ -139,3 +139,50 @@ def test_time_limit_truncates_and_a_fall_terminates():
     s = dataclasses.replace(s, physics=dataclasses.replace(s.physics, qpos=q))
     s = step(s, jnp.zeros(16))
     assert bool(s.done) and not bool(s.truncated) and float(s.metrics["fell"]) == 1
+
+
+def test_com_sensors_are_the_mass_weighted_mean_of_the_bodies():
+    """The capture-point reward reads ``com_pos``/``com_linvel``: check them against the bodies'
+    mass-weighted positions and a finite difference of the same over one step."""
+    bm = build()
+    m, d = bm.model, mujoco.MjData(bm.model)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    d.qvel[:] = np.random.default_rng(0).normal(0.0, 0.3, m.nv)
+    mujoco.mj_forward(m, d)
+
+    def com(data):
+        w = m.body_mass[1:]  # every body below the world (the robot has one tree, rooted at the base)
+        return (w[:, None] * data.xipos[1:]).sum(0) / w.sum()
+
+    adr = {n: m.sensor_adr[m.sensor(n).id] for n in ("com_pos", "com_linvel")}
+    np.testing.assert_allclose(d.sensordata[adr["com_pos"]:adr["com_pos"] + 3], com(d), atol=1e-9)
+    p0, v0 = com(d), d.sensordata[adr["com_linvel"]:adr["com_linvel"] + 3].copy()
+    h = 1e-6
+    d2 = mujoco.MjData(m)
+    d2.qpos[:] = d.qpos
+    mujoco.mj_integratePos(m, d2.qpos, d.qvel, h)
+    mujoco.mj_kinematics(m, d2)
+    np.testing.assert_allclose((com(d2) - p0) / h, v0, atol=1e-4)
+
+
+def test_a_kick_adds_the_same_velocity_to_every_body():
+    """A kick is a change of the free joint's linear velocity: the whole robot translates faster by
+    ``dv`` (every body's linear velocity, hence the CoM's, changes by exactly that)."""
+    cfg = stage("kicks")
+    env = LocomotionEnv(build(), cfg)
+    state = env.reset(jax.random.PRNGKey(0))
+    kicked = env._kick(state.physics, cfg.disturbances.small_kick_interval_steps, jax.random.PRNGKey(1),
+                       jax.random.PRNGKey(2))
+    m = env.model
+    vel = []
+    for phys in (state.physics, kicked):
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:] = np.asarray(phys.qpos), np.asarray(phys.qvel)
+        mujoco.mj_forward(m, d)
+        vel.append(d.sensordata[m.sensor_adr[m.sensor("com_linvel").id]:][:3].copy())
+    dv = vel[1] - vel[0]
+    lo, hi = cfg.disturbances.small_kick_speed_mps
+    assert lo - 1e-6 <= np.linalg.norm(dv[:2]) <= hi + 1e-6 and abs(dv[2]) < 1e-9
+    # off the kick interval nothing happens
+    same = env._kick(state.physics, 3, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
+    np.testing.assert_array_equal(np.asarray(same.qvel), np.asarray(state.physics.qvel))

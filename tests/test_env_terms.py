@@ -71,8 +71,19 @@ def test_stand_still_and_termination():
     assert float(rewards.termination(jnp.array(False), jnp.array(10), 1000)) == 0.0
 
 
-def test_there_are_thirteen_terms():
-    assert len(rewards.TERMS) == 13 and all(hasattr(rewards, t) for t in rewards.TERMS)
+def test_capture_point_is_the_lip_capture_point():
+    # CoM 0.01 m ahead of the support centre, moving back at 0.1 m/s, 0.3 m high:
+    # xi = 0.01 - 0.1 / sqrt(9.81 / 0.3) = 0.01 - 0.017487 = -0.007487 m
+    xi = 0.01 - 0.1 / math.sqrt(9.81 / 0.3)
+    r = rewards.capture_point(jnp.array([0.01, 0.0]), jnp.array([-0.1, 0.0]), jnp.array(0.3), jnp.zeros(2), 0.02)
+    assert float(r) == pytest.approx(math.exp(-xi**2 / (2 * 0.02**2)), rel=1e-5)
+    # at rest over the support centre: 1, wherever the feet are
+    assert float(rewards.capture_point(jnp.array([0.3, -0.2]), jnp.zeros(2), jnp.array(0.3),
+                                       jnp.array([0.3, -0.2]), 0.02)) == pytest.approx(1.0)
+
+
+def test_fourteen_terms_the_tables_thirteen_and_the_balance_stages_capture_point():
+    assert len(rewards.TERMS) == 14 and all(hasattr(rewards, t) for t in rewards.TERMS)
 
 
 # ---------------------------------------------------------------------- filters vs scipy

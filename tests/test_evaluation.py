@@ -131,7 +131,7 @@ def _traj(job, vel_xy, contact=None, fell_at=None):
     vel = np.zeros((T, 6))
     vel[:, :2] = vel_xy
     contact = np.ones((T, 2), bool) if contact is None else contact
-    return Trajectory(job, DT, qpos, vel, contact, vel[:, :3].copy(), fell_at)
+    return Trajectory(job, DT, qpos, vel, contact, vel[:, :3].copy(), fell_at, base_qadr=0)  # a bare free joint
 
 
 def test_scenario_summaries_of_hand_made_runs():

@@ -50,6 +50,7 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
     walk_start = None
     x_walk0 = 0.0
     k = 0
+    base = data.joint("floating_base").qpos   # a view: position x y z, quaternion
     for k in range(n):
         data.ctrl[:] = ctl.control(model, data, cmd_fn(data.time))
         times[k] = ctl.last_compute_s
@@ -59,12 +60,12 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
         mujoco.mj_step(model, data)
         if frames is not None and k % int(round(0.02 / dt)) == 0:
             frames.append(data.qpos.copy())
-        if data.qpos[2] < fall_height_m:
+        if base[2] < fall_height_m:
             fell = float(data.time)
             break
         if progress and k % int(5.0 / dt) == 0 and k > 0:
-            print(f"  t={data.time:6.1f} s  steps={ctl.steps_taken:4d}  base=({data.qpos[0]:+.3f}, {data.qpos[1]:+.3f}, "
-                  f"{data.qpos[2]:.3f})  cmd={np.round(cmd_fn(data.time), 3).tolist()}  "
+            print(f"  t={data.time:6.1f} s  steps={ctl.steps_taken:4d}  base=({base[0]:+.3f}, {base[1]:+.3f}, "
+                  f"{base[2]:.3f})  cmd={np.round(cmd_fn(data.time), 3).tolist()}  "
                   f"compute={1e3 * times[:k].mean():.2f} ms", flush=True)
     m = k + 1
     win = int(1.0 / dt)

@@ -77,7 +77,8 @@ class Filters:
 
 @dataclasses.dataclass(frozen=True)
 class RewardScales:
-    """Weights of the thirteen terms of [R] (ASSUMED values; the paper gives the forms only).
+    """Weights of the thirteen terms of [R] and the balancing stages' ``capture_point`` (ASSUMED values;
+    the paper gives the forms only).
 
     The terms carry the table's signs (penalties are negative), so every weight is positive.
     """
@@ -95,6 +96,7 @@ class RewardScales:
     feet_phase: float = 1.0
     stand_still: float = 0.5
     termination: float = 1.0
+    capture_point: float = 0.0                    # not in [R]; the stages before walking set it
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -111,6 +113,7 @@ class RewardShape:
     cmd_epsilon: float = 0.05
     swing_height_m: float = 0.035                 # BRUCE's stock swing apex (bruce-facts)
     gait_frequency_hz: float = 1.9                # the paper's stepping frequency (§V-B)
+    capture_point_sigma_m: float = 0.02           # ASSUMED: about half the CoM's margin to the heel
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,12 +166,14 @@ def stage(name: str) -> EnvConfig:
     """
     base = EnvConfig()
     standing = dataclasses.replace(base.commands, zero_probability=1.0)
+    # §IV-E: the balancing stages reward the CoM over the feet and little sway (ASSUMED weight).
+    balance = dataclasses.replace(base.reward_scales, capture_point=2.0)
     stages = {
-        "stand": dataclasses.replace(base, commands=standing,
+        "stand": dataclasses.replace(base, commands=standing, reward_scales=balance,
                                      disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=False)),
-        "kicks": dataclasses.replace(base, commands=standing,
+        "kicks": dataclasses.replace(base, commands=standing, reward_scales=balance,
                                      disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=True)),
-        "terrain": dataclasses.replace(base, commands=standing, terrain="rough"),
+        "terrain": dataclasses.replace(base, commands=standing, terrain="rough", reward_scales=balance),
         "walk": dataclasses.replace(base, terrain="rough"),
     }
     if name not in stages:

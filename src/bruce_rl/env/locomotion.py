@@ -113,6 +113,8 @@ class LocomotionEnv:
         self.body_mass0 = jnp.asarray(m.body_mass, jnp.float32)
         self.kp0 = jnp.asarray(m.actuator_gainprm[:, 0], jnp.float32)
         self.base_id = m.body("base_link").id
+        free = m.joint("floating_base")
+        self.base_qadr, self.base_dadr = int(free.qposadr[0]), int(free.dofadr[0])
         self.base_com0 = jnp.asarray(m.body_ipos[self.base_id], jnp.float32)
         self.foot_geoms = [m.geom(f"foot_{s}").id for s in "rl"]
         self.foot_pos0 = jnp.asarray(m.geom_pos[self.foot_geoms], jnp.float32)
@@ -286,7 +288,7 @@ class LocomotionEnv:
             lift = jnp.max(self.terrain_height(rnd.terrain_pos, self.sole_points)) - self.sole_clearance + 1e-3
             lift = jnp.maximum(lift, 0.0)
             adr = self._sens["base_pos"][0] + 2
-            qpos, sensordata = qpos.at[2].add(lift), sensordata.at[adr].add(lift)
+            qpos, sensordata = qpos.at[self.base_qadr + 2].add(lift), sensordata.at[adr].add(lift)
         physics = PhysicsState(qpos, jnp.zeros(m.nv), jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
                                sensordata, jnp.zeros((), bool))
         command = self._sample_command(k_cmd)
@@ -370,6 +372,11 @@ class LocomotionEnv:
                                              state.command, shape.feet_phase_sigma, shape.cmd_epsilon),
             "stand_still": rewards.stand_still(self._motor_positions(sd), self.q_nom, state.command, shape.cmd_epsilon),
             "termination": rewards.termination(fell | physics.diverged, step_count, cfg.episode_steps),
+            "capture_point": rewards.capture_point(
+                self._read(sd, "com_pos")[:2], self._read(sd, "com_linvel")[:2],
+                self._read(sd, "com_pos")[2] - jnp.mean(foot_z),
+                jnp.mean(jnp.stack([self._read(sd, f"foot_pos_{s}")[:2] for s in "rl"]), axis=0),
+                shape.capture_point_sigma_m),
         }
         scaled = {k: v * getattr(scales, k) for k, v in terms.items()}
         reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
@@ -404,7 +411,7 @@ class LocomotionEnv:
             speed = jax.random.uniform(k1, minval=lo, maxval=hi)
             angle = jax.random.uniform(k2, minval=0.0, maxval=2 * jnp.pi)
             dv = dv + jnp.where(jnp.mod(step, every) == 0, speed, 0.0) * jnp.array([jnp.cos(angle), jnp.sin(angle)])
-        qvel = physics.qvel.at[:2].add(dv)  # the free joint's linear velocity, world frame
+        qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame
         return dataclasses.replace(physics, qvel=qvel)
 
     @property

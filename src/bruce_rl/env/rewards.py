@@ -5,6 +5,9 @@ here: the environment is vmapped). Penalties are returned with the sign of the t
 or zero); the environment multiplies each term by its scale from the config and logs it as
 ``reward/<name>``. Besides the table's eleven rows the text names two more, "penalizing vertical
 motion" (``lin_vel_z``) and "high-magnitude actions" (``action_magnitude``): thirteen in all.
+A fourteenth, ``capture_point``, stands for the first stages' "penalize deviations in the center of
+mass and body sway" (§IV-E), whose form the paper does not give; the final-stage table has no such
+term, so its default weight is 0.
 """
 
 from __future__ import annotations
@@ -91,10 +94,25 @@ def stand_still(q: jnp.ndarray, q_default: jnp.ndarray, cmd: jnp.ndarray, cmd_ep
     return -idle * jnp.sum(jnp.abs(q - q_default))
 
 
+def capture_point(com_xy: jnp.ndarray, com_vel_xy: jnp.ndarray, com_height: jnp.ndarray,
+                  support_xy: jnp.ndarray, sigma: float) -> jnp.ndarray:
+    """``exp(-|xi - p_support|^2 / (2 sigma^2))`` with the instantaneous capture point
+    ``xi = p_com + v_com / omega_0``, ``omega_0 = sqrt(g / h_com)`` (linear inverted pendulum).
+
+    One term for both of the first stages' aims: the CoM over the feet (deviation) and no CoM
+    velocity (sway). A CoM at rest over the support centre scores 1; a kick of speed v moves
+    ``xi`` by ``v / omega_0`` at once, so the reward reacts before the robot has tilted.
+    """
+    omega0 = jnp.sqrt(9.81 / jnp.maximum(com_height, 0.05))
+    xi = com_xy + com_vel_xy / omega0
+    return jnp.exp(-jnp.sum((xi - support_xy) ** 2) / (2.0 * sigma**2))
+
+
 def termination(done: jnp.ndarray, step: jnp.ndarray, max_steps: int) -> jnp.ndarray:
     """``-1[done and t < t_max]``: an early end (a fall), not the time limit."""
     return -jnp.logical_and(done, step < max_steps).astype(jnp.float32)
 
 
 TERMS = ("tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "orientation", "torques",
-         "action_rate", "action_magnitude", "feet_air_time", "foot_slip", "feet_phase", "stand_still", "termination")
+         "action_rate", "action_magnitude", "feet_air_time", "foot_slip", "feet_phase", "stand_still", "termination",
+         "capture_point")

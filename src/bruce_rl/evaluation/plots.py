@@ -55,7 +55,7 @@ def contacts(tr, title: str, path: Path) -> Path:
         a1.fill_between(tr.t, i, i + 0.8 * tr.contact[:, i], step="post", color=f"C{i}", label=name)
     a1.set_yticks([0.4, 1.4], ["right", "left"])
     a1.set_title(title, fontsize=9)
-    a2.plot(tr.t, tr.qpos[:, 2], color="k")
+    a2.plot(tr.t, tr.base_pos[:, 2], color="k")
     a2.set_ylabel("base z (m)")
     a2.set_xlabel("time (s)")
     for t, *_ in tr.job.pushes[:20]:
@@ -69,7 +69,7 @@ def surfaces(trajs_by_surface: dict, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 3.0))
     for n, (name, trajs) in enumerate(trajs_by_surface.items()):
         for e, tr in enumerate(trajs):
-            ax.plot(tr.t, tr.qpos[:, 2], color=f"C{n}", alpha=1.0 if e == 0 else 0.3, label=name if e == 0 else None)
+            ax.plot(tr.t, tr.base_pos[:, 2], color=f"C{n}", alpha=1.0 if e == 0 else 0.3, label=name if e == 0 else None)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("base z (m)")
     ax.set_title("In-place stepping on each surface (base height; a line that stops fell)", fontsize=9)
@@ -99,7 +99,7 @@ def sweep(rows: list[dict], path: Path) -> Path:
 def walking(tr, path: Path) -> Path:
     plt = _plt()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.4, 3.4), sharex=True)
-    yaw = np.unwrap(metrics.yaw_of(tr.qpos[:, 3:7]))
+    yaw = np.unwrap(metrics.yaw_of(tr.base_quat))
     v = metrics.heading_velocity(tr.vel[:, :2], yaw)
     a1.plot(tr.t, metrics.moving_average(v[:, 0], int(round(1.0 / tr.dt))), label="forward speed (1-s mean)")
     a1.axhline(tr.job.command[0], color="k", ls="--", lw=0.8, label="command")

@@ -50,17 +50,28 @@ class Trajectory:
 
     job: Job
     dt: float
-    qpos: np.ndarray             # [T, nq] (base position qpos[:3], quaternion qpos[3:7])
+    qpos: np.ndarray             # [T, nq] the whole configuration (videos); the base: ``base_pos``, ``base_quat``
     vel: np.ndarray              # [T, 6] free joint velocity after the step's push (world linear, local angular)
     contact: np.ndarray          # [T, 2] touch sensor > 1 N, right, left
     sensor_vel: np.ndarray       # [T, 3] MuJoCo's base_linvel sensor at the end of the step (before its push)
     fell_at: float | None        # s; None: no fall within the job (or the controller's failure time)
+    base_qadr: int               # qpos address of the free joint (model.joint("floating_base").qposadr)
     engine: str = "mujoco"
     failure: str | None = None   # what ended the run early besides a fall (the MPC's QP failing)
 
     @property
     def t(self) -> np.ndarray:
         return np.arange(len(self.qpos)) * self.dt
+
+    @property
+    def base_pos(self) -> np.ndarray:
+        """[T, 3] world position of the base."""
+        return self.qpos[:, self.base_qadr:self.base_qadr + 3]
+
+    @property
+    def base_quat(self) -> np.ndarray:
+        """[T, 4] base orientation, w x y z."""
+        return self.qpos[:, self.base_qadr + 3:self.base_qadr + 7]
 
 
 class SurfaceEngine(MujocoEngine):
@@ -116,16 +127,17 @@ class Runner:
         sens = env._sens
         touch = [sens[f"foot_touch_{s}"][0] for s in "rl"]
         lv = sens["base_linvel"][0]
+        dadr = env.base_dadr
         act = policy if policy is not None else (lambda obs: jnp.zeros((obs.shape[0], env.action_size)))
 
         def step(state, command, dv):
             state = dataclasses.replace(state, command=command)
             state = jax.vmap(env.step)(state, act(state.obs))
-            qvel = state.physics.qvel.at[:, :2].add(dv)
+            qvel = state.physics.qvel.at[:, dadr:dadr + 2].add(dv)
             state = dataclasses.replace(state, physics=dataclasses.replace(state.physics, qvel=qvel))
             contact = state.physics.sensordata[:, jnp.asarray(touch)] > metrics.CONTACT_N
             sensor_vel = state.physics.sensordata[:, lv:lv + 3]
-            return state, (state.physics.qpos, qvel[:, :6], contact, sensor_vel, state.metrics["fell"] > 0)
+            return state, (state.physics.qpos, qvel[:, dadr:dadr + 6], contact, sensor_vel, state.metrics["fell"] > 0)
 
         def restart(state, mask, keys, nominal, command):
             fresh = jax.vmap(env.reset)(keys)
@@ -195,7 +207,7 @@ class Runner:
             b = bufs.pop(i)
             k = b["k"]
             out[i] = Trajectory(jobs[i], dt, b["qpos"][:k], b["vel"][:k], b["contact"][:k], b["sensor_vel"][:k], b["fell"],
-                                env.engine.name)
+                                self.env.base_qadr, env.engine.name)
 
         begin(range(n), 0)
         g, t0, last = 0, time.time(), time.time()
@@ -276,12 +288,14 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
         steps = min(j.steps(cfg.control_dt_s), int(round(max_s / cfg.control_dt_s)))
         pushes = j.push_steps(cfg.control_dt_s)
         touch = [model.sensor(f"foot_touch_{s}").id for s in "rl"]
+        base = model.joint("floating_base")
+        qa, da = int(base.qposadr[0]), int(base.dofadr[0])
         qpos = np.zeros((steps + 1, model.nq), np.float32)
         vel = np.zeros((steps + 1, 6), np.float32)
         contact = np.zeros((steps + 1, 2), bool)
         svel = np.zeros((steps + 1, 3), np.float32)
         mujoco.mj_forward(model, data)
-        qpos[0], vel[0] = data.qpos, data.qvel[:6]
+        qpos[0], vel[0] = data.qpos, data.qvel[da:da + 6]
         contact[0] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
         fell, k, t0, failure = None, 0, time.time(), None
         for k in range(1, steps + 1):
@@ -294,18 +308,18 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
                 break
             svel[k] = data.sensor("base_linvel").data
             if k in pushes:
-                data.qvel[:2] += pushes[k]
+                data.qvel[da:da + 2] += pushes[k]
             mujoco.mj_forward(model, data)
             # the environment's fall test: the IMU site's height and tilt
             gz = observation.projected_gravity(np.asarray(data.sensor("imu_quat").data), np)[2]
             if data.sensor("base_pos").data[2] < cfg.min_base_height_m or gz > -np.cos(cfg.max_tilt_rad) or not np.isfinite(data.qpos).all():
                 fell = k * cfg.control_dt_s
                 break
-            qpos[k], vel[k] = data.qpos, data.qvel[:6]
+            qpos[k], vel[k] = data.qpos, data.qvel[da:da + 6]
             contact[k] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
         n = k + 1 if fell is None else k
         out.append(Trajectory(dataclasses.replace(j, duration_s=steps * cfg.control_dt_s), cfg.control_dt_s,
-                              qpos[:n], vel[:n], contact[:n], svel[:n], fell, "mpc", failure))
+                              qpos[:n], vel[:n], contact[:n], svel[:n], fell, qa, "mpc", failure))
         end = "no fall" if fell is None else (f"failed at {fell:.2f} s: {failure}" if failure else f"fell at {fell:.2f} s")
         progress(f"  [eval mpc] {j.label} #{j.episode}: {end} ({time.time() - t0:.0f} s wall)")
     return out

@@ -122,12 +122,12 @@ def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
         for t in tr:
             keep = t.t >= w.settle_s
             freq.append(metrics.gait_frequency_both(t.contact[keep], t.dt))
-            yaw = np.unwrap(metrics.yaw_of(t.qpos[:, 3:7]))
+            yaw = np.unwrap(metrics.yaw_of(t.base_quat))
             fwd = np.cumsum(metrics.heading_velocity(t.vel[:, :2], yaw)[:, 0]) * t.dt   # distance along the heading
             if t.fell_at is not None:       # a falling base is fast but not walking: drop the last second
                 fwd = fwd[:max(0, len(fwd) - int(round(1.0 / t.dt)))]
             peak.append(metrics.peak_speed(fwd, t.dt))
-            mean_v.append(metrics.tracking(t.t, t.vel[:, :2], t.qpos[:, 3:7], t.job.command, w.settle_s)["measured"])
+            mean_v.append(metrics.tracking(t.t, t.vel[:, :2], t.base_quat, t.job.command, w.settle_s)["measured"])
             steps.append(metrics.steps_taken(t.contact, t.dt, w.settle_s))
         res["walking"] = {"command_vx_mps": tr[0].job.command[0], "set_gait_frequency_hz": gait_hz,
                           "episodes": len(tr), "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
@@ -140,7 +140,7 @@ def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
         tr = lab.get(f"sweep/{c[0]:+.2f},{c[1]:+.2f},{c[2]:+.2f}", [])
         if not tr:
             continue
-        m = [metrics.tracking(t.t, t.vel[:, :2], t.qpos[:, 3:7], c, s.sweep.settle_s) for t in tr if t.fell_at is None]
+        m = [metrics.tracking(t.t, t.vel[:, :2], t.base_quat, c, s.sweep.settle_s) for t in tr if t.fell_at is None]
         meas = np.mean([x["measured"] for x in m if x["measured"]], axis=0).tolist() if m and all(x["measured"] for x in m) else None
         rows.append({"command": list(c), "episodes": len(tr), "falls": int(sum(t.fell_at is not None for t in tr)),
                      "fell_at_s": [t.fell_at for t in tr],
@@ -171,7 +171,7 @@ def engine_gap(a, b) -> dict:
         drift, when = [], []
         for ta, tb in zip(la[label], lb[label]):
             n = min(len(ta.qpos), len(tb.qpos))
-            d = np.linalg.norm(ta.qpos[:n, :3] - tb.qpos[:n, :3], axis=1)
+            d = np.linalg.norm(ta.base_pos[:n] - tb.base_pos[:n], axis=1)
             drift.append(float(d.max()))
             when.append(float(np.argmax(d) * ta.dt))
 

@@ -600,6 +600,9 @@ class _Builder:
         # angular acceleration (world frame): with the gyro it gives what an IMU displaced from the
         # site would read, a_r = a + alpha x r + omega x (omega x r) (env: IMU displacement)
         sensor("imu_angacc", S.mjSENS_FRAMEANGACC, O.mjOBJ_SITE, "imu")
+        # whole-robot centre of mass and its velocity (the balance reward of the first stages)
+        sensor("com_pos", S.mjSENS_SUBTREECOM, O.mjOBJ_BODY, "base_link")
+        sensor("com_linvel", S.mjSENS_SUBTREELINVEL, O.mjOBJ_BODY, "base_link")
         for name in ACTUATORS:
             sensor(f"{name}_pos", S.mjSENS_ACTUATORPOS, O.mjOBJ_ACTUATOR, name)
             sensor(f"{name}_vel", S.mjSENS_ACTUATORVEL, O.mjOBJ_ACTUATOR, name)

@@ -288,10 +288,21 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
                 save()
                 rec.update(steps=steps, wall_s=row["wall_s"])
                 progress.save()
-                return False
+                break
     finally:
         bar.close()
         logger.close()
+
+    if reason is None:
+        # Out of budget mid-stage: export and evaluate the policy as it stands, so a run cut short
+        # still says what it reached (``--resume`` continues training and overwrites both).
+        say(f"[{stage}] budget reached after {steps:,} steps: evaluating the policy as it stands")
+        export_policy(stage_dir / "policy", cfg, stage, env, learner.unreplicate(rts), steps, rec["wall_s"])
+        plot_curves(logger.rows, stage_dir / "curves.png", stage)
+        rec["eval_steps"] = steps
+        _end_of_stage(cfg, stage, stage_dir, rec, progress, say,
+                      env if cfg.engine == "mujoco" else _build_env(cfg, stage, "mujoco", run_dir))
+        return False
 
     save()
     wall = wall0 + time.time() - t_stage
