@@ -116,3 +116,36 @@ def test_backlash_and_constraint_stiffness_are_randomized(env):
     tc = np.array([float(d.eq_solref[0, 0]) for d in draws]) / float(env.fields0.eq_solref[0, 0])
     lo, hi = env.cfg.randomization.constraint_timeconst_scale
     assert tc.min() >= lo - 1e-6 and tc.max() <= hi + 1e-6
+
+
+def test_bench_balance_capture_point_feedback_stabilises_with_its_sign_and_topples_against_it():
+    """The reference ankle feedback acts on the true capture point: the right sign keeps the robot
+    up, the opposite sign (leaning into every deviation) throws it over."""
+    from bruce_rl.benchmarks import balance
+
+    r = balance.run(stage="stand", episodes=4, seconds=2.0, noise=(), gains=(5.0, -100.0), progress=lambda _: None)
+    surv = {row["controller"]: row["survival"] for row in r["rows"]}
+    assert surv["zero"] == 1.0 and surv["capture-point(5)"] == 1.0
+    assert surv["capture-point(-100)"] == 0.0
+
+
+def test_balance_state_is_the_com_and_the_feet_midpoint(env):
+    import mujoco
+
+    m, d = env.model, mujoco.MjData(env.model)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    d.qvel[:] = np.random.default_rng(1).normal(0.0, 0.2, m.nv)
+    mujoco.mj_forward(m, d)
+    com, vel, height, support = (np.asarray(x) for x in env.balance_state(jnp.asarray(d.sensordata)))
+    base = m.body("base_link").id
+    np.testing.assert_allclose(com, d.subtree_com[base][:2], atol=1e-6)
+    feet = np.array([d.site(f"foot_{s}").xpos for s in "rl"])
+    np.testing.assert_allclose(support, feet[:, :2].mean(0), atol=1e-6)
+    assert height == pytest.approx(d.subtree_com[base][2] - feet[:, 2].mean(), abs=1e-6)
+    # CoM velocity: the bodies' mass-weighted linear velocities (mj_objectVelocity at their CoMs)
+    v = np.zeros(3)
+    for b in range(1, m.nbody):
+        res = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, b, res, 0)  # at the body's CoM
+        v += m.body_mass[b] * res[3:]
+    np.testing.assert_allclose(vel, (v / m.body_mass[1:].sum())[:2], atol=1e-5)

@@ -162,6 +162,18 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_balance(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import balance
+
+    result = balance.run(stage=args.stage, episodes=args.episodes, seconds=args.seconds,
+                         noise=tuple(args.noise), gains=tuple(args.gains), policy_dir=args.policy, seed=args.seed,
+                         progress=lambda msg: print(msg, flush=True))
+    if args.json:
+        atomic_write(args.json, json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def cmd_play(args: argparse.Namespace) -> int:
     if args.output is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must be set before mujoco is imported
@@ -324,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_deploy_cli(groups)
     add_eval_cli(groups)
 
+    from bruce_rl.env.config import STAGES as config_stages  # dataclasses only: cheap
+
     bench = groups.add_parser("bench", help="benchmarks: commands that print numbers")
     bsub = bench.add_subparsers(dest="command", required=True)
     p = bsub.add_parser("sim", help="the paper's simulation-overhead table on one physics engine")
@@ -360,6 +374,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench_env)
+
+    p = bsub.add_parser("balance", help="survival of reference controllers (zero action, exploration noise, "
+                                        "capture-point feedback on the true state) under a stage's disturbances")
+    p.add_argument("--stage", default="kicks", choices=list(config_stages))
+    p.add_argument("--episodes", type=int, default=64)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--noise", type=float, nargs="*", default=[0.01, 0.03], help="std of the noisy zero actions")
+    p.add_argument("--gains", type=float, nargs="*", default=[5.0, 10.0, 20.0],
+                   help="capture-point feedback gains, action units per metre")
+    p.add_argument("--policy", help="also a trained policy folder (e.g. runs/NAME/kicks/policy)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_bench_balance)
     add_bench_cli(bsub)
     return parser
 

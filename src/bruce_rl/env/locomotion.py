@@ -262,6 +262,13 @@ class LocomotionEnv:
         mask = observation.SENSOR_MASK
         return filter_state, mask * smooth + (1 - mask) * raw
 
+    def balance_state(self, sensordata):
+        """``(com_xy, com_vel_xy, com_height, support_xy)``: the whole robot's CoM and its velocity
+        (world frame), the CoM's height above the feet and the midpoint of the feet, from sensors."""
+        com = self._read(sensordata, "com_pos")
+        feet = jnp.stack([self._read(sensordata, f"foot_pos_{s}") for s in "rl"])
+        return com[:2], self._read(sensordata, "com_linvel")[:2], com[2] - jnp.mean(feet[:, 2]), jnp.mean(feet[:, :2], axis=0)
+
     def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action):
         """The critic's observation: ground truth the policy cannot see (asymmetric actor-critic)."""
         foot_z = jnp.stack([self._read(sd, f"foot_pos_{s}")[2] for s in "rl"])
@@ -372,11 +379,7 @@ class LocomotionEnv:
                                              state.command, shape.feet_phase_sigma, shape.cmd_epsilon),
             "stand_still": rewards.stand_still(self._motor_positions(sd), self.q_nom, state.command, shape.cmd_epsilon),
             "termination": rewards.termination(fell | physics.diverged, step_count, cfg.episode_steps),
-            "capture_point": rewards.capture_point(
-                self._read(sd, "com_pos")[:2], self._read(sd, "com_linvel")[:2],
-                self._read(sd, "com_pos")[2] - jnp.mean(foot_z),
-                jnp.mean(jnp.stack([self._read(sd, f"foot_pos_{s}")[:2] for s in "rl"]), axis=0),
-                shape.capture_point_sigma_m),
+            "capture_point": rewards.capture_point(*self.balance_state(sd), shape.capture_point_sigma_m),
         }
         scaled = {k: v * getattr(scales, k) for k, v in terms.items()}
         reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
