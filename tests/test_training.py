@@ -78,6 +78,11 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
     assert _adam_count(resumed) == _adam_count(state) + 2 * 2          # the optimiser continued, not restarted
     for a, b in zip(_leaves(learner.unreplicate(expected)), _leaves(resumed)):
         np.testing.assert_array_equal(a, b)
+    # out of budget mid-stage: the policy as it stands is exported and evaluated, the stage stays open
+    rec = json.loads((run / "progress.json").read_text())["stages"]["stand"]
+    assert rec["status"] == "running" and rec["eval_steps"] == steps + ITER
+    assert rec["eval"]["policy"]["episodes"] == 4 and rec["eval"]["zero_action"]["episodes"] == 4
+    assert (run / "stand" / "policy" / "policy.msgpack").is_file() and (run / "stand" / "curves.png").is_file()
 
 
 def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_path):

@@ -10,7 +10,11 @@ noise, kicks), in MuJoCo C, every controller on the same episodes (same seeds):
   ``xi = p_com + v_com / omega_0`` from the simulator's true CoM state. Not deployable (no real
   sensor gives it) and not tuned beyond a gain sweep: a reference for what an ankle strategy
   reaches when the state is known, against the policy, which sees only the paper's observation;
-* ``policy``: a trained policy (``--policy DIR``), deterministic.
+* ``policy``: a trained policy (``--policy DIR``), deterministic;
+* ``linear fit(H)`` (``fit_frames``): how much of the capture-point feedback the policy's own
+  observation carries. Its ankle action is recorded with the observation (``H`` frames, without
+  the last action, which only copies the previous command) over ``fit_seconds`` under that
+  controller; a least-squares fit gives R^2, and the fitted linear map is run as a policy.
 """
 
 from __future__ import annotations
@@ -24,15 +28,21 @@ import numpy as np
 
 def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: tuple[float, ...] = (0.01, 0.03),
         gains: tuple[float, ...] = (5.0, 10.0, 20.0), policy_dir: str | None = None, seed: int = 0,
-        progress: Callable[[str], None] = print) -> dict:
+        fit_frames: tuple[int, ...] = (), fit_gain: float = 10.0, fit_seconds: float = 8.0,
+        settings: tuple[str, ...] = (), progress: Callable[[str], None] = print) -> dict:
+    """``settings``: environment overrides as for training, ``("env.disturbances.obs_noise=0", ...)``."""
     import jax
     import jax.numpy as jnp
 
-    from bruce_rl.env.config import stage as stage_config
     from bruce_rl.env.locomotion import LocomotionEnv
+    from bruce_rl.files import UserError
     from bruce_rl.model import ACTUATORS, BuildOptions, build
+    from bruce_rl.training.config import TrainConfig, apply_overrides, env_config
 
-    base = stage_config(stage)
+    bad = [s for s in settings if not s.startswith("env.")]
+    if bad:
+        raise UserError(f"bench balance takes environment settings only (env.KEY=VALUE), got {', '.join(bad)}")
+    base = env_config(apply_overrides(TrainConfig(), list(settings)), stage)
     steps = int(round(seconds / base.control_dt_s))
     cfg = dataclasses.replace(base, episode_steps=steps + 1)  # no timeout inside the window
     env = LocomotionEnv(build(BuildOptions(terrain=cfg.terrain)), cfg, engine="mujoco")
@@ -40,12 +50,12 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
     ankles = jnp.asarray([ACTUATORS.index(f"ankle_motor_{s}") for s in "rl"])
     zeros = jnp.zeros((episodes, env.action_size))
 
+    def capture_point_error(state):
+        com, vel, height, support = jax.vmap(env.balance_state)(state.physics.sensordata)
+        return com[:, 0] + vel[:, 0] / jnp.sqrt(9.81 / height) - support[:, 0]
+
     def capture_point(k):
-        def act(state, key):
-            com, vel, height, support = jax.vmap(env.balance_state)(state.physics.sensordata)
-            xi = com[:, 0] + vel[:, 0] / jnp.sqrt(9.81 / height)
-            return zeros.at[:, ankles].set((k * (xi - support[:, 0]))[:, None])
-        return act
+        return lambda state, key: zeros.at[:, ankles].set((k * capture_point_error(state))[:, None])
 
     controllers: dict[str, Callable] = {"zero": lambda state, key: zeros}
     for s in noise:
@@ -64,6 +74,13 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
         controllers["policy"] = lambda state, key: pol(state.obs)
 
     progress(f"stage {stage}: {episodes} episodes x {seconds:g} s per controller, MuJoCo C")
+    fits = {}
+    if fit_frames:
+        fits = _linear_fits(env, cfg, fit_frames, fit_gain, fit_seconds, capture_point_error, ankles, episodes,
+                            seed, progress)
+        for h, (w, keep, r2) in fits.items():
+            controllers[f"linear fit({h})"] = (
+                lambda state, key, w=w, keep=keep: zeros.at[:, ankles].set((state.obs[:, keep] @ w[:-1] + w[-1])[:, None]))
     rows = []
     for name, ctl in controllers.items():
         act = jax.jit(ctl)
@@ -80,7 +97,48 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
         row = {"controller": name, "survival": float(ok.mean()), "falls": int((~ok).sum()),
                "mean_time_to_fall_s": float(fell_at[~ok].mean() * cfg.control_dt_s) if (~ok).any() else None,
                "wall_s": time.time() - t0}
+        if name.startswith("linear fit("):
+            row["r2"] = fits[int(name[11:-1])][2]
         rows.append(row)
         ttf = "-" if row["mean_time_to_fall_s"] is None else f"{row['mean_time_to_fall_s']:.1f} s"
-        progress(f"  {name:<22} survival {row['survival']:6.1%}   mean time to fall {ttf:>7}   ({row['wall_s']:.0f} s wall)")
-    return {"stage": stage, "episodes": episodes, "seconds": seconds, "seed": seed, "rows": rows}
+        r2 = f"   R^2 {row['r2']:.2f}" if "r2" in row else ""
+        progress(f"  {name:<22} survival {row['survival']:6.1%}   mean time to fall {ttf:>7}   "
+                 f"({row['wall_s']:.0f} s wall){r2}")
+    return {"stage": stage, "settings": list(settings), "episodes": episodes, "seconds": seconds, "seed": seed,
+            "rows": rows}
+
+
+def _linear_fits(env, cfg, frames, gain, seconds, error, ankles, episodes, seed, progress):
+    """``{H: (weights, observation indices, R^2)}``: least squares of the capture-point feedback's
+    ankle action on H frames of the policy's observation, recorded under that feedback."""
+    import jax
+    import jax.numpy as jnp
+
+    from bruce_rl.env import observation
+
+    if max(frames) > cfg.history:
+        raise ValueError(f"fit frames {max(frames)} > the observation's history {cfg.history}: "
+                         f"give at most {cfg.history}")
+    F = observation.FRAME_SIZE
+    nu = env.action_size
+    reset, step = env.batched
+    zeros = jnp.zeros((episodes, nu))
+    u_fn = jax.jit(lambda state: gain * error(state))
+    state = reset(jax.random.split(jax.random.PRNGKey(seed + 100), episodes))
+    X, Y = [], []
+    progress(f"  recording capture-point({gain:g}) for {seconds:g} s to fit the observation ...")
+    for _ in range(int(round(seconds / cfg.control_dt_s))):
+        u = u_fn(state)
+        X.append(np.asarray(state.obs))
+        Y.append(np.asarray(u))
+        state = step(state, zeros.at[:, ankles].set(u[:, None]))
+    X, Y = np.concatenate(X).astype(np.float64), np.concatenate(Y).astype(np.float64)
+    out = {}
+    for h in frames:
+        # each frame without its last action (its final nu entries)
+        keep = np.concatenate([np.arange(i * F, (i + 1) * F - nu) for i in range(h)])
+        A = np.concatenate([X[:, keep], np.ones((len(X), 1))], axis=1)
+        w, *_ = np.linalg.lstsq(A, Y, rcond=None)
+        r2 = float(1.0 - np.mean((A @ w - Y) ** 2) / np.var(Y))
+        out[h] = (jnp.asarray(w, jnp.float32), jnp.asarray(keep), r2)
+    return out

@@ -167,6 +167,7 @@ def cmd_bench_balance(args: argparse.Namespace) -> int:
 
     result = balance.run(stage=args.stage, episodes=args.episodes, seconds=args.seconds,
                          noise=tuple(args.noise), gains=tuple(args.gains), policy_dir=args.policy, seed=args.seed,
+                         fit_frames=tuple(args.fit_frames), settings=tuple(args.set),
                          progress=lambda msg: print(msg, flush=True))
     if args.json:
         atomic_write(args.json, json.dumps(result, indent=2))
@@ -384,6 +385,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gains", type=float, nargs="*", default=[5.0, 10.0, 20.0],
                    help="capture-point feedback gains, action units per metre")
     p.add_argument("--policy", help="also a trained policy folder (e.g. runs/NAME/kicks/policy)")
+    p.add_argument("--fit-frames", type=int, nargs="*", default=[],
+                   help="also fit the capture-point feedback linearly from this many frames of the policy's "
+                        "observation and run the fit (e.g. 1 5)")
+    p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
+                   help="environment setting, as for train (e.g. env.disturbances.obs_noise=0)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench_balance)

@@ -43,7 +43,10 @@ class PPOConfig:
     # robot to stay up (measured: i.i.d. noise of 0.05 rad on the servo targets topples 94 % of
     # randomised robots within 3 s; kp 65 N m/rad makes it a torque noise of 3 N m on a 5 kg robot).
     distribution: str = "normal"     # normal | tanh_normal
-    init_noise_std: float = 0.03     # x action_scale 0.5 = 0.015 rad: more tips the robot over
+    # x action_scale 0.5 = 5 mrad. Measured under the kicks stage (bench balance, 64 x 10 s): such
+    # i.i.d. noise on the zero action cuts survival from 30 % to 17 % (0.01) and 8 % (0.03); with
+    # 0.01 instead of 0.03 the stand stage met its criterion after 205k steps instead of 676k.
+    init_noise_std: float = 0.01
     policy_hidden: tuple[int, ...] = (128, 128, 128)
     value_hidden: tuple[int, ...] = (256, 256, 256)
     seed: int = 0
