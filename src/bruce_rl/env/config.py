@@ -113,7 +113,7 @@ class RewardShape:
     cmd_epsilon: float = 0.05
     swing_height_m: float = 0.035                 # BRUCE's stock swing apex (bruce-facts)
     gait_frequency_hz: float = 1.9                # the paper's stepping frequency (§V-B)
-    capture_point_sigma_m: float = 0.02           # ASSUMED: about half the CoM's margin to the heel
+    capture_point_sigma_m: float = 0.02           # ASSUMED: near the settled CoM's 26 mm margin to the sole's end
 
 
 @dataclasses.dataclass(frozen=True)

@@ -297,7 +297,8 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
         # Out of budget mid-stage: export and evaluate the policy as it stands, so a run cut short
         # still says what it reached (``--resume`` continues training and overwrites both).
         say(f"[{stage}] budget reached after {steps:,} steps: evaluating the policy as it stands")
-        export_policy(stage_dir / "policy", cfg, stage, env, learner.unreplicate(rts), steps, rec["wall_s"])
+        export_policy(stage_dir / "policy", cfg, stage, env, learner.unreplicate(rts), steps, rec["wall_s"],
+                      warm_start=rec.get("warm_start"))
         plot_curves(logger.rows, stage_dir / "curves.png", stage)
         rec["eval_steps"] = steps
         _end_of_stage(cfg, stage, stage_dir, rec, progress, say,
@@ -308,7 +309,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     wall = wall0 + time.time() - t_stage
     say(f"[{stage}] advanced after {steps:,} steps, {wall / 60:.1f} min: {reason}")
     final = learner.unreplicate(rts)
-    export_policy(stage_dir / "policy", cfg, stage, env, final, steps, wall)
+    export_policy(stage_dir / "policy", cfg, stage, env, final, steps, wall, warm_start=rec.get("warm_start"))
     plot_curves(logger.rows, stage_dir / "curves.png", stage)
     rec.update(status="done", steps=steps, wall_s=wall, reason=reason,
                steps_per_s=steps / max(wall, 1e-9))
@@ -323,7 +324,9 @@ def cfg_scale(env, term: str) -> float:
 
 
 def export_policy(directory: Path, cfg: TrainConfig, stage: str, env, ts, steps: int, wall_s: float,
-                  command: str | None = None) -> Path:
+                  command: str | None = None, warm_start: str | None = None) -> Path:
+    """``warm_start``: what the stage started from (the previous stage's name or a checkpoint path),
+    so a policy trained over several runs can be traced back through them."""
     import sys
 
     meta = {"ppo": to_dict(cfg.ppo), "env": to_dict(env.cfg), "stage": stage,
@@ -331,6 +334,7 @@ def export_policy(directory: Path, cfg: TrainConfig, stage: str, env, ts, steps:
             "action_size": env.action_size, "actuators": list(_actuators()),
             "provenance": {"command": command or " ".join(["bruce-rl", *sys.argv[1:]]),
                            "git": checkpoint.git_revision(), "stage_steps": steps, "stage_wall_s": wall_s,
+                           "warm_start": warm_start,
                            "engine": cfg.engine, "hardware": hardware(),
                            "date": time.strftime("%Y-%m-%dT%H:%M:%S")}}
     return checkpoint.save_policy(directory, ts.normalizer_params, ts.params.policy, meta)
