@@ -39,10 +39,15 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
     from bruce_rl.model import ACTUATORS, BuildOptions, build
     from bruce_rl.training.config import TrainConfig, apply_overrides, env_config
 
+    if episodes < 1 or seconds <= 0:
+        raise UserError(f"--episodes must be >= 1 and --seconds > 0, got {episodes} and {seconds}")
     bad = [s for s in settings if not s.startswith("env.")]
     if bad:
         raise UserError(f"bench balance takes environment settings only (env.KEY=VALUE), got {', '.join(bad)}")
     base = env_config(apply_overrides(TrainConfig(), list(settings)), stage)
+    if fit_frames and (min(fit_frames) < 1 or max(fit_frames) > base.history):
+        raise UserError(f"--fit-frames {list(fit_frames)}: each must be from 1 to the observation's history, "
+                        f"{base.history} frames")
     steps = int(round(seconds / base.control_dt_s))
     cfg = dataclasses.replace(base, episode_steps=steps + 1)  # no timeout inside the window
     env = LocomotionEnv(build(BuildOptions(terrain=cfg.terrain)), cfg, engine="mujoco")
@@ -68,19 +73,20 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
 
         network, params, meta = load_policy(policy_dir)
         if meta["observation_size"] != env.observation_size:
-            raise ValueError(f"{policy_dir} takes observations of size {meta['observation_size']}, this stage's "
+            raise UserError(f"{policy_dir} takes observations of size {meta['observation_size']}, this stage's "
                              f"environment gives {env.observation_size}: evaluate it on the configuration it was trained on")
         pol = deterministic_policy(network, params)
         controllers["policy"] = lambda state, key: pol(state.obs)
 
     progress(f"stage {stage}: {episodes} episodes x {seconds:g} s per controller, MuJoCo C")
-    fits = {}
+    r2_of = {}
     if fit_frames:
         fits = _linear_fits(env, cfg, fit_frames, fit_gain, fit_seconds, capture_point_error, ankles, episodes,
                             seed, progress)
         for h, (w, keep, r2) in fits.items():
             controllers[f"linear fit({h})"] = (
                 lambda state, key, w=w, keep=keep: zeros.at[:, ankles].set((state.obs[:, keep] @ w[:-1] + w[-1])[:, None]))
+            r2_of[f"linear fit({h})"] = r2
     rows = []
     for name, ctl in controllers.items():
         act = jax.jit(ctl)
@@ -97,8 +103,8 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
         row = {"controller": name, "survival": float(ok.mean()), "falls": int((~ok).sum()),
                "mean_time_to_fall_s": float(fell_at[~ok].mean() * cfg.control_dt_s) if (~ok).any() else None,
                "wall_s": time.time() - t0}
-        if name.startswith("linear fit("):
-            row["r2"] = fits[int(name[11:-1])][2]
+        if name in r2_of:
+            row["r2"] = r2_of[name]
         rows.append(row)
         ttf = "-" if row["mean_time_to_fall_s"] is None else f"{row['mean_time_to_fall_s']:.1f} s"
         r2 = f"   R^2 {row['r2']:.2f}" if "r2" in row else ""
@@ -116,9 +122,6 @@ def _linear_fits(env, cfg, frames, gain, seconds, error, ankles, episodes, seed,
 
     from bruce_rl.env import observation
 
-    if max(frames) > cfg.history:
-        raise ValueError(f"fit frames {max(frames)} > the observation's history {cfg.history}: "
-                         f"give at most {cfg.history}")
     F = observation.FRAME_SIZE
     nu = env.action_size
     reset, step = env.batched
