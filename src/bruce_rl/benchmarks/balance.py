@@ -34,6 +34,7 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
     import jax
     import jax.numpy as jnp
 
+    from bruce_rl.env import rewards
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.files import UserError
     from bruce_rl.model import ACTUATORS, BuildOptions, build
@@ -57,7 +58,7 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
 
     def capture_point_error(state):
         com, vel, height, support = jax.vmap(env.balance_state)(state.physics.sensordata)
-        return com[:, 0] + vel[:, 0] / jnp.sqrt(9.81 / height) - support[:, 0]
+        return jax.vmap(rewards.capture_point_xy)(com, vel, height)[:, 0] - support[:, 0]
 
     def capture_point(k):
         return lambda state, key: zeros.at[:, ankles].set((k * capture_point_error(state))[:, None])

@@ -151,14 +151,19 @@ def cmd_bench_formulations(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_json(path: str | None, result) -> None:
+    """A benchmark's result to ``path`` (atomically), when one was given."""
+    if path:
+        atomic_write(path, json.dumps(result, indent=2))
+        print(f"wrote {path}")
+
+
 def cmd_bench_env(args: argparse.Namespace) -> int:
     from bruce_rl.benchmarks import env as env_bench
 
     result = env_bench.run(engine=args.engine, envs=args.envs, steps=args.steps, repeats=args.repeats,
                            progress=lambda msg: print(msg, flush=True))
-    if args.json:
-        atomic_write(args.json, json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
+    _write_json(args.json, result)
     return 0
 
 
@@ -169,9 +174,7 @@ def cmd_bench_balance(args: argparse.Namespace) -> int:
                          noise=tuple(args.noise), gains=tuple(args.gains), policy_dir=args.policy, seed=args.seed,
                          fit_frames=tuple(args.fit_frames), settings=tuple(args.set),
                          progress=lambda msg: print(msg, flush=True))
-    if args.json:
-        atomic_write(args.json, json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
+    _write_json(args.json, result)
     return 0
 
 

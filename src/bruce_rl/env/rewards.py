@@ -103,9 +103,13 @@ def capture_point(com_xy: jnp.ndarray, com_vel_xy: jnp.ndarray, com_height: jnp.
     velocity (sway). A CoM at rest over the support centre scores 1; a kick of speed v moves
     ``xi`` by ``v / omega_0`` at once, so the reward reacts before the robot has tilted.
     """
-    omega0 = jnp.sqrt(9.81 / jnp.maximum(com_height, 0.05))
-    xi = com_xy + com_vel_xy / omega0
+    xi = capture_point_xy(com_xy, com_vel_xy, com_height)
     return jnp.exp(-jnp.sum((xi - support_xy) ** 2) / (2.0 * sigma**2))
+
+
+def capture_point_xy(com_xy: jnp.ndarray, com_vel_xy: jnp.ndarray, com_height: jnp.ndarray) -> jnp.ndarray:
+    """The instantaneous capture point ``p_com + v_com / sqrt(g / h_com)`` (height floored at 5 cm)."""
+    return com_xy + com_vel_xy / jnp.sqrt(9.81 / jnp.maximum(com_height, 0.05))
 
 
 def termination(done: jnp.ndarray, step: jnp.ndarray, max_steps: int) -> jnp.ndarray:

@@ -293,30 +293,27 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
         bar.close()
         logger.close()
 
-    if reason is None:
+    done = reason is not None
+    if done:
+        save()
+        wall = wall0 + time.time() - t_stage
+        say(f"[{stage}] advanced after {steps:,} steps, {wall / 60:.1f} min: {reason}")
+    else:
         # Out of budget mid-stage: export and evaluate the policy as it stands, so a run cut short
         # still says what it reached (``--resume`` continues training and overwrites both).
+        wall = rec["wall_s"]
         say(f"[{stage}] budget reached after {steps:,} steps: evaluating the policy as it stands")
-        export_policy(stage_dir / "policy", cfg, stage, env, learner.unreplicate(rts), steps, rec["wall_s"],
-                      warm_start=rec.get("warm_start"))
-        plot_curves(logger.rows, stage_dir / "curves.png", stage)
-        rec["eval_steps"] = steps
-        _end_of_stage(cfg, stage, stage_dir, rec, progress, say,
-                      env if cfg.engine == "mujoco" else _build_env(cfg, stage, "mujoco", run_dir))
-        return False
-
-    save()
-    wall = wall0 + time.time() - t_stage
-    say(f"[{stage}] advanced after {steps:,} steps, {wall / 60:.1f} min: {reason}")
-    final = learner.unreplicate(rts)
-    export_policy(stage_dir / "policy", cfg, stage, env, final, steps, wall, warm_start=rec.get("warm_start"))
+    export_policy(stage_dir / "policy", cfg, stage, env, learner.unreplicate(rts), steps, wall,
+                  warm_start=rec.get("warm_start"))
     plot_curves(logger.rows, stage_dir / "curves.png", stage)
-    rec.update(status="done", steps=steps, wall_s=wall, reason=reason,
-               steps_per_s=steps / max(wall, 1e-9))
+    if done:
+        rec.update(status="done", steps=steps, wall_s=wall, reason=reason, steps_per_s=steps / max(wall, 1e-9))
+    else:
+        rec["eval_steps"] = steps
     progress.save()
     _end_of_stage(cfg, stage, stage_dir, rec, progress, say,
                   env if cfg.engine == "mujoco" else _build_env(cfg, stage, "mujoco", run_dir))
-    return True
+    return done
 
 
 def cfg_scale(env, term: str) -> float:
