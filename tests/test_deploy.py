@@ -7,6 +7,7 @@ no training is needed; small N and T keep the whole file well under a minute on 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -21,7 +22,7 @@ ACT = 16
 
 
 def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer_spread=True, out_gain=1.0,
-                out_bias=None):
+                out_bias=None, gyro="yaw"):
     """A policy folder as training writes it (``save_policy``), without training. ``out_bias``:
     added to the output layer's bias (a constant action)."""
     from bruce_rl.env import observation
@@ -33,8 +34,8 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(policy_hidden=hidden, distribution=distribution)
-    env_cfg = stage("stand")
-    n = env_cfg.history * observation.FRAME_SIZE
+    env_cfg = dataclasses.replace(stage("stand"), gyro=gyro)
+    n = env_cfg.history * observation.Layout(gyro).size
     net = make_networks(cfg, n, PRIVILEGED_SIZE, ACT)
     tree = fresh_policy_tree(net, n, PRIVILEGED_SIZE)
     params = net.policy_network.init(jax.random.PRNGKey(seed))
@@ -119,6 +120,31 @@ def test_metadata_describes_the_training_setup(exported):
     # 10 Hz 2nd-order Butterworth at 50 Hz: unit gain at DC, as a low-pass must have
     b, a = meta["filters"]["action"]["b"], meta["filters"]["action"]["a"]
     assert sum(b) / sum(a) == pytest.approx(1.0)
+
+
+def test_an_all_rates_gyro_policy_exports_and_the_runtime_observes_the_three_rates(tmp_path):
+    """``env.gyro=xyz``: the frame starts with the IMU's roll, pitch and yaw rates (41 entries, not
+    39); the export records that layout and the runtime builds it from a raw reading."""
+    from bruce_rl.deploy.export import export
+    from bruce_rl.deploy.policy import OnnxPolicy
+    from bruce_rl.deploy.robot import SensorReading
+    from bruce_rl.deploy.runtime import Controller
+    from bruce_rl.model import build
+
+    out = export(make_policy(tmp_path / "p", gyro="xyz"), tmp_path / "p.onnx")
+    policy = OnnxPolicy(out["output"])
+    cfg = policy.config
+    assert cfg.layout[0] == ("gyro", 3) and cfg.frame_size == 41 and cfg.observation_size == 5 * 41
+    q = build().q_nom
+    ctl = Controller(policy, cfg)
+    ctl.reset(SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), q))
+    obs = ctl.observe(SensorReading(0.02, np.array([0.1, -0.2, 0.3]), np.array([0.0, 0.0, 9.81]), q + 0.01))
+    assert obs.shape == (205,)
+    np.testing.assert_allclose(obs[:3], [0.1, -0.2, 0.3], atol=1e-6)     # no observation filter by default
+    np.testing.assert_allclose(obs[3:6], [0.0, 0.0, -1.0], atol=1e-6)    # upright: gravity straight down
+    np.testing.assert_allclose(obs[9:25], 0.01, atol=1e-6)               # q - q_nom
+    np.testing.assert_allclose(obs[41:44], 0.0, atol=1e-6)               # the reset's frame behind it
+    assert policy(obs).shape == (16,)
 
 
 def test_mismatched_or_missing_inputs_are_refused_clearly(exported, tmp_path):

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from bruce_rl.env import observation
 from bruce_rl.env.config import EnvConfig, Filters, stage
 from bruce_rl.env.locomotion import PRIVILEGED_SIZE, LocomotionEnv
 from bruce_rl.model import BuildOptions, build
@@ -105,7 +104,7 @@ def test_observation_filter_is_scipy_butterworth_on_the_sensor_part_only():
     cfg = dataclasses.replace(EnvConfig(), filters=Filters(obs_cutoff_hz=5.0))
     env = LocomotionEnv(build(), cfg)
     rng = np.random.default_rng(0)
-    raw = rng.normal(size=(60, observation.FRAME_SIZE)).astype(np.float32)
+    raw = rng.normal(size=(60, env.layout.size)).astype(np.float32)
     state = env.obs_lpf.init(raw[0])
     prev = jnp.asarray(raw[0])
     out = []
@@ -116,7 +115,7 @@ def test_observation_filter_is_scipy_butterworth_on_the_sensor_part_only():
     b, a = signal.butter(2, 5.0, fs=50.0)
     zi = signal.lfilter_zi(b, a)[:, None] * raw[0]
     expected, _ = signal.lfilter(b, a, raw, axis=0, zi=zi)
-    mask = observation.SENSOR_MASK.astype(bool)
+    mask = env.sensor_mask.astype(bool)
     np.testing.assert_allclose(out[:, mask], expected[:, mask], atol=1e-5)
     np.testing.assert_array_equal(out[:, ~mask], raw[:, ~mask])          # command and last action pass
 

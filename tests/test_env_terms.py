@@ -170,10 +170,24 @@ def test_projected_gravity_conventions():
 def test_frame_layout_and_history():
     from bruce_rl.env import observation
 
-    f = observation.frame(jnp.array([0.1, 0.2, 0.3]), jnp.array([1.0, 0, 0, 0]), jnp.array([0.2, 0.0, 0.1]),
-                          jnp.ones(16), jnp.zeros(16), jnp.full(16, 0.5))
-    assert f.shape == (observation.FRAME_SIZE,) == (39,)
+    args = (jnp.array([0.1, 0.2, 0.3]), jnp.array([1.0, 0, 0, 0]), jnp.array([0.2, 0.0, 0.1]), jnp.ones(16),
+            jnp.zeros(16), jnp.full(16, 0.5))
+    paper = observation.Layout()
+    f = paper.frame(*args)
+    assert f.shape == (paper.size,) == (39,)   # eq. (obs): 1 + 3 + 3 + 16 + 16
     assert float(f[0]) == pytest.approx(0.3)  # yaw rate = gyro z
+    np.testing.assert_array_equal(paper.sensor_mask, np.r_[np.ones(4), np.zeros(3), np.ones(16), np.zeros(16)])
+    # all three rates: roll, pitch, yaw first, the rest of the frame unchanged
+    xyz = observation.Layout("xyz")
+    g = xyz.frame(*args)
+    assert g.shape == (xyz.size,) == (41,)
+    np.testing.assert_allclose(np.asarray(g[:3]), [0.1, 0.2, 0.3], atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(g[3:]), np.asarray(f[1:]))
+    np.testing.assert_array_equal(xyz.sensor_mask, np.r_[np.ones(6), np.zeros(3), np.ones(16), np.zeros(16)])
+    assert observation.Layout.from_entries([list(e) for e in xyz.entries]) == xyz
+    assert observation.Layout.from_entries([["yaw_rate", 3]]) is None
+    with pytest.raises(ValueError, match="yaw or xyz"):
+        observation.Layout("xy")
     h = jnp.zeros((3, 39))
     h = observation.push_history(h, f)
     h = observation.push_history(h, 2 * f)

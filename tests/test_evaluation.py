@@ -202,7 +202,7 @@ def _make_policy(path):
 
     cfg = PPOConfig(num_envs=8, batch_size=8, num_minibatches=1, policy_hidden=(16, 16), value_hidden=(16, 16))
     env_cfg = stage("stand")
-    n = env_cfg.history * observation.FRAME_SIZE
+    n = env_cfg.history * observation.Layout(env_cfg.gyro).size
     net = make_networks(cfg, n, PRIVILEGED_SIZE, len(ACTUATORS))
     tree = fresh_policy_tree(net, n, PRIVILEGED_SIZE)
     params = net.policy_network.init(jax.random.PRNGKey(0))

@@ -75,7 +75,8 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
         network, params, meta = load_policy(policy_dir)
         if meta["observation_size"] != env.observation_size:
             raise UserError(f"{policy_dir} takes observations of size {meta['observation_size']}, this stage's "
-                             f"environment gives {env.observation_size}: evaluate it on the configuration it was trained on")
+                             f"environment gives {env.observation_size}: evaluate it on the configuration it was trained on "
+                             f"(its gyro setting: --set env.gyro={meta['env'].get('gyro', 'yaw')})")
         pol = deterministic_policy(network, params)
         controllers["policy"] = lambda state, key: pol(state.obs)
 
@@ -121,9 +122,8 @@ def _linear_fits(env, cfg, frames, gain, seconds, error, ankles, episodes, seed,
     import jax
     import jax.numpy as jnp
 
-    from bruce_rl.env import observation
 
-    F = observation.FRAME_SIZE
+    F = env.layout.size
     nu = env.action_size
     reset, step = env.batched
     zeros = jnp.zeros((episodes, nu))

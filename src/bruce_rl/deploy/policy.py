@@ -6,7 +6,7 @@ use ``action`` in its ``metadata_props`` (one JSON document per section, see ``S
 module needs no JAX: ``onnx`` (protobuf) to read the file, ``onnxruntime`` or numpy to run it.
 
 Loading checks the file against itself and against this version of the observation builder
-(``bruce_rl.env.observation.LAYOUT``): a graph whose input or output size disagrees with its
+(``bruce_rl.env.observation.Layout``): a graph whose input or output size disagrees with its
 metadata, or a layout this code would build differently, is refused with a ``UserError``.
 """
 
@@ -83,6 +83,13 @@ class DeployConfig:
         cfg.check(where)
         return cfg
 
+    @property
+    def observation_layout(self):
+        """The environment's ``observation.Layout`` these frames follow (``check`` ensures there is one)."""
+        from bruce_rl.env import observation
+
+        return observation.Layout.from_entries(self.layout)
+
     def check(self, where: str) -> None:
         """Self-consistency, and agreement with the observation this code builds."""
         from bruce_rl.env import observation
@@ -91,9 +98,10 @@ class DeployConfig:
             raise UserError(f"{where}: metadata says {self.history} frames of {self.frame_size} "
                             f"({[s for _, s in self.layout]}) but an observation of {self.observation_size}: "
                             f"damaged metadata; export the policy again")
-        if self.layout != observation.LAYOUT:
+        if observation.Layout.from_entries(self.layout) is None:
+            known = [list(observation.Layout(g).entries) for g in observation.GYRO]
             raise UserError(f"{where} was trained on the observation layout {list(self.layout)}, this code builds "
-                            f"{list(observation.LAYOUT)}: deploy it with the bruce-rl version it was trained with")
+                            f"only {known}: deploy it with the bruce-rl version it was trained with")
         for name, v in (("q_nom", self.q_nom), ("ctrl_lo", self.ctrl_lo), ("ctrl_hi", self.ctrl_hi)):
             if v.shape != (self.action_size,):
                 raise UserError(f"{where}: {name} has {v.shape} entries, the action has {self.action_size}")

@@ -2,7 +2,7 @@
 
 Per IMU sample (``imu_hz`` of the metadata, 500 Hz): the Madgwick filter integrates gyro and
 accelerometer. Per control tick (50 Hz): the observation frame is built by the environment's own
-builder (``bruce_rl.env.observation.frame`` with ``xp=np``, the Madgwick quaternion in place of
+builder (``bruce_rl.env.observation.Layout.frame`` with ``xp=np``, the Madgwick quaternion in place of
 the simulator's orientation), passed through the same Butterworth and deadband as in training
 (``bruce_rl.env.filters``, coefficients from the metadata) and pushed into the ``H``-frame
 history; the policy's action becomes ``q_nom + action_scale * clip(a, -1, 1)``, clipped to the
@@ -36,7 +36,8 @@ class Controller:
         self.madgwick = Madgwick(config.madgwick_beta)
         self.action_lpf = filters.Butterworth(config.action_filter.b, config.action_filter.a)
         self.obs_lpf = filters.Butterworth(config.obs_filter.b, config.obs_filter.a)
-        self.mask = observation.SENSOR_MASK
+        self.layout = config.observation_layout
+        self.mask = self.layout.sensor_mask
         self.inference_s: list[float] = []
 
     def reset(self, r: SensorReading) -> None:
@@ -56,7 +57,7 @@ class Controller:
         self.madgwick.update(r.gyro, r.acc, dt)
 
     def _raw_frame(self, r: SensorReading) -> np.ndarray:
-        return observation.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
+        return self.layout.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
                                  self.cfg.q_nom, self.last_action, xp=np).astype(np.float32)
 
     def observe(self, r: SensorReading) -> np.ndarray:

@@ -131,6 +131,9 @@ class EnvConfig:
     substeps: int = 10                            # 10 x 2 ms physics steps
     episode_steps: int = 1000                     # 20 s
     history: int = 5                              # H of eq. (obs), ASSUMED
+    # eq. (obs) observes the yaw rate only; "xyz" observes the IMU's roll and pitch rates too (not
+    # in the paper; measured to matter for balancing under kicks: docs/training.md)
+    gyro: str = "yaw"                             # yaw | xyz
     action_scale: float = 0.5                     # q_t = q_nom + scale * a_t, ASSUMED
     action_space: str = "position"                # position | residual | residual_previous (§IV-B)
     min_base_height_m: float = 0.2                # a fall ends the episode (ASSUMED)
@@ -151,6 +154,8 @@ class EnvConfig:
             raise ValueError(f"history must be >= 1, got {self.history}")
         if self.terrain not in ("flat", "rough"):
             raise ValueError(f"terrain must be flat or rough, got {self.terrain!r}")
+        if self.gyro not in ("yaw", "xyz"):
+            raise ValueError(f"gyro must be yaw (the paper's observation) or xyz (all three IMU rates), got {self.gyro!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
 

@@ -66,15 +66,15 @@ class Randomized:
 @dataclasses.dataclass(frozen=True)
 class EnvState:
     physics: PhysicsState
-    obs: jax.Array               # [H * FRAME_SIZE], newest frame first
+    obs: jax.Array               # [H * frame size], newest frame first
     privileged: jax.Array        # [PRIVILEGED_SIZE] the critic's observation
-    history: jax.Array           # [H, FRAME_SIZE]
-    last_frame: jax.Array        # [FRAME_SIZE] undelayed reading of the previous step
+    history: jax.Array           # [H, frame size]
+    last_frame: jax.Array        # [frame size] undelayed reading of the previous step
     last_action: jax.Array       # [nu]
     last_target: jax.Array       # [nu] motor targets sent last step
     action_buffer: jax.Array     # [max_delay + 1, nu]
     action_filter: jax.Array     # [2, nu] Butterworth state
-    obs_filter: jax.Array        # [2, FRAME_SIZE] Butterworth state of the observation
+    obs_filter: jax.Array        # [2, frame size] Butterworth state of the observation
     command: jax.Array           # [3] vx, vy, yaw rate
     phase: jax.Array             # [2] gait phase of each foot, rad
     air_time: jax.Array          # [2]
@@ -91,6 +91,8 @@ class EnvState:
 class LocomotionEnv:
     def __init__(self, bm: BruceModel, config: EnvConfig = EnvConfig(), engine: str = "mujoco"):
         self.bm, self.cfg = bm, config
+        self.layout = observation.Layout(config.gyro)
+        self.sensor_mask = self.layout.sensor_mask
         m = self.model = bm.model
         if not np.isclose(config.control_dt_s, config.substeps * m.opt.timestep):
             raise ValueError(f"control_dt_s {config.control_dt_s} must equal substeps x timestep "
@@ -250,16 +252,16 @@ class LocomotionEnv:
 
     def _frame(self, sensordata, rnd, command, last_action, key):
         gyro, _, quat = self.imu(sensordata, rnd)
-        f = observation.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action)
+        f = self.layout.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action)
         n = self.cfg.disturbances.obs_noise
         noise = jax.random.uniform(key, f.shape, minval=-n, maxval=n)
-        return f + noise * observation.SENSOR_MASK  # the command and the last action are exact
+        return f + noise * self.sensor_mask  # the command and the last action are exact
 
     def _filter_frame(self, filter_state, previous, raw):
         """Butterworth then deadband on the sensor part of a frame (config.Filters)."""
         filter_state, smooth = self.obs_lpf.step(filter_state, raw)
         smooth = filters.deadband(previous, smooth, self.cfg.filters.obs_deadband)
-        mask = observation.SENSOR_MASK
+        mask = self.sensor_mask
         return filter_state, mask * smooth + (1 - mask) * raw
 
     def balance_state(self, sensordata):
@@ -301,7 +303,7 @@ class LocomotionEnv:
         command = self._sample_command(k_cmd)
         zeros = jnp.zeros(self.nu)
         frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs)
-        history = jnp.broadcast_to(frame, (cfg.history, observation.FRAME_SIZE))
+        history = jnp.broadcast_to(frame, (cfg.history, self.layout.size))
         phase, contact = jnp.array([0.0, jnp.pi]), jnp.ones(2)
         metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
         metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()))
@@ -419,7 +421,7 @@ class LocomotionEnv:
 
     @property
     def observation_size(self) -> int:
-        return self.cfg.history * observation.FRAME_SIZE
+        return self.cfg.history * self.layout.size
 
     @functools.cached_property
     def batched(self):

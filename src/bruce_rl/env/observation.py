@@ -2,20 +2,61 @@
 
     o_t = [ψ̇_IMU, g_proj, C_t, q_t - q_nom, a_{t-1}],     O_t = [o_t, o_{t-1}, ..., o_{t-H+1}]
 
-with ``g_proj = R_IMU^{-1} (0, 0, -1)`` (eq. projected_g). Every function takes the array module
-``xp`` (``jax.numpy`` in the environment, ``numpy`` in the deployment runtime, which runs without
-JAX), so both compute exactly the same thing.
+with ``g_proj = R_IMU^{-1} (0, 0, -1)`` (eq. projected_g). ``Layout("xyz")`` puts all three gyro
+rates where the paper has the yaw rate alone (BRUCE's IMU measures them; the roll and pitch rates
+carry the body's sway, which balancing needs: docs/training.md). Every function takes the array
+module ``xp`` (``jax.numpy`` in the environment, ``numpy`` in the deployment runtime, which runs
+without JAX), so both compute exactly the same thing.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
-#: Layout of one observation frame: name -> size.
-LAYOUT = (("yaw_rate", 1), ("projected_gravity", 3), ("command", 3), ("q_minus_q_nom", 16), ("last_action", 16))
-FRAME_SIZE = sum(n for _, n in LAYOUT)
-#: 1 on the entries a sensor measures (noise and filters act there), 0 on the command and last action.
-SENSOR_MASK = np.concatenate([np.ones(4), np.zeros(3), np.ones(16), np.zeros(16)]).astype(np.float32)
+#: gyro setting -> (name of the frame's first entry, gyro axes it holds; IMU frame, z up)
+GYRO = {"yaw": ("yaw_rate", (2,)), "xyz": ("gyro", (0, 1, 2))}
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """One observation frame: which gyro rates it starts with, then eq. (obs)'s other entries."""
+
+    gyro: str = "yaw"  # yaw: the paper's ψ̇ | xyz: the IMU's three rates
+
+    def __post_init__(self) -> None:
+        if self.gyro not in GYRO:
+            raise ValueError(f"observation gyro must be {' or '.join(GYRO)}, got {self.gyro!r}")
+
+    @property
+    def entries(self) -> tuple[tuple[str, int], ...]:
+        name, axes = GYRO[self.gyro]
+        return ((name, len(axes)), ("projected_gravity", 3), ("command", 3), ("q_minus_q_nom", 16),
+                ("last_action", 16))
+
+    @property
+    def size(self) -> int:
+        return sum(n for _, n in self.entries)
+
+    @property
+    def sensor_mask(self) -> np.ndarray:
+        """1 on the entries a sensor measures (noise and filters act there), 0 on the command and last action."""
+        measured = {"command": 0.0, "last_action": 0.0}
+        return np.concatenate([np.full(n, measured.get(name, 1.0)) for name, n in self.entries]).astype(np.float32)
+
+    @classmethod
+    def from_entries(cls, entries) -> "Layout | None":
+        """The layout whose entries these are (as a policy's metadata lists them), or None."""
+        entries = tuple((str(n), int(s)) for n, s in entries)
+        return next((cls(g) for g in GYRO if cls(g).entries == entries), None)
+
+    def frame(self, gyro, quat_wxyz, command, q_motor, q_nom, last_action, xp=None):
+        """One observation frame ``o_t`` (``[size]``)."""
+        xp = _xp(xp)
+        axes = GYRO[self.gyro][1]
+        return xp.concatenate([gyro[..., axes[0]:axes[-1] + 1], projected_gravity(quat_wxyz, xp), command,
+                               q_motor - q_nom, last_action], axis=-1)
 
 
 def _xp(xp):
@@ -34,14 +75,7 @@ def projected_gravity(quat_wxyz, xp=None):
     return -xp.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
 
 
-def frame(gyro, quat_wxyz, command, q_motor, q_nom, last_action, xp=None):
-    """One observation frame ``o_t`` (``[FRAME_SIZE]``)."""
-    xp = _xp(xp)
-    return xp.concatenate([gyro[..., 2:3], projected_gravity(quat_wxyz, xp), command, q_motor - q_nom, last_action],
-                          axis=-1)
-
-
 def push_history(history, new_frame, xp=None):
-    """``[H, FRAME_SIZE]`` history with ``new_frame`` first: the stacked ``O_t``, newest first."""
+    """``[H, size]`` history with ``new_frame`` first: the stacked ``O_t``, newest first."""
     xp = _xp(xp)
     return xp.concatenate([new_frame[None], history[:-1]], axis=0)

@@ -111,7 +111,7 @@ def _restart_one(env: LocomotionEnv, state, rnd: Randomized, command, key):
     zeros = jnp.zeros(env.nu)
     sd = state.physics.sensordata
     frame = env._frame(sd, rnd, command, zeros, key)
-    history = jnp.broadcast_to(frame, (env.cfg.history, observation.FRAME_SIZE))
+    history = jnp.broadcast_to(frame, (env.cfg.history, env.layout.size))
     return dataclasses.replace(
         state, randomized=rnd, command=command, obs=history.reshape(-1), history=history, last_frame=frame,
         obs_filter=env.obs_lpf.init(frame),
