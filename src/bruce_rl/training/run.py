@@ -76,6 +76,11 @@ def open_run(run_dir: Path, cfg: TrainConfig, resume: bool) -> TrainConfig:
         return from_dict(TrainConfig, json.loads(cfg_path.read_text()))
     if cfg_path.exists():
         raise UserError(f"{run_dir} already holds a run: continue it with --resume, or choose another --run-dir")
+    for stage in cfg.stages:   # a bad env setting fails here, before the run folder exists
+        try:
+            env_config(cfg, stage)
+        except ValueError as e:
+            raise UserError(f"stage {stage}: {e}") from None
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(cfg_path, json.dumps(to_dict(cfg), indent=1))
     return cfg
