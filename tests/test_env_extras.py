@@ -100,6 +100,30 @@ def test_displaced_imu_reads_what_a_mujoco_accelerometer_there_reads():
     np.testing.assert_allclose(np.asarray(acc), expected, atol=2e-3 * np.linalg.norm(expected))  # ... and exact
 
 
+def test_all_rates_gyro_frame_holds_the_tilted_imus_three_rates():
+    """``env.gyro=xyz``: the frame starts with MuJoCo's gyro reading turned into the tilted IMU's
+    frame (scipy's rotation as the expectation), the paper's layout with its z rate alone."""
+    from scipy.spatial.transform import Rotation
+
+    bm = build()
+    quiet = dataclasses.replace(EnvConfig().disturbances, obs_noise=0.0)
+    env = LocomotionEnv(bm, dataclasses.replace(EnvConfig(), gyro="xyz", disturbances=quiet))
+    paper = LocomotionEnv(bm, dataclasses.replace(EnvConfig(), disturbances=quiet))
+    assert env.observation_size == 5 * 41 and paper.observation_size == 5 * 39
+    d = mujoco.MjData(bm.model)
+    mujoco.mj_resetDataKeyframe(bm.model, d, bm.model.key("home").id)
+    d.joint("floating_base").qvel[3:6] = [0.4, -0.7, 0.2]   # the base turning about all three axes
+    mujoco.mj_forward(bm.model, d)
+    tilt = np.array([0.05, -0.03, 0.02])
+    rnd = dataclasses.replace(env._randomize(jax.random.PRNGKey(0)), imu_tilt=jnp.asarray(tilt, jnp.float32))
+    sd = jnp.asarray(d.sensordata, jnp.float32)
+    expected = Rotation.from_rotvec(tilt).inv().apply(d.sensor("imu_gyro").data)
+    assert np.abs(d.sensor("imu_gyro").data).min() > 0.1
+    args = (sd, rnd, jnp.zeros(3), jnp.zeros(16), jax.random.PRNGKey(1))
+    np.testing.assert_allclose(np.asarray(env._frame(*args)[:3]), expected, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(paper._frame(*args)[:1]), expected[2:], atol=1e-5)
+
+
 def test_observation_filter_is_scipy_butterworth_on_the_sensor_part_only():
     cfg = dataclasses.replace(EnvConfig(), filters=Filters(obs_cutoff_hz=5.0))
     env = LocomotionEnv(build(), cfg)

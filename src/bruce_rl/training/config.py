@@ -28,7 +28,11 @@ class PPOConfig:
     num_updates_per_batch: int = 4   # epochs over each batch
     learning_rate: float = 3e-4      # the first one: ADAPTIVE_KL then adapts it
     learning_rate_schedule: str = "ADAPTIVE_KL"  # Brax's LRSchedule: NONE | ADAPTIVE_KL
-    desired_kl: float = 0.01         # rsl_rl / legged_gym's value
+    # Not rsl_rl / legged_gym's 0.01: a mean step d costs a KL of d^2 / 2 std^2 per action, so with
+    # this robot's small std (below) 0.01 holds the mean to steps of ~0.001 and the learning rate
+    # near 3e-5. Measured (env.gyro=xyz, std 0.01, ~2.75M kicks steps from a stand policy):
+    # 0.01 / 0.05 / 0.2 -> 24 % / 43 % / 50 % survival in the evaluation (docs/training.md).
+    desired_kl: float = 0.2
     min_learning_rate: float = 1e-5
     max_learning_rate: float = 1e-2
     entropy_cost: float = 0.0        # exploration comes from the learned std alone (see below)
@@ -43,10 +47,12 @@ class PPOConfig:
     # robot to stay up (measured: i.i.d. noise of 0.05 rad on the servo targets topples 94 % of
     # randomised robots within 3 s; kp 65 N m/rad makes it a torque noise of 3 N m on a 5 kg robot).
     distribution: str = "normal"     # normal | tanh_normal
-    # x action_scale 0.5 = 5 mrad. Measured under the kicks stage (bench balance, 64 x 10 s): such
-    # i.i.d. noise on the zero action cuts survival from 30 % to 17 % (0.01) and 8 % (0.03); with
-    # 0.01 instead of 0.03 the stand stage met its criterion after 205k steps instead of 676k.
-    init_noise_std: float = 0.01
+    # x action_scale 0.5 = 25 mrad. Measured under the kicks stage (bench balance, 64 x 10 s): such
+    # i.i.d. noise on the zero action cuts survival from 30 % to 17 % (0.01) and 8 % (0.03), and
+    # the stand stage needs 676k steps to its criterion instead of 205k with 0.01; but the kicks
+    # stage learns from it: 50 % / 67 % / 69 % survival in the evaluation with 0.01 / 0.03 / 0.05
+    # after 2.7M / 2.7M / 2.3M kicks steps (env.gyro=xyz, desired KL 0.2; docs/training.md).
+    init_noise_std: float = 0.05
     policy_hidden: tuple[int, ...] = (128, 128, 128)
     value_hidden: tuple[int, ...] = (256, 256, 256)
     seed: int = 0
