@@ -122,7 +122,6 @@ def _linear_fits(env, cfg, frames, gain, seconds, error, ankles, episodes, seed,
     import jax
     import jax.numpy as jnp
 
-
     F = env.layout.size
     nu = env.action_size
     reset, step = env.batched

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from bruce_rl.env.observation import GYRO
+
 
 @dataclasses.dataclass(frozen=True)
 class Randomization:
@@ -154,7 +156,7 @@ class EnvConfig:
             raise ValueError(f"history must be >= 1, got {self.history}")
         if self.terrain not in ("flat", "rough"):
             raise ValueError(f"terrain must be flat or rough, got {self.terrain!r}")
-        if self.gyro not in ("yaw", "xyz"):
+        if self.gyro not in GYRO:
             raise ValueError(f"gyro must be yaw (the paper's observation) or xyz (all three IMU rates), got {self.gyro!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
