@@ -12,6 +12,7 @@ import time
 
 import flax.serialization
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -164,6 +165,33 @@ def test_corrupt_or_mismatched_checkpoints_are_refused_clearly(tmp_path):
     good = checkpoint.save(tmp_path / "ok", template, {})
     restored, _ = checkpoint.load(good, template)
     assert flax.serialization.to_bytes(jax.device_get(restored)) == flax.serialization.to_bytes(jax.device_get(template))
+
+
+def test_a_warm_start_opens_the_normaliser_to_the_new_stage():
+    """Capped at K samples, a statistic of N zeros followed by M ones has the variance of K zeros
+    and M ones, K M / (K + M)^2 (hand-computed), not N M / (N + M)^2; mean and std are unchanged
+    by the cap itself."""
+    from brax.training.acme import running_statistics, specs
+
+    from bruce_rl.training.ppo import forget_observations
+
+    N, K, M = 100_000, 1_000, 500
+    spec = specs.Array((2,), jnp.dtype("float32"))
+    norm = running_statistics.init_state(spec)
+    old = np.stack([np.zeros(N), np.random.default_rng(0).normal(0.0, 2.0, N)], axis=1).astype(np.float32)
+    norm = running_statistics.update(norm, jnp.asarray(old))
+    capped = forget_observations(norm, K)
+    assert int(capped.count.to_numpy()) == K
+    np.testing.assert_allclose(np.sqrt(capped.summed_variance[1] / K), norm.std[1], rtol=1e-5)  # [0]: Brax's floor
+    np.testing.assert_array_equal(capped.mean, norm.mean)
+    np.testing.assert_array_equal(capped.std, norm.std)
+    assert forget_observations(norm, 0) is norm and forget_observations(norm, 2 * N) is norm
+    new = np.ones((M, 2), np.float32)
+    after = running_statistics.update(capped, jnp.asarray(new))
+    assert float(after.std[0]) == pytest.approx(np.sqrt(K * M) / (K + M), rel=1e-4)
+    assert float(after.mean[0]) == pytest.approx(M / (K + M), rel=1e-4)
+    uncapped = running_statistics.update(norm, jnp.asarray(new))
+    assert float(uncapped.std[0]) == pytest.approx(np.sqrt(N * M) / (N + M), rel=1e-3)
 
 
 def test_settings_are_checked():

@@ -42,6 +42,10 @@ class PPOConfig:
     max_grad_norm: float = 1.0
     reward_scaling: float = 1.0
     normalize_observations: bool = True
+    # A warm start keeps the previous stage's observation statistics with the weight of this many
+    # samples (10 iterations), so the new stage's own take over within about 10 iterations
+    # (training/ppo.py: forget_observations). 0 keeps them whole.
+    warm_start_normaliser_steps: int = 102_400
     # Gaussian with a learned state-independent std, clipped to [-1, 1] by the environment: unlike
     # Brax's default tanh-normal (std ~0.7 at init) its first actions are small enough for the
     # robot to stay up (measured: i.i.d. noise of 0.05 rad on the servo targets topples 94 % of

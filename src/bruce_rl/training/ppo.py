@@ -102,6 +102,26 @@ def fresh_policy_tree(network, obs_size: int, privileged_size: int) -> dict:
             "policy": network.policy_network.init(jax.random.PRNGKey(0))}
 
 
+def forget_observations(norm: running_statistics.RunningStatisticsState, keep: int):
+    """The observation normaliser with its sample count capped at ``keep``, mean and std unchanged.
+
+    For a warm start into a new stage: Brax's statistics are a running mean over every sample
+    seen, so after millions of balancing steps the walking stage's observations would move them
+    only slowly. The command, always 0 before walking, had a std of 1e-6 (Brax's floor) there, so
+    the first walking commands reached the policy as ~1e5 and the first iteration's KL was 5e7.
+    With the count capped, the new stage's own statistics weigh as much as the old after ``keep``
+    samples (Welford: ``summed_variance / count`` is the variance, so both scale together).
+    """
+    from brax.training.types import UInt64
+
+    count = int(np.asarray(norm.count.to_numpy() if isinstance(norm.count, UInt64) else norm.count))
+    if keep <= 0 or count <= keep:
+        return norm
+    scale = keep / count
+    return norm.replace(count=UInt64(hi=0, lo=keep),
+                        summed_variance=jax.tree_util.tree_map(lambda v: v * scale, norm.summed_variance))
+
+
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
     # inject_hyperparams keeps the learning rate in the optimiser state, where Brax's adaptive-KL
     # schedule changes it (and a checkpoint keeps it)

@@ -204,6 +204,15 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, steps: in
     return progress.data
 
 
+def _warm_started(ts, ppo_cfg):
+    """A previous stage's state as the start of a new one: its own step count at 0, the
+    observation statistics open to the new stage's observations (``ppo.forget_observations``)."""
+    from bruce_rl.training.ppo import forget_observations
+
+    return ts.replace(env_steps=np.zeros((), np.int32),
+                      normalizer_params=forget_observations(ts.normalizer_params, ppo_cfg.warm_start_normaliser_steps))
+
+
 def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> bool:
     from tqdm import tqdm
 
@@ -225,7 +234,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
         if prev is None:
             raise UserError(f"stage {previous} has no checkpoint to warm-start {stage} from: run it first")
         ts, _ = checkpoint.load(prev, ts)
-        ts = ts.replace(env_steps=np.zeros((), np.int32))  # the stage's own count starts at 0
+        ts = _warm_started(ts, cfg.ppo)
         say(f"[{stage}] warm start from {previous} ({prev.name}): parameters, value, normaliser, optimiser state")
     elif cfg.init_from:
         src = Path(cfg.init_from)
@@ -234,7 +243,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
                 src = checkpoint.latest(folder)
                 break
         ts, _ = checkpoint.load(src, ts)
-        ts = ts.replace(env_steps=np.zeros((), np.int32))
+        ts = _warm_started(ts, cfg.ppo)
         previous = str(src)
         say(f"[{stage}] warm start from {src}: parameters, value, normaliser, optimiser state")
     rec.update(status="running", warm_start=previous)
