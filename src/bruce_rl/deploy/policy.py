@@ -98,7 +98,7 @@ class DeployConfig:
             raise UserError(f"{where}: metadata says {self.history} frames of {self.frame_size} "
                             f"({[s for _, s in self.layout]}) but an observation of {self.observation_size}: "
                             f"damaged metadata; export the policy again")
-        if observation.Layout.from_entries(self.layout) is None:
+        if self.observation_layout is None:
             known = [list(observation.Layout(g).entries) for g in observation.GYRO]
             raise UserError(f"{where} was trained on the observation layout {list(self.layout)}, this code builds "
                             f"only {known}: deploy it with the bruce-rl version it was trained with")
