@@ -22,7 +22,7 @@ ACT = 16
 
 
 def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer_spread=True, out_gain=1.0,
-                out_bias=None, gyro="yaw"):
+                out_bias=None, gyro="yaw", gait_clock=False):
     """A policy folder as training writes it (``save_policy``), without training. ``out_bias``:
     added to the output layer's bias (a constant action)."""
     from bruce_rl.env import observation
@@ -34,8 +34,8 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(policy_hidden=hidden, distribution=distribution)
-    env_cfg = dataclasses.replace(stage("stand"), gyro=gyro)
-    n = env_cfg.history * observation.Layout(gyro).size
+    env_cfg = dataclasses.replace(stage("stand"), gyro=gyro, gait_clock=gait_clock)
+    n = env_cfg.history * observation.Layout(gyro, gait_clock).size
     net = make_networks(cfg, n, PRIVILEGED_SIZE, ACT)
     tree = fresh_policy_tree(net, n, PRIVILEGED_SIZE)
     params = net.policy_network.init(jax.random.PRNGKey(seed))
@@ -145,6 +145,44 @@ def test_an_all_rates_gyro_policy_exports_and_the_runtime_observes_the_three_rat
     np.testing.assert_allclose(obs[9:25], 0.01, atol=1e-6)               # q - q_nom
     np.testing.assert_allclose(obs[41:44], 0.0, atol=1e-6)               # the reset's frame behind it
     assert policy(obs).shape == (16,)
+
+
+def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clock(tmp_path):
+    """``env.gait_clock``: the metadata gives the clock's frequency (the gait's, 1.9 Hz) and the
+    runtime's frame holds (sin, cos) of 2 pi f dt k after k ticks, as the environment's does."""
+    from bruce_rl.deploy.export import export
+    from bruce_rl.deploy.policy import OnnxPolicy
+    from bruce_rl.deploy.robot import SensorReading
+    from bruce_rl.deploy.runtime import Controller
+    from bruce_rl.model import build
+
+    policy = OnnxPolicy(export(make_policy(tmp_path / "p", gyro="xyz", gait_clock=True), tmp_path / "p.onnx")["output"])
+    cfg = policy.config
+    assert cfg.gait_clock_hz == pytest.approx(1.9) and cfg.frame_size == 43
+    assert ("gait_clock", 2) in cfg.layout
+    q = build().q_nom
+    ctl = Controller(policy, cfg)
+    reading = SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), q)
+    ctl.reset(reading)
+    for k in range(1, 6):
+        obs = ctl.observe(reading)
+        w = 2 * np.pi * 1.9 * 0.02 * k
+        np.testing.assert_allclose(obs[9:11], [np.sin(w), np.cos(w)], atol=1e-6)
+    assert policy(obs).shape == (16,)
+    # metadata claiming a clock without its frequency is refused
+    import onnx
+
+    from bruce_rl.deploy.policy import read_metadata
+    model = onnx.load(str(tmp_path / "p.onnx"))
+    meta = read_metadata(model)
+    o = json.loads(meta["observation"])
+    del o["gait_clock_hz"]
+    for p in model.metadata_props:
+        if p.key == "observation":
+            p.value = json.dumps(o)
+    onnx.save(model, str(tmp_path / "bad.onnx"))
+    with pytest.raises(UserError, match="gait_clock_hz"):
+        OnnxPolicy(tmp_path / "bad.onnx")
 
 
 def test_mismatched_or_missing_inputs_are_refused_clearly(exported, tmp_path):

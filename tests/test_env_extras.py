@@ -119,9 +119,28 @@ def test_all_rates_gyro_frame_holds_the_tilted_imus_three_rates():
     sd = jnp.asarray(d.sensordata, jnp.float32)
     expected = Rotation.from_rotvec(tilt).inv().apply(d.sensor("imu_gyro").data)
     assert np.abs(d.sensor("imu_gyro").data).min() > 0.1
-    args = (sd, rnd, jnp.zeros(3), jnp.zeros(16), jax.random.PRNGKey(1))
+    args = (sd, rnd, jnp.zeros(3), jnp.zeros(16), jax.random.PRNGKey(1), jnp.zeros(2))
     np.testing.assert_allclose(np.asarray(env._frame(*args)[:3]), expected, atol=1e-5)
     np.testing.assert_allclose(np.asarray(paper._frame(*args)[:1]), expected[2:], atol=1e-5)
+
+
+def test_gait_clock_is_observed_exactly_despite_noise_and_delay():
+    """``env.gait_clock``: after k control steps the frame holds (sin, cos) of 2 pi f dt k, the phase
+    the feet-phase reward follows, untouched by the observation noise and the delay."""
+    cfg = dataclasses.replace(EnvConfig(), gait_clock=True, gyro="xyz",
+                              latency=dataclasses.replace(EnvConfig().latency, obs_delay_std_s=0.02))
+    env = LocomotionEnv(build(), cfg)
+    assert env.observation_size == 5 * 43
+    state = env.reset(jax.random.PRNGKey(3))
+    step = jax.jit(env.step)
+    for k in range(1, 8):
+        state = step(state, jnp.zeros(16))
+        w = 2 * np.pi * cfg.reward_shape.gait_frequency_hz * cfg.control_dt_s * k
+        np.testing.assert_allclose(np.asarray(state.obs[9:11]), [np.sin(w), np.cos(w)], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(state.obs[43 + 9:43 + 11]), [np.sin(w - 2 * np.pi * 1.9 * 0.02),
+                                                                           np.cos(w - 2 * np.pi * 1.9 * 0.02)], atol=1e-5)
+    # the sensor part is noisy and delayed: the upright gravity z is not exactly -1
+    assert abs(float(state.obs[5]) + 1.0) > 1e-4
 
 
 def test_observation_filter_is_scipy_butterworth_on_the_sensor_part_only():

@@ -188,6 +188,17 @@ def test_frame_layout_and_history():
     assert observation.Layout.from_entries([["yaw_rate", 3]]) is None
     with pytest.raises(ValueError, match="yaw or xyz"):
         observation.Layout("xy")
+    # the gait clock: (sin, cos) of the phase right after the command, not a sensor (mask 0)
+    clock = observation.Layout("xyz", clock=True)
+    c = clock.frame(*args, phase=jnp.asarray(math.pi / 6))
+    assert c.shape == (clock.size,) == (43,)
+    np.testing.assert_allclose(np.asarray(c[9:11]), [0.5, math.sqrt(3) / 2], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(c[:9]), np.asarray(g[:9]))
+    np.testing.assert_array_equal(np.asarray(c[11:]), np.asarray(g[9:]))
+    np.testing.assert_array_equal(clock.sensor_mask, np.r_[np.ones(6), np.zeros(5), np.ones(16), np.zeros(16)])
+    assert observation.Layout.from_entries(clock.entries) == clock and len(set(observation.Layout.every())) == 4
+    with pytest.raises(ValueError, match="gait phase"):
+        clock.frame(*args)
     h = jnp.zeros((3, 39))
     h = observation.push_history(h, f)
     h = observation.push_history(h, 2 * f)

@@ -91,12 +91,14 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
         bw = filters.Butterworth.design(cutoff, 1.0 / dt)   # the training's design, coefficients stored
         return {"cutoff_hz": cutoff, "b": list(bw.b), "a": list(bw.a), "deadband": width}
 
-    layout = observation.Layout(env.get("gyro", "yaw"))   # policies from before the setting: the paper's
+    # policies from before these settings: the paper's layout
+    layout = observation.Layout(env.get("gyro", "yaw"), bool(env.get("gait_clock", False)))
+    clock = {"gait_clock_hz": float(env["reward_shape"]["gait_frequency_hz"])} if layout.clock else {}
     sections = {
         "format": deploy_policy.FORMAT,
         "observation": {"layout": [list(x) for x in layout.entries], "frame_size": layout.size,
                         "history": int(env["history"]), "size": n_obs, "order": "newest frame first",
-                        "sensor_mask": layout.sensor_mask.tolist()},
+                        "sensor_mask": layout.sensor_mask.tolist(), **clock},
         "action": {"size": n_act, "scale": float(env["action_scale"]), "space": env["action_space"],
                    "clip": [-1.0, 1.0], "q_nom": [float(v) for v in q_nom],
                    "ctrl_lo": [float(v) for v in ctrl_lo], "ctrl_hi": [float(v) for v in ctrl_hi],

@@ -56,6 +56,7 @@ class DeployConfig:
     action_filter: LowPass
     obs_filter: LowPass
     madgwick_beta: float
+    gait_clock_hz: float = 0.0            # frequency of the observation's gait clock (layouts with one)
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], where: str) -> "DeployConfig":
@@ -79,7 +80,8 @@ class DeployConfig:
                   int(o["size"]), int(a["size"]), float(a["scale"]), str(a["space"]),
                   np.asarray(a["q_nom"], np.float32), np.asarray(a["ctrl_lo"], np.float32),
                   np.asarray(a["ctrl_hi"], np.float32), tuple(d["actuators"]), float(r["control_dt_s"]),
-                  float(r["imu_hz"]), lowpass(f["action"]), lowpass(f["observation"]), float(d["madgwick"]["beta"]))
+                  float(r["imu_hz"]), lowpass(f["action"]), lowpass(f["observation"]), float(d["madgwick"]["beta"]),
+                  float(o.get("gait_clock_hz", 0.0)))
         cfg.check(where)
         return cfg
 
@@ -99,9 +101,12 @@ class DeployConfig:
                             f"({[s for _, s in self.layout]}) but an observation of {self.observation_size}: "
                             f"damaged metadata; export the policy again")
         if self.observation_layout is None:
-            known = [list(observation.Layout(g).entries) for g in observation.GYRO]
+            known = [list(layout.entries) for layout in observation.Layout.every()]
             raise UserError(f"{where} was trained on the observation layout {list(self.layout)}, this code builds "
                             f"only {known}: deploy it with the bruce-rl version it was trained with")
+        if self.observation_layout.clock and not self.gait_clock_hz > 0:
+            raise UserError(f"{where}: the observation has a gait clock but the metadata gives no gait_clock_hz > 0: "
+                            f"damaged metadata; export the policy again")
         for name, v in (("q_nom", self.q_nom), ("ctrl_lo", self.ctrl_lo), ("ctrl_hi", self.ctrl_hi)):
             if v.shape != (self.action_size,):
                 raise UserError(f"{where}: {name} has {v.shape} entries, the action has {self.action_size}")

@@ -5,7 +5,8 @@ accelerometer. Per control tick (50 Hz): the observation frame is built by the e
 builder (``bruce_rl.env.observation.Layout.frame`` with ``xp=np``, the Madgwick quaternion in place of
 the simulator's orientation), passed through the same Butterworth and deadband as in training
 (``bruce_rl.env.filters``, coefficients from the metadata) and pushed into the ``H``-frame
-history; the policy's action becomes ``q_nom + action_scale * clip(a, -1, 1)``, clipped to the
+history (with the gait clock, where the layout has one, advanced a control period a tick from 0 at
+``reset`` as in training); the policy's action becomes ``q_nom + action_scale * clip(a, -1, 1)``, clipped to the
 servos' range and low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the
 robot brings itself (observation noise and delay, action delay) is not reproduced here.
 
@@ -46,6 +47,7 @@ class Controller:
         cfg = self.cfg
         self.madgwick.reset(r.acc)
         self.last_action = np.zeros(cfg.action_size, np.float32)
+        self.ticks = 0
         frame = self._raw_frame(r)
         self.history = np.broadcast_to(frame, (cfg.history, cfg.frame_size)).copy()
         self.last_frame = frame
@@ -57,11 +59,13 @@ class Controller:
         self.madgwick.update(r.gyro, r.acc, dt)
 
     def _raw_frame(self, r: SensorReading) -> np.ndarray:
+        phase = np.mod(2 * np.pi * self.cfg.gait_clock_hz * self.cfg.control_dt_s * self.ticks, 2 * np.pi)
         return self.layout.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
-                                 self.cfg.q_nom, self.last_action, xp=np).astype(np.float32)
+                                 self.cfg.q_nom, self.last_action, xp=np, phase=phase).astype(np.float32)
 
     def observe(self, r: SensorReading) -> np.ndarray:
-        """The policy input ``O_t`` (newest frame first), advancing the filters and the history."""
+        """The policy input ``O_t`` (newest frame first), advancing the clock, the filters and the history."""
+        self.ticks += 1
         raw = self._raw_frame(r)
         self.obs_filter, smooth = self.obs_lpf.step(self.obs_filter, raw, xp=np)
         smooth = filters.deadband(self.last_frame, smooth, self.cfg.obs_filter.deadband, xp=np)

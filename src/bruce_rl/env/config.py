@@ -136,6 +136,9 @@ class EnvConfig:
     # eq. (obs) observes the yaw rate only; "xyz" observes the IMU's roll and pitch rates too (not
     # in the paper; measured to matter for balancing under kicks: docs/training.md)
     gyro: str = "yaw"                             # yaw | xyz
+    # the gait clock (sin, cos of the phase feet_phase follows) in the observation: not in eq. (obs),
+    # where the policy cannot see the clock the feet-phase reward [R] follows (docs/training.md)
+    gait_clock: bool = False
     action_scale: float = 0.5                     # q_t = q_nom + scale * a_t, ASSUMED
     action_space: str = "position"                # position | residual | residual_previous (§IV-B)
     min_base_height_m: float = 0.2                # a fall ends the episode (ASSUMED)
@@ -158,6 +161,8 @@ class EnvConfig:
             raise ValueError(f"terrain must be flat or rough, got {self.terrain!r}")
         if self.gyro not in GYRO:
             raise ValueError(f"gyro must be yaw (the paper's observation) or xyz (all three IMU rates), got {self.gyro!r}")
+        if not isinstance(self.gait_clock, bool):
+            raise ValueError(f"gait_clock must be true or false, got {self.gait_clock!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
 

@@ -9,9 +9,9 @@ between episodes comes from the randomisation, the delays and the kicks.
 
 Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual) -> action
 delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> deadband -> physics
-(``substeps`` steps) -> kicks -> observation (IMU yaw rate, projected gravity, command,
-``q - q_nom``, last action; uniform noise; Butterworth and deadband on the sensor part; delay
-interpolated between control steps; history H) -> reward terms (``rewards.py``, scaled by the
+(``substeps`` steps) -> kicks -> observation (IMU yaw rate or all three rates, projected gravity,
+command, the gait clock where ``gait_clock``, ``q - q_nom``, last action; uniform noise, Butterworth,
+deadband and a delay interpolated between control steps on the sensor part; history H) -> reward terms (``rewards.py``, scaled by the
 config) -> termination (fall) -> reset of the environments that ended or whose simulation
 diverged (counted in ``metrics["diverged"]``).
 
@@ -91,7 +91,7 @@ class EnvState:
 class LocomotionEnv:
     def __init__(self, bm: BruceModel, config: EnvConfig = EnvConfig(), engine: str = "mujoco"):
         self.bm, self.cfg = bm, config
-        self.layout = observation.Layout(config.gyro)
+        self.layout = observation.Layout(config.gyro, config.gait_clock)
         self.sensor_mask = self.layout.sensor_mask
         m = self.model = bm.model
         if not np.isclose(config.control_dt_s, config.substeps * m.opt.timestep):
@@ -250,9 +250,10 @@ class LocomotionEnv:
         to_imu = _quat_conj(tilt)
         return _quat_rotate(to_imu, omega), _quat_rotate(to_imu, acc), quat
 
-    def _frame(self, sensordata, rnd, command, last_action, key):
+    def _frame(self, sensordata, rnd, command, last_action, key, phase):
         gyro, _, quat = self.imu(sensordata, rnd)
-        f = self.layout.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action)
+        f = self.layout.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action,
+                              phase=phase[0])
         n = self.cfg.disturbances.obs_noise
         noise = jax.random.uniform(key, f.shape, minval=-n, maxval=n)
         return f + noise * self.sensor_mask  # the command and the last action are exact
@@ -302,9 +303,9 @@ class LocomotionEnv:
                                sensordata, jnp.zeros((), bool))
         command = self._sample_command(k_cmd)
         zeros = jnp.zeros(self.nu)
-        frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs)
-        history = jnp.broadcast_to(frame, (cfg.history, self.layout.size))
         phase, contact = jnp.array([0.0, jnp.pi]), jnp.ones(2)
+        frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs, phase)
+        history = jnp.broadcast_to(frame, (cfg.history, self.layout.size))
         metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
         metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()))
         false = jnp.zeros((), bool)
@@ -343,21 +344,22 @@ class LocomotionEnv:
         physics = self._kick(physics, state.step + 1, k_kick, k_small)
 
         sd = physics.sensordata
-        raw = self._frame(sd, state.randomized, state.command, action, k_obs)
+        shape, scales = cfg.reward_shape, cfg.reward_scales
+        phase = jnp.mod(state.phase + 2 * jnp.pi * shape.gait_frequency_hz * cfg.control_dt_s, 2 * jnp.pi)
+        raw = self._frame(sd, state.randomized, state.command, action, k_obs, phase)
         obs_filter, frame_now = self._filter_frame(state.obs_filter, state.last_frame, raw)
         delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s)
         frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
+        frame = self.sensor_mask * frame + (1 - self.sensor_mask) * frame_now  # the robot knows its command, clock, action
         history = observation.push_history(state.history, frame)
 
         # rewards
-        shape, scales = cfg.reward_shape, cfg.reward_scales
         v_local = self._read(sd, "imu_linvel")
         omega = self._read(sd, "imu_gyro")
         gravity = observation.projected_gravity(self._read(sd, "imu_quat"))
         contact = jnp.stack([self._read(sd, f"foot_touch_{s}")[0] > 1.0 for s in "rl"]).astype(jnp.float32)
         first_contact = contact * (1.0 - state.contact)
         air_time = state.air_time + cfg.control_dt_s
-        phase = jnp.mod(state.phase + 2 * jnp.pi * shape.gait_frequency_hz * cfg.control_dt_s, 2 * jnp.pi)
         foot_z = jnp.stack([self._read(sd, f"foot_pos_{s}")[2] for s in "rl"])
         base_z = self._read(sd, "base_pos")[2]
         fell = (base_z < cfg.min_base_height_m) | (gravity[2] > -jnp.cos(cfg.max_tilt_rad))

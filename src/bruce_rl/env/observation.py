@@ -4,7 +4,9 @@
 
 with ``g_proj = R_IMU^{-1} (0, 0, -1)`` (eq. projected_g). ``Layout("xyz")`` puts all three gyro
 rates where the paper has the yaw rate alone (BRUCE's IMU measures them; the roll and pitch rates
-carry the body's sway, which balancing needs: docs/training.md). Every function takes the array
+carry the body's sway, which balancing needs: docs/training.md). ``Layout(clock=True)`` adds the
+gait clock ``(sin φ, cos φ)`` after the command (not in the paper: the feet-phase reward of [R]
+follows a clock the paper's policy cannot see; the runtime keeps the same clock). Every function takes the array
 module ``xp`` (``jax.numpy`` in the environment, ``numpy`` in the deployment runtime, which runs
 without JAX), so both compute exactly the same thing.
 """
@@ -21,9 +23,11 @@ GYRO = {"yaw": ("yaw_rate", (2,)), "xyz": ("gyro", (0, 1, 2))}
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """One observation frame: which gyro rates it starts with, then eq. (obs)'s other entries."""
+    """One observation frame: which gyro rates it starts with, then eq. (obs)'s other entries,
+    with the gait clock after the command where ``clock``."""
 
-    gyro: str = "yaw"  # yaw: the paper's ψ̇ | xyz: the IMU's three rates
+    gyro: str = "yaw"   # yaw: the paper's ψ̇ | xyz: the IMU's three rates
+    clock: bool = False  # (sin, cos) of the gait phase of the first foot (the second is half a cycle on)
 
     def __post_init__(self) -> None:
         if self.gyro not in GYRO:
@@ -32,7 +36,8 @@ class Layout:
     @property
     def entries(self) -> tuple[tuple[str, int], ...]:
         name, axes = GYRO[self.gyro]
-        return ((name, len(axes)), ("projected_gravity", 3), ("command", 3), ("q_minus_q_nom", 16),
+        clock = (("gait_clock", 2),) if self.clock else ()
+        return ((name, len(axes)), ("projected_gravity", 3), ("command", 3), *clock, ("q_minus_q_nom", 16),
                 ("last_action", 16))
 
     @property
@@ -41,22 +46,31 @@ class Layout:
 
     @property
     def sensor_mask(self) -> np.ndarray:
-        """1 on the entries a sensor measures (noise and filters act there), 0 on the command and last action."""
-        measured = {"command": 0.0, "last_action": 0.0}
+        """1 on the entries a sensor measures (noise and filters act there), 0 on the command, the
+        clock and the last action."""
+        measured = {"command": 0.0, "gait_clock": 0.0, "last_action": 0.0}
         return np.concatenate([np.full(n, measured.get(name, 1.0)) for name, n in self.entries]).astype(np.float32)
 
     @classmethod
     def from_entries(cls, entries) -> "Layout | None":
         """The layout whose entries these are (as a policy's metadata lists them), or None."""
         entries = tuple((str(n), int(s)) for n, s in entries)
-        return next((cls(g) for g in GYRO if cls(g).entries == entries), None)
+        return next((layout for layout in cls.every() if layout.entries == entries), None)
 
-    def frame(self, gyro, quat_wxyz, command, q_motor, q_nom, last_action, xp=None):
-        """One observation frame ``o_t`` (``[size]``)."""
+    @classmethod
+    def every(cls) -> "tuple[Layout, ...]":
+        """All the layouts this code builds."""
+        return tuple(cls(g, c) for g in GYRO for c in (False, True))
+
+    def frame(self, gyro, quat_wxyz, command, q_motor, q_nom, last_action, xp=None, phase=None):
+        """One observation frame ``o_t`` (``[size]``); ``phase`` (rad, the first foot's) where ``clock``."""
         xp = _xp(xp)
         axes = GYRO[self.gyro][1]
+        if self.clock and phase is None:
+            raise ValueError("this observation layout has the gait clock: pass the gait phase")
+        clock = [xp.stack([xp.sin(phase), xp.cos(phase)], axis=-1)] if self.clock else []
         return xp.concatenate([gyro[..., axes[0]:axes[-1] + 1], projected_gravity(quat_wxyz, xp), command,
-                               q_motor - q_nom, last_action], axis=-1)
+                               *clock, q_motor - q_nom, last_action], axis=-1)
 
 
 def _xp(xp):

@@ -110,7 +110,7 @@ def _restart_one(env: LocomotionEnv, state, rnd: Randomized, command, key):
     ``LocomotionEnv.reset`` builds them; flat floor, at rest in the keyframe)."""
     zeros = jnp.zeros(env.nu)
     sd = state.physics.sensordata
-    frame = env._frame(sd, rnd, command, zeros, key)
+    frame = env._frame(sd, rnd, command, zeros, key, state.phase)
     history = jnp.broadcast_to(frame, (env.cfg.history, env.layout.size))
     return dataclasses.replace(
         state, randomized=rnd, command=command, obs=history.reshape(-1), history=history, last_frame=frame,
