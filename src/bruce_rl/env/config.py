@@ -186,7 +186,10 @@ def stage(name: str) -> EnvConfig:
         "kicks": dataclasses.replace(base, commands=standing, reward_scales=balance,
                                      disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=True)),
         "terrain": dataclasses.replace(base, commands=standing, terrain="rough", reward_scales=balance),
-        "walk": dataclasses.replace(base, terrain="rough"),
+        # ASSUMED sigma: with the default 0.25, standing still at a 0.15 m/s command still earns 83 %
+        # of the tracking reward; with 0.1, 32 % (the balancing stages keep 0.25: docs/training.md)
+        "walk": dataclasses.replace(base, terrain="rough",
+                                    reward_shape=dataclasses.replace(base.reward_shape, tracking_sigma=0.1)),
     }
     if name not in stages:
         raise ValueError(f"unknown stage {name!r}: choose from {', '.join(stages)}")
