@@ -158,10 +158,10 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
 
     policy = OnnxPolicy(export(make_policy(tmp_path / "p", gyro="xyz", gait_clock=True), tmp_path / "p.onnx")["output"])
     cfg = policy.config
-    assert cfg.gait_clock_hz == pytest.approx(1.9) and cfg.frame_size == 43
-    assert ("gait_clock", 2) in cfg.layout
+    assert cfg.gait_clock_hz == pytest.approx(1.9) and cfg.gait_clock_cmd_epsilon == pytest.approx(0.05)
+    assert ("gait_clock", 2) in cfg.layout and cfg.frame_size == 43
     q = build().q_nom
-    ctl = Controller(policy, cfg)
+    ctl = Controller(policy, cfg, command=(0.15, 0.0, 0.0))
     reading = SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), q)
     ctl.reset(reading)
     for k in range(1, 6):
@@ -169,6 +169,8 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
         w = 2 * np.pi * 1.9 * 0.02 * k
         np.testing.assert_allclose(obs[9:11], [np.sin(w), np.cos(w)], atol=1e-6)
     assert policy(obs).shape == (16,)
+    ctl.command = np.zeros(3, np.float32)   # standing: the clock held at phase pi
+    np.testing.assert_allclose(ctl.observe(reading)[9:11], [0.0, -1.0], atol=1e-6)
     # metadata claiming a clock without its frequency is refused
     import onnx
 

@@ -131,7 +131,7 @@ def test_gait_clock_is_observed_exactly_despite_noise_and_delay():
                               latency=dataclasses.replace(EnvConfig().latency, obs_delay_std_s=0.02))
     env = LocomotionEnv(build(), cfg)
     assert env.observation_size == 5 * 43
-    state = env.reset(jax.random.PRNGKey(3))
+    state = dataclasses.replace(env.reset(jax.random.PRNGKey(3)), command=jnp.array([0.15, 0.0, 0.0]))
     step = jax.jit(env.step)
     for k in range(1, 8):
         state = step(state, jnp.zeros(16))
@@ -141,6 +141,9 @@ def test_gait_clock_is_observed_exactly_despite_noise_and_delay():
                                                                            np.cos(w - 2 * np.pi * 1.9 * 0.02)], atol=1e-5)
     # the sensor part is noisy and delayed: the upright gravity z is not exactly -1
     assert abs(float(state.obs[5]) + 1.0) > 1e-4
+    # standing (a command below the rewards' epsilon) the clock shows phase pi, both feet in stance
+    state = step(dataclasses.replace(state, command=jnp.array([0.03, 0.0, 0.0])), jnp.zeros(16))
+    np.testing.assert_allclose(np.asarray(state.obs[9:11]), [0.0, -1.0], atol=1e-6)
 
 
 def test_observation_filter_is_scipy_butterworth_on_the_sensor_part_only():

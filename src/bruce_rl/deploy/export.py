@@ -93,7 +93,9 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
 
     # policies from before these settings: the paper's layout
     layout = observation.Layout(env.get("gyro", "yaw"), bool(env.get("gait_clock", False)))
-    clock = {"gait_clock_hz": float(env["reward_shape"]["gait_frequency_hz"])} if layout.clock else {}
+    shape = env["reward_shape"]
+    clock = ({"gait_clock_hz": float(shape["gait_frequency_hz"]), "gait_clock_cmd_epsilon": float(shape["cmd_epsilon"])}
+             if layout.clock else {})
     sections = {
         "format": deploy_policy.FORMAT,
         "observation": {"layout": [list(x) for x in layout.entries], "frame_size": layout.size,

@@ -56,7 +56,8 @@ class DeployConfig:
     action_filter: LowPass
     obs_filter: LowPass
     madgwick_beta: float
-    gait_clock_hz: float = 0.0            # frequency of the observation's gait clock (layouts with one)
+    gait_clock_hz: float = 0.0            # frequency of the observation's gait clock (layouts with one) ...
+    gait_clock_cmd_epsilon: float = 0.0   # ... held at pi for commands of this norm or less
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], where: str) -> "DeployConfig":
@@ -81,7 +82,7 @@ class DeployConfig:
                   np.asarray(a["q_nom"], np.float32), np.asarray(a["ctrl_lo"], np.float32),
                   np.asarray(a["ctrl_hi"], np.float32), tuple(d["actuators"]), float(r["control_dt_s"]),
                   float(r["imu_hz"]), lowpass(f["action"]), lowpass(f["observation"]), float(d["madgwick"]["beta"]),
-                  float(o.get("gait_clock_hz", 0.0)))
+                  float(o.get("gait_clock_hz", 0.0)), float(o.get("gait_clock_cmd_epsilon", 0.0)))
         cfg.check(where)
         return cfg
 

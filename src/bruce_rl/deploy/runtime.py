@@ -6,7 +6,7 @@ builder (``bruce_rl.env.observation.Layout.frame`` with ``xp=np``, the Madgwick 
 the simulator's orientation), passed through the same Butterworth and deadband as in training
 (``bruce_rl.env.filters``, coefficients from the metadata) and pushed into the ``H``-frame
 history (with the gait clock, where the layout has one, advanced a control period a tick from 0 at
-``reset`` as in training); the policy's action becomes ``q_nom + action_scale * clip(a, -1, 1)``, clipped to the
+``reset`` and held while the command is near zero, as in training); the policy's action becomes ``q_nom + action_scale * clip(a, -1, 1)``, clipped to the
 servos' range and low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the
 robot brings itself (observation noise and delay, action delay) is not reproduced here.
 
@@ -59,9 +59,11 @@ class Controller:
         self.madgwick.update(r.gyro, r.acc, dt)
 
     def _raw_frame(self, r: SensorReading) -> np.ndarray:
-        phase = np.mod(2 * np.pi * self.cfg.gait_clock_hz * self.cfg.control_dt_s * self.ticks, 2 * np.pi)
+        cfg = self.cfg
+        phase = observation.clock_phase(np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi),
+                                        self.command, cfg.gait_clock_cmd_epsilon, xp=np)
         return self.layout.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
-                                 self.cfg.q_nom, self.last_action, xp=np, phase=phase).astype(np.float32)
+                                 cfg.q_nom, self.last_action, xp=np, phase=phase).astype(np.float32)
 
     def observe(self, r: SensorReading) -> np.ndarray:
         """The policy input ``O_t`` (newest frame first), advancing the clock, the filters and the history."""

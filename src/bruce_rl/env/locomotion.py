@@ -252,8 +252,9 @@ class LocomotionEnv:
 
     def _frame(self, sensordata, rnd, command, last_action, key, phase):
         gyro, _, quat = self.imu(sensordata, rnd)
+        clock = observation.clock_phase(phase[0], command, self.cfg.reward_shape.cmd_epsilon)
         f = self.layout.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action,
-                              phase=phase[0])
+                              phase=clock)
         n = self.cfg.disturbances.obs_noise
         noise = jax.random.uniform(key, f.shape, minval=-n, maxval=n)
         return f + noise * self.sensor_mask  # the command and the last action are exact
