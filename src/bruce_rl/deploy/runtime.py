@@ -6,8 +6,9 @@ builder (``bruce_rl.env.observation.Layout.frame`` with ``xp=np``, the Madgwick 
 the simulator's orientation), passed through the same Butterworth and deadband as in training
 (``bruce_rl.env.filters``, coefficients from the metadata) and pushed into the ``H``-frame
 history (with the gait clock, where the layout has one, advanced a control period a tick from 0 at
-``reset`` and held while the command is near zero, as in training); the policy's action becomes ``q_nom + action_scale * clip(a, -1, 1)``, clipped to the
-servos' range and low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the
+``reset`` and held while the command is near zero, as in training); the policy's action becomes
+``q_nom + action_scale * clip(a, -1, 1)``, clipped to the servos' range and low-passed as in
+``LocomotionEnv.step``. What training adds on purpose and the
 robot brings itself (observation noise and delay, action delay) is not reproduced here.
 
 Only numpy and onnxruntime (through ``policy.py``) run here: no JAX, no MuJoCo.

@@ -10,10 +10,10 @@ between episodes comes from the randomisation, the delays and the kicks.
 Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual) -> action
 delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> deadband -> physics
 (``substeps`` steps) -> kicks -> observation (IMU yaw rate or all three rates, projected gravity,
-command, the gait clock where ``gait_clock``, ``q - q_nom``, last action; uniform noise, Butterworth,
-deadband and a delay interpolated between control steps on the sensor part; history H) -> reward terms (``rewards.py``, scaled by the
-config) -> termination (fall) -> reset of the environments that ended or whose simulation
-diverged (counted in ``metrics["diverged"]``).
+command, the gait clock where ``gait_clock``, ``q - q_nom``, last action; uniform noise,
+Butterworth, deadband and a delay interpolated between control steps on the sensor part; history
+H) -> reward terms (``rewards.py``, scaled by the config) -> termination (fall) -> reset of the
+environments that ended or whose simulation diverged (counted in ``metrics["diverged"]``).
 
 Beside the policy's observation, ``privileged`` is the critic's: the true base velocity, gravity,
 joint velocities, contacts, gait phase and the episode's randomisation (asymmetric actor-critic).
@@ -257,7 +257,7 @@ class LocomotionEnv:
                               phase=clock)
         n = self.cfg.disturbances.obs_noise
         noise = jax.random.uniform(key, f.shape, minval=-n, maxval=n)
-        return f + noise * self.sensor_mask  # the command and the last action are exact
+        return f + noise * self.sensor_mask  # the command, clock and last action are exact
 
     def _filter_frame(self, filter_state, previous, raw):
         """Butterworth then deadband on the sensor part of a frame (config.Filters)."""
@@ -351,7 +351,8 @@ class LocomotionEnv:
         obs_filter, frame_now = self._filter_frame(state.obs_filter, state.last_frame, raw)
         delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s)
         frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
-        frame = self.sensor_mask * frame + (1 - self.sensor_mask) * frame_now  # the robot knows its command, clock, action
+        # the sensor part only: the robot knows its command, clock and last action without delay
+        frame = self.sensor_mask * frame + (1 - self.sensor_mask) * frame_now
         history = observation.push_history(state.history, frame)
 
         # rewards
