@@ -8,8 +8,8 @@ the simulator's orientation), passed through the same Butterworth and deadband a
 history (with the gait clock, where the layout has one, advanced a control period a tick from 0 at
 ``reset`` and held while the command is near zero, as in training); the policy's action becomes
 ``q_nom + action_scale * clip(a, -1, 1)``, clipped to the servos' range and low-passed as in
-``LocomotionEnv.step``. What training adds on purpose and the
-robot brings itself (observation noise and delay, action delay) is not reproduced here.
+``LocomotionEnv.step``. What training adds on purpose and the robot brings itself (observation
+noise and delay, action delay) is not reproduced here.
 
 Only numpy and onnxruntime (through ``policy.py``) run here: no JAX, no MuJoCo.
 """
