@@ -168,9 +168,9 @@ def test_corrupt_or_mismatched_checkpoints_are_refused_clearly(tmp_path):
 
 
 def test_a_warm_start_opens_the_normaliser_to_the_new_stage():
-    """Capped at K samples, a statistic of N zeros followed by M ones has the variance of K zeros
-    and M ones, K M / (K + M)^2 (hand-computed), not N M / (N + M)^2; mean and std are unchanged
-    by the cap itself."""
+    """Capped at K samples, the statistics of N samples weigh as K against the new stage's
+    (Welford's merge, hand-computed); mean and std are unchanged by the cap itself, and an entry
+    that was constant (std at Brax's floor) starts the new stage with unit std."""
     from brax.training.acme import running_statistics, specs
 
     from bruce_rl.training.ppo import forget_observations
@@ -180,18 +180,22 @@ def test_a_warm_start_opens_the_normaliser_to_the_new_stage():
     norm = running_statistics.init_state(spec)
     old = np.stack([np.zeros(N), np.random.default_rng(0).normal(0.0, 2.0, N)], axis=1).astype(np.float32)
     norm = running_statistics.update(norm, jnp.asarray(old))
+    assert float(norm.std[0]) == pytest.approx(1e-6)   # a constant entry: Brax's floor
     capped = forget_observations(norm, K)
     assert int(capped.count.to_numpy()) == K
-    np.testing.assert_allclose(np.sqrt(capped.summed_variance[1] / K), norm.std[1], rtol=1e-5)  # [0]: Brax's floor
+    np.testing.assert_allclose(np.sqrt(capped.summed_variance[1] / K), norm.std[1], rtol=1e-5)
     np.testing.assert_array_equal(capped.mean, norm.mean)
-    np.testing.assert_array_equal(capped.std, norm.std)
-    assert forget_observations(norm, 0) is norm and forget_observations(norm, 2 * N) is norm
+    assert float(capped.std[1]) == float(norm.std[1])
+    # the constant entry opened: unit std, as K samples of unit variance (Welford's summed variance K)
+    assert float(capped.std[0]) == 1.0 and float(capped.summed_variance[0]) == K
     new = np.ones((M, 2), np.float32)
     after = running_statistics.update(capped, jnp.asarray(new))
-    assert float(after.std[0]) == pytest.approx(np.sqrt(K * M) / (K + M), rel=1e-4)
+    # Welford's merge: K samples (mean 0, variance 1) and M samples of 1
+    assert float(after.std[0]) == pytest.approx(np.sqrt((K + K * M / (K + M)) / (K + M)), rel=1e-4)
     assert float(after.mean[0]) == pytest.approx(M / (K + M), rel=1e-4)
-    uncapped = running_statistics.update(norm, jnp.asarray(new))
-    assert float(uncapped.std[0]) == pytest.approx(np.sqrt(N * M) / (N + M), rel=1e-3)
+    uncapped = running_statistics.update(forget_observations(norm, 0), jnp.asarray(new))
+    assert int(forget_observations(norm, 0).count.to_numpy()) == N == int(forget_observations(norm, 2 * N).count.to_numpy())
+    assert float(uncapped.std[0]) == pytest.approx(np.sqrt((N + N * M / (N + M)) / (N + M)), rel=1e-3)
 
 
 def test_settings_are_checked():

@@ -102,24 +102,37 @@ def fresh_policy_tree(network, obs_size: int, privileged_size: int) -> dict:
             "policy": network.policy_network.init(jax.random.PRNGKey(0))}
 
 
-def forget_observations(norm: running_statistics.RunningStatisticsState, keep: int):
-    """The observation normaliser with its sample count capped at ``keep``, mean and std unchanged.
+#: an observation entry whose std is below this was constant in the stage the normaliser saw
+CONSTANT_STD = 1e-3
 
-    For a warm start into a new stage: Brax's statistics are a running mean over every sample
-    seen, so after millions of balancing steps the walking stage's observations would move them
-    only slowly. The command, always 0 before walking, had a std of 1e-6 (Brax's floor) there, so
-    the first walking commands reached the policy as ~1e5 and the first iteration's KL was 5e7.
-    With the count capped, the new stage's own statistics weigh as much as the old after ``keep``
-    samples (Welford: ``summed_variance / count`` is the variance, so both scale together).
+
+def forget_observations(norm: running_statistics.RunningStatisticsState, keep: int):
+    """The observation normaliser for a warm start into a new stage: its sample count capped at
+    ``keep`` (mean and std unchanged), and the entries the previous stage saw constant given
+    unit std.
+
+    Brax's statistics are a running mean over every sample seen, so after millions of balancing
+    steps the walking stage's observations would move them only slowly. With the count capped,
+    the new stage's own statistics weigh as much as the old after ``keep`` samples (Welford:
+    ``summed_variance / count`` is the variance, so both scale together). An entry constant before
+    (the command, 0 through the balancing stages; the gait clock, held there) has Brax's floor std
+    of 1e-6: the walk stage's first rollout, made with the old statistics, fed the policy commands
+    of ~1e5, and its first iteration's KL was 5e7-2e9. Unit std passes such an entry unscaled
+    until the new stage's samples set its statistics.
     """
     from brax.training.types import UInt64
 
     count = int(np.asarray(norm.count.to_numpy() if isinstance(norm.count, UInt64) else norm.count))
-    if keep <= 0 or count <= keep:
-        return norm
-    scale = keep / count
-    return norm.replace(count=UInt64(hi=0, lo=keep),
-                        summed_variance=jax.tree_util.tree_map(lambda v: v * scale, norm.summed_variance))
+    if keep > 0 and count > keep:
+        scale = keep / count
+        norm = norm.replace(count=UInt64(hi=0, lo=keep),
+                            summed_variance=jax.tree_util.tree_map(lambda v: v * scale, norm.summed_variance))
+        count = keep
+    constant = jax.tree_util.tree_map(lambda std: std < CONSTANT_STD, norm.std)
+    return norm.replace(
+        summed_variance=jax.tree_util.tree_map(lambda c, v: jnp.where(c, float(count), v), constant,
+                                               norm.summed_variance),
+        std=jax.tree_util.tree_map(lambda c, std: jnp.where(c, 1.0, std), constant, norm.std))
 
 
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
