@@ -198,6 +198,36 @@ def test_a_warm_start_opens_the_normaliser_to_the_new_stage():
     assert float(uncapped.std[0]) == pytest.approx(np.sqrt((N + N * M / (N + M)) / (N + M)), rel=1e-3)
 
 
+def test_a_stage_can_reset_the_policys_action_std():
+    """``<stage>.noise_std``: Brax's own action distribution of the warm-started policy has that
+    std (scale), and the mean action is unchanged."""
+    from brax.training.agents.ppo.losses import PPONetworkParams
+
+    from bruce_rl.training.config import PPOConfig, StageGoal
+    from bruce_rl.training.ppo import TrainingState, fresh_policy_tree, make_networks
+    from bruce_rl.training.run import _warm_started
+
+    cfg = PPOConfig(policy_hidden=(8,), value_hidden=(8,))
+    net = make_networks(cfg, 6, 4, 3)
+    tree = fresh_policy_tree(net, 6, 4)
+    params = net.policy_network.init(jax.random.PRNGKey(0))
+    obs = {"state": jnp.ones((2, 6)), "privileged_state": jnp.ones((2, 4))}
+
+    def dist(p):
+        return net.parametric_action_distribution.create_dist(net.policy_network.apply(tree["normalizer"], p, obs))
+
+    assert float(dist(params).scale.mean()) == pytest.approx(cfg.init_noise_std, rel=1e-5)
+
+    ts = TrainingState(params=PPONetworkParams(policy=params, value={}), optimizer_state=(),
+                       normalizer_params=tree["normalizer"], key=jax.random.PRNGKey(0), env_steps=jnp.int32(7))
+    kept = _warm_started(ts, cfg, StageGoal())
+    reset = _warm_started(ts, cfg, StageGoal(noise_std=0.1))
+    np.testing.assert_allclose(np.asarray(dist(kept.params.policy).scale), cfg.init_noise_std, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(dist(reset.params.policy).scale), 0.1, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(dist(reset.params.policy).loc), np.asarray(dist(params).loc))
+    assert int(reset.env_steps) == 0
+
+
 def test_settings_are_checked():
     with pytest.raises(UserError, match="unknown setting 'ppo.learnin_rate'"):
         apply_overrides(TrainConfig(), ["ppo.learnin_rate=1"])

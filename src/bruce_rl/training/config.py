@@ -81,7 +81,8 @@ class PPOConfig:
 
 @dataclasses.dataclass(frozen=True)
 class StageGoal:
-    """When a stage ends: on the measured criterion once ``min_steps`` are done, or on the budget.
+    """When a stage ends: on the measured criterion once ``min_steps`` are done, or on the budget
+    (and ``noise_std``, how its policy explores from a warm start).
 
     ``survival`` is the probability of lasting a whole episode (20 s) that the training shows:
     ``exp(-episode_steps x falls per step)`` over the last ``window`` iterations, with the
@@ -96,6 +97,9 @@ class StageGoal:
     tracking: float = 0.0
     window: int = 10
     min_episodes: int = 100
+    # > 0: a warm start sets the policy's action std to this (0 keeps the previous stage's, which
+    # balancing has shrunk to ~0.04: too little to find a gait)
+    noise_std: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)

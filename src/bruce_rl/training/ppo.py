@@ -135,6 +135,13 @@ def forget_observations(norm: running_statistics.RunningStatisticsState, keep: i
         std=jax.tree_util.tree_map(lambda c, std: jnp.where(c, 1.0, std), constant, norm.std))
 
 
+def with_noise_std(policy_params: dict, std: float) -> dict:
+    """The policy's parameters with its (state-independent, learned) action std set to ``std``."""
+    log_value = policy_params["params"]["std_logparam"]["log_value"]
+    std_logparam = {"log_value": jnp.full_like(log_value, np.log(std))}
+    return {**policy_params, "params": {**policy_params["params"], "std_logparam": std_logparam}}
+
+
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
     # inject_hyperparams keeps the learning rate in the optimiser state, where Brax's adaptive-KL
     # schedule changes it (and a checkpoint keeps it)

@@ -204,12 +204,16 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, steps: in
     return progress.data
 
 
-def _warm_started(ts, ppo_cfg):
+def _warm_started(ts, ppo_cfg, goal):
     """A previous stage's state as the start of a new one: its own step count at 0, the
-    observation statistics open to the new stage's observations (``ppo.forget_observations``)."""
-    from bruce_rl.training.ppo import forget_observations
+    observation statistics open to the new stage's observations (``ppo.forget_observations``)
+    and, where the stage sets ``noise_std``, the policy's std reset to it."""
+    from bruce_rl.training.ppo import forget_observations, with_noise_std
 
-    return ts.replace(env_steps=np.zeros((), np.int32),
+    params = ts.params
+    if goal.noise_std > 0:
+        params = params.replace(policy=with_noise_std(params.policy, goal.noise_std))
+    return ts.replace(env_steps=np.zeros((), np.int32), params=params,
                       normalizer_params=forget_observations(ts.normalizer_params, ppo_cfg.warm_start_normaliser_steps))
 
 
@@ -234,7 +238,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
         if prev is None:
             raise UserError(f"stage {previous} has no checkpoint to warm-start {stage} from: run it first")
         ts, _ = checkpoint.load(prev, ts)
-        ts = _warm_started(ts, cfg.ppo)
+        ts = _warm_started(ts, cfg.ppo, goal)
         say(f"[{stage}] warm start from {previous} ({prev.name}): parameters, value, normaliser, optimiser state")
     elif cfg.init_from:
         src = Path(cfg.init_from)
@@ -243,7 +247,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
                 src = checkpoint.latest(folder)
                 break
         ts, _ = checkpoint.load(src, ts)
-        ts = _warm_started(ts, cfg.ppo)
+        ts = _warm_started(ts, cfg.ppo, goal)
         previous = str(src)
         say(f"[{stage}] warm start from {src}: parameters, value, normaliser, optimiser state")
     rec.update(status="running", warm_start=previous)
