@@ -61,8 +61,8 @@ class Controller:
 
     def _raw_frame(self, r: SensorReading) -> np.ndarray:
         cfg = self.cfg
-        phase = observation.clock_phase(np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi),
-                                        self.command, cfg.gait_clock_cmd_epsilon, xp=np)
+        phase = np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi)
+        phase = observation.clock_phase(phase, self.command, cfg.gait_clock_cmd_epsilon, xp=np)
         return self.layout.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
                                  cfg.q_nom, self.last_action, xp=np, phase=phase).astype(np.float32)
 
