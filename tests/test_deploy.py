@@ -172,36 +172,33 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
     ctl.command = np.zeros(3, np.float32)   # standing: the clock held at phase pi
     np.testing.assert_allclose(ctl.observe(reading)[9:11], [0.0, -1.0], atol=1e-6)
     # metadata claiming a clock without its frequency is refused
+    bad = _edit_observation_metadata(tmp_path / "p.onnx", tmp_path / "bad.onnx", lambda d: d.pop("gait_clock_hz"))
+    with pytest.raises(UserError, match="gait_clock_hz"):
+        OnnxPolicy(bad)
+
+
+def _edit_observation_metadata(src, dst, edit):
+    """A copy of ONNX file ``src`` at ``dst`` whose ``observation`` metadata ``edit(dict)`` changed."""
     import onnx
 
-    from bruce_rl.deploy.policy import read_metadata
-    model = onnx.load(str(tmp_path / "p.onnx"))
-    meta = read_metadata(model)
-    o = json.loads(meta["observation"])
-    del o["gait_clock_hz"]
+    model = onnx.load(str(src))
     for p in model.metadata_props:
         if p.key == "observation":
-            p.value = json.dumps(o)
-    onnx.save(model, str(tmp_path / "bad.onnx"))
-    with pytest.raises(UserError, match="gait_clock_hz"):
-        OnnxPolicy(tmp_path / "bad.onnx")
+            d = json.loads(p.value)
+            edit(d)
+            p.value = json.dumps(d)
+    dst.write_bytes(model.SerializeToString())
+    return dst
 
 
 def test_mismatched_or_missing_inputs_are_refused_clearly(exported, tmp_path):
-    import onnx
-
     from bruce_rl.deploy.export import export
     from bruce_rl.deploy.policy import OnnxPolicy
 
     _, path, _ = exported
-    model = onnx.load(str(path))
-    for p in model.metadata_props:          # claim 4 frames of history where the network takes 5
-        if p.key == "observation":
-            d = json.loads(p.value)
-            d["history"], d["size"] = 4, 4 * d["frame_size"]
-            p.value = json.dumps(d)
-    bad = tmp_path / "bad.onnx"
-    bad.write_bytes(model.SerializeToString())
+    # claim 4 frames of history where the network takes 5
+    bad = _edit_observation_metadata(path, tmp_path / "bad.onnx",
+                                     lambda d: d.update(history=4, size=4 * d["frame_size"]))
     with pytest.raises(UserError, match=r"takes observations of 195 entries but its metadata describes 4 frames"):
         OnnxPolicy(bad)
     with pytest.raises(UserError, match="not found"):

@@ -60,9 +60,10 @@ class Controller:
         self.madgwick.update(r.gyro, r.acc, dt)
 
     def _raw_frame(self, r: SensorReading) -> np.ndarray:
-        cfg = self.cfg
-        phase = np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi)
-        phase = observation.clock_phase(phase, self.command, cfg.gait_clock_cmd_epsilon, xp=np)
+        cfg, phase = self.cfg, None
+        if self.layout.clock:
+            phase = np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi)
+            phase = observation.clock_phase(phase, self.command, cfg.gait_clock_cmd_epsilon, xp=np)
         return self.layout.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
                                  cfg.q_nom, self.last_action, xp=np, phase=phase).astype(np.float32)
 
