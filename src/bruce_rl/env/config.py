@@ -139,6 +139,12 @@ class EnvConfig:
     # the gait clock (sin, cos of the phase feet_phase follows) in the observation: not in eq. (obs),
     # where the policy cannot see the clock the feet-phase reward [R] follows (docs/training.md)
     gait_clock: bool = False
+    # a stepping reference added to the motor targets while the command moves (env/gait_reference.py;
+    # not in the paper): the policy learns the residual. Needs gait_clock, to see the phase it follows.
+    gait_reference: bool = False
+    # ASSUMED: the reference's amplitude ramps over this time when the command starts or stops moving
+    # (replayed open loop, it tipped the robot over within 1.6 s when switched on at once, not with 0.5 s)
+    gait_reference_ramp_s: float = 0.5
     action_scale: float = 0.5                     # q_t = q_nom + scale * a_t, ASSUMED
     action_space: str = "position"                # position | residual | residual_previous (§IV-B)
     min_base_height_m: float = 0.2                # a fall ends the episode (ASSUMED)
@@ -163,6 +169,16 @@ class EnvConfig:
             raise ValueError(f"gyro must be yaw (the paper's observation) or xyz (all three IMU rates), got {self.gyro!r}")
         if not isinstance(self.gait_clock, bool):
             raise ValueError(f"gait_clock must be true or false, got {self.gait_clock!r}")
+        if not isinstance(self.gait_reference, bool):
+            raise ValueError(f"gait_reference must be true or false, got {self.gait_reference!r}")
+        if self.gait_reference and not self.gait_clock:
+            raise ValueError("gait_reference=true needs gait_clock=true: the policy must observe the phase "
+                             "the reference follows (set both)")
+        if self.gait_reference_ramp_s < 0:
+            raise ValueError(f"gait_reference_ramp_s must be >= 0, got {self.gait_reference_ramp_s}")
+        if self.gait_reference and self.action_space != "position":
+            raise ValueError(f"gait_reference adds to the nominal targets of action_space=position, not to "
+                             f"{self.action_space!r} (whose targets would accumulate it): use position")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
 

@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.engines import ModelFields, PhysicsState, make_engine
-from bruce_rl.env import filters, latency, observation, rewards
+from bruce_rl.env import filters, gait_reference, latency, observation, rewards
 from bruce_rl.env.config import EnvConfig
 from bruce_rl.model import ACTUATORS, BruceModel
 
@@ -77,6 +77,7 @@ class EnvState:
     obs_filter: jax.Array        # [2, frame size] Butterworth state of the observation
     command: jax.Array           # [3] vx, vy, yaw rate
     phase: jax.Array             # [2] gait phase of each foot, rad
+    stride: jax.Array            # [] amplitude of the gait reference in [0, 1] (0 without one)
     air_time: jax.Array          # [2]
     contact: jax.Array           # [2]
     randomized: Randomized
@@ -122,6 +123,7 @@ class LocomotionEnv:
         self.foot_pos0 = jnp.asarray(m.geom_pos[self.foot_geoms], jnp.float32)
         self.fields0 = ModelFields.nominal(m)
         self._backlash_table(bm)
+        self.reference = self._gait_reference(config)
         # Every episode starts at rest in the standing keyframe, whose constraints all hold: its
         # sensor readings are computed once here, so a reset needs no call into the engine (which
         # would cost a forward pass of every environment at every control step).
@@ -313,11 +315,35 @@ class LocomotionEnv:
         return EnvState(physics, history.reshape(-1),
                         self._privileged(physics.sensordata, rnd, command, phase, contact, zeros), history, frame,
                         zeros, self.q_nom, latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
-                        self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, jnp.zeros(2),
+                        self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics)
 
+    @staticmethod
+    def _gait_reference(cfg: EnvConfig):
+        if not cfg.gait_reference:
+            return None
+        ref = gait_reference.load()
+        if ref.actuators != tuple(ACTUATORS):
+            raise ValueError(f"the gait reference drives {list(ref.actuators)}, not this model's {list(ACTUATORS)}: "
+                             f"record it again with `bruce-rl mpc --record-reference {gait_reference.DEFAULT_PATH}`")
+        hz = cfg.reward_shape.gait_frequency_hz
+        if not np.isclose(ref.frequency_hz, hz):
+            raise ValueError(f"the gait reference was recorded at {ref.frequency_hz} Hz but the gait clock runs at "
+                             f"{hz} Hz: record it at the clock's frequency (`bruce-rl mpc --record-reference FILE "
+                             f"--hz {hz}`) or set reward_shape.gait_frequency_hz={ref.frequency_hz}")
+        return ref
+
     # ------------------------------------------------------------------ step
-    def _targets(self, state: EnvState, action):
+    def _stride(self, state: EnvState):
+        """The gait reference's amplitude: towards 1 while the command moves, towards 0 when idle."""
+        cfg = self.cfg
+        if self.reference is None:
+            return state.stride
+        moving = jnp.linalg.norm(state.command) > cfg.reward_shape.cmd_epsilon
+        rate = cfg.control_dt_s / max(cfg.gait_reference_ramp_s, cfg.control_dt_s)
+        return jnp.clip(state.stride + jnp.where(moving, rate, -rate), 0.0, 1.0)
+
+    def _targets(self, state: EnvState, action, stride):
         cfg = self.cfg
         if cfg.action_space == "position":
             q = self.q_nom + cfg.action_scale * action
@@ -325,6 +351,9 @@ class LocomotionEnv:
             q = self._motor_positions(state.physics.sensordata) + cfg.action_scale * action
         else:  # residual with respect to the previous reference
             q = state.last_target + cfg.action_scale * action
+        if self.reference is not None:
+            # at the phase the last observation's clock showed
+            q = q + stride * self.reference.offsets(state.phase[0], xp=jnp)
         return jnp.clip(q, self.ctrl_lo, self.ctrl_hi)
 
     def _fields(self, rnd: Randomized) -> ModelFields:
@@ -339,7 +368,8 @@ class LocomotionEnv:
         action = jnp.clip(action, -1.0, 1.0)
         key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd = jax.random.split(state.key, 7)
         buffer, delayed = latency.action_buffer_push(state.action_buffer, action, state.randomized.action_delay)
-        filt, target = self.action_lpf.step(state.action_filter, self._targets(state, delayed))
+        stride = self._stride(state)
+        filt, target = self.action_lpf.step(state.action_filter, self._targets(state, delayed, stride))
         target = filters.deadband(state.last_target, target, cfg.filters.action_deadband_rad)
         physics = self.engine.step(state.physics, target, self._fields(state.randomized))
         physics = self._kick(physics, state.step + 1, k_kick, k_small)
@@ -400,7 +430,7 @@ class LocomotionEnv:
         command = jnp.where(resample, self._sample_command(k_cmd), state.command)
         new = EnvState(physics, history.reshape(-1),
                        self._privileged(sd, state.randomized, command, phase, contact, action), history,
-                       frame_now, action, target, buffer, filt, obs_filter, command, phase, air_time * (1.0 - contact),
+                       frame_now, action, target, buffer, filt, obs_filter, command, phase, stride, air_time * (1.0 - contact),
                        contact, state.randomized, step_count, key, reward, done, truncated, metrics)
         # Environments that ended, fell or diverged start a new episode (new randomisation).
         # The step's reward, flags and metrics describe the episode that just ended.
