@@ -22,7 +22,7 @@ ACT = 16
 
 
 def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer_spread=True, out_gain=1.0,
-                out_bias=None, gyro="yaw", gait_clock=False):
+                out_bias=None, gyro="yaw", gait_clock=False, gait_reference=False):
     """A policy folder as training writes it (``save_policy``), without training. ``out_bias``:
     added to the output layer's bias (a constant action)."""
     from bruce_rl.env import observation
@@ -34,7 +34,7 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(policy_hidden=hidden, distribution=distribution)
-    env_cfg = dataclasses.replace(stage("stand"), gyro=gyro, gait_clock=gait_clock)
+    env_cfg = dataclasses.replace(stage("stand"), gyro=gyro, gait_clock=gait_clock, gait_reference=gait_reference)
     n = env_cfg.history * observation.Layout(gyro, gait_clock).size
     net = make_networks(cfg, n, PRIVILEGED_SIZE, ACT)
     tree = fresh_policy_tree(net, n, PRIVILEGED_SIZE)
@@ -175,6 +175,37 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
     bad = _edit_observation_metadata(tmp_path / "p.onnx", tmp_path / "bad.onnx", lambda d: d.pop("gait_clock_hz"))
     with pytest.raises(UserError, match="gait_clock_hz"):
         OnnxPolicy(bad)
+
+
+def test_a_gait_reference_policy_exports_it_and_the_runtime_adds_it_ramped(tmp_path):
+    """``env.gait_reference``: the metadata carries the shipped Fourier coefficients and the ramp;
+    with the action filter made the identity, the runtime's target for a zero action is
+    q_nom + s_k * series(2 pi f dt k), s_k rising by dt / ramp per tick while the command moves."""
+    from bruce_rl.deploy.export import export
+    from bruce_rl.deploy.policy import LowPass, OnnxPolicy
+    from bruce_rl.deploy.robot import SensorReading
+    from bruce_rl.deploy.runtime import Controller
+    from bruce_rl.env import gait_reference
+
+    folder = make_policy(tmp_path / "p", gyro="xyz", gait_clock=True, gait_reference=True)
+    policy = OnnxPolicy(export(folder, tmp_path / "p.onnx")["output"])
+    shipped = json.loads(gait_reference.DEFAULT_PATH.read_text())["coefficients"]
+    np.testing.assert_allclose(policy.config.gait_reference, shipped, atol=1e-7)
+    assert policy.config.gait_reference_ramp_s == pytest.approx(0.5)
+    cfg = dataclasses.replace(policy.config, action_filter=LowPass(None, (1.0, 0.0, 0.0), (1.0, 0.0, 0.0), 0.0))
+    ctl = Controller(policy, cfg, command=(0.15, 0.0, 0.0))
+    reading = SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), cfg.q_nom)
+    ctl.reset(reading)
+    c = np.asarray(shipped)
+    for k in range(1, 31):
+        ctl.observe(reading)
+        phase = 2 * np.pi * 1.9 * 0.02 * k
+        offset = sum(c[2 * i] * np.cos((i + 1) * phase) + c[2 * i + 1] * np.sin((i + 1) * phase) for i in range(4))
+        expected = np.clip(cfg.q_nom + min(1.0, 0.04 * k) * offset, cfg.ctrl_lo, cfg.ctrl_hi)
+        np.testing.assert_allclose(ctl.act(np.zeros(16), cfg.q_nom), expected, atol=1e-5)
+    # a policy without one adds nothing
+    plain = OnnxPolicy(export(make_policy(tmp_path / "q", gyro="xyz", gait_clock=True), tmp_path / "q.onnx")["output"])
+    assert plain.config.gait_reference is None
 
 
 def _edit_observation_metadata(src, dst, edit):
@@ -328,6 +359,21 @@ def test_runtime_stands_the_simulated_robot(tmp_path):
     bent = export(_knees_bent(tmp_path / "bent"), tmp_path / "bent.onnx")
     fall = sim_survival(bent["output"], episodes=2, seconds=2.0, seed=0)
     assert fall["survival"] == 0.0 and fall["mean_time_to_fall_s"] < 1.5, fall
+
+
+def test_committed_walking_policy_walks_through_the_runtime(tmp_path):
+    """``policies/walk`` exported to ONNX and run by the runtime (Madgwick, gait clock, gait
+    reference) on the randomised simulated robot: forward at a forward command, in place at zero."""
+    from pathlib import Path
+
+    from bruce_rl.deploy.evaluate import sim_survival
+    from bruce_rl.deploy.export import export
+
+    onnx_path = export(Path(__file__).parents[1] / "policies" / "walk", tmp_path / "walk.onnx")["output"]
+    forward = sim_survival(onnx_path, episodes=2, seconds=6.0, seed=0, command=(0.2, 0.0, 0.0))
+    assert forward["survival"] == 1.0 and forward["mean_velocity_xy_mps"][0] > 0.05
+    still = sim_survival(onnx_path, episodes=2, seconds=6.0, seed=0)
+    assert still["survival"] == 1.0 and np.abs(still["mean_velocity_xy_mps"]).max() < 0.02
 
 
 def test_runtime_and_training_env_agree_on_a_fall(tmp_path):

@@ -18,6 +18,10 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-vx", type=float, default=0.30, help="clip of the forward command (m/s)")
     p.add_argument("--stand", action="store_true", help="balance on both feet only (no stepping)")
     p.add_argument("--json", default=None, help="write the result to this file")
+    p.add_argument("--record-reference", metavar="FILE", default=None,
+                   help="record the walk stage's gait reference (env/gait_reference.py) from --seconds of stepping "
+                        "at --vx/--vy/--yaw-rate and write its Fourier fit to FILE")
+    p.add_argument("--hz", type=float, default=1.9, help="gait frequency of --record-reference (the env's gait clock)")
     p.set_defaults(func=run_cli)
     return p
 
@@ -26,6 +30,13 @@ def run_cli(args) -> int:
     from bruce_rl.control.controller import ControllerConfig
     from bruce_rl.control.sim import run
 
+    if args.record_reference:
+        from bruce_rl.control.reference import record
+        print(f"mpc: recording a gait reference at {args.hz} Hz for {args.seconds:.0f} s", flush=True)
+        ref = record(args.hz, (args.vx, args.vy, args.yaw_rate), seconds=args.seconds)
+        ref.save(args.record_reference)
+        print(json.dumps({"file": args.record_reference, "harmonics": ref.harmonics, **ref.source}, indent=2))
+        return 0
     if args.ramp > 0:
         def command(t, v0=args.vx, r=args.ramp):
             return (v0 + r * int(max(0.0, t - 2.0) // 4.0),

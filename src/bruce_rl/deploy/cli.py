@@ -8,6 +8,8 @@ import json
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from bruce_rl.files import UserError, atomic_write
 
 
@@ -53,7 +55,8 @@ def cmd_sim(args) -> int:
 
     keep: list = []
     onnx_path = _onnx_of(args.policy, keep)
-    out = {"runtime": sim_survival(onnx_path, args.episodes, args.seconds, seed=args.seed, backend=args.backend)}
+    out = {"runtime": sim_survival(onnx_path, args.episodes, args.seconds, seed=args.seed, backend=args.backend,
+                                   command=tuple(args.command))}
     if args.compare_env:
         if not Path(args.policy).is_dir():
             raise UserError("--compare-env needs the policy folder (the JAX policy), not an ONNX file")
@@ -61,6 +64,10 @@ def cmd_sim(args) -> int:
     for k, v in out.items():
         print(f"{v['where']}: survival {v['survival']:.0%} over {v['episodes']} episodes of {v['seconds']} s "
               f"({v['falls']} falls, mean time to fall {v['mean_time_to_fall_s']})")
+    v = out["runtime"]
+    if v["mean_velocity_xy_mps"] is not None:
+        print(f"runtime: command {v['command']}, mean base velocity (x, y) "
+              f"{np.round(v['mean_velocity_xy_mps'], 3).tolist()} m/s over the episodes that stayed up")
     _write_json(args.json, out)
     return 0
 
@@ -80,6 +87,8 @@ def add_cli(subparsers) -> None:
     s.add_argument("--seconds", type=float, default=20.0)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--backend", choices=["onnx", "numpy"], default="onnx")
+    s.add_argument("--command", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("VX", "VY", "YAW_RATE"),
+                   help="constant velocity command (m/s, m/s, rad/s); default standing")
     s.add_argument("--compare-env", action="store_true", help="also evaluate the JAX policy in the training env")
     s.add_argument("--json", help="write the figures to this JSON file")
     s.set_defaults(func=cmd_sim)

@@ -96,6 +96,16 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
     shape = env["reward_shape"]
     clock = ({"gait_clock_hz": float(shape["gait_frequency_hz"]), "gait_clock_cmd_epsilon": float(shape["cmd_epsilon"])}
              if layout.clock else {})
+    reference = {}
+    if env.get("gait_reference", False):
+        from bruce_rl.env import gait_reference
+        ref = gait_reference.load()   # the one the environment adds (env/data/gait_reference.json)
+        if not np.isclose(ref.frequency_hz, float(shape["gait_frequency_hz"])):
+            raise UserError(f"the policy steps at {shape['gait_frequency_hz']} Hz but {gait_reference.DEFAULT_PATH} "
+                            f"was recorded at {ref.frequency_hz} Hz: export with the reference it was trained with")
+        reference = {"gait_reference": {"harmonics": ref.harmonics, "coefficients": ref.coefficients.tolist(),
+                                        "ramp_s": float(env["gait_reference_ramp_s"]),
+                                        "targets": "+ stride * sum_k A_k cos(k phi) + B_k sin(k phi)"}}
     sections = {
         "format": deploy_policy.FORMAT,
         "observation": {"layout": [list(x) for x in layout.entries], "frame_size": layout.size,
@@ -104,7 +114,8 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
         "action": {"size": n_act, "scale": float(env["action_scale"]), "space": env["action_space"],
                    "clip": [-1.0, 1.0], "q_nom": [float(v) for v in q_nom],
                    "ctrl_lo": [float(v) for v in ctrl_lo], "ctrl_hi": [float(v) for v in ctrl_hi],
-                   "targets": "q_nom + scale * clip(a, -1, 1), clipped to [ctrl_lo, ctrl_hi], then low-pass"},
+                   "targets": "q_nom + scale * clip(a, -1, 1), clipped to [ctrl_lo, ctrl_hi], then low-pass",
+                   **reference},
         "actuators": list(meta["actuators"]),
         "rates": {"control_dt_s": dt, "control_hz": 1.0 / dt, "imu_hz": float(imu_rate_hz),
                   "physics_substeps": int(env["substeps"])},

@@ -58,6 +58,8 @@ class DeployConfig:
     madgwick_beta: float
     gait_clock_hz: float = 0.0            # frequency of the observation's gait clock (layouts with one) ...
     gait_clock_cmd_epsilon: float = 0.0   # ... held at pi for commands of this norm or less
+    gait_reference: np.ndarray | None = None   # [2K, A] Fourier coefficients added to the targets (env.gait_reference)
+    gait_reference_ramp_s: float = 0.0    # its amplitude ramps over this time when the command starts or stops
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], where: str) -> "DeployConfig":
@@ -82,9 +84,19 @@ class DeployConfig:
                   np.asarray(a["q_nom"], np.float32), np.asarray(a["ctrl_lo"], np.float32),
                   np.asarray(a["ctrl_hi"], np.float32), tuple(d["actuators"]), float(r["control_dt_s"]),
                   float(r["imu_hz"]), lowpass(f["action"]), lowpass(f["observation"]), float(d["madgwick"]["beta"]),
-                  float(o.get("gait_clock_hz", 0.0)), float(o.get("gait_clock_cmd_epsilon", 0.0)))
+                  float(o.get("gait_clock_hz", 0.0)), float(o.get("gait_clock_cmd_epsilon", 0.0)),
+                  *cls._reference(a.get("gait_reference"), where))
         cfg.check(where)
         return cfg
+
+    @staticmethod
+    def _reference(ref, where: str) -> tuple:
+        if ref is None:
+            return None, 0.0
+        try:
+            return np.asarray(ref["coefficients"], np.float32), float(ref["ramp_s"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"{where}: damaged gait_reference metadata ({e!r}); export the policy again") from None
 
     @property
     def observation_layout(self):
@@ -108,6 +120,14 @@ class DeployConfig:
         if self.observation_layout.clock and not self.gait_clock_hz > 0:
             raise UserError(f"{where}: the observation has a gait clock but the metadata gives no gait_clock_hz > 0: "
                             f"damaged metadata; export the policy again")
+        if self.gait_reference is not None:
+            c = self.gait_reference
+            if not self.observation_layout.clock or self.action_space != "position":
+                raise UserError(f"{where}: a gait reference needs a gait clock and the position action space: "
+                                f"damaged metadata; export the policy again")
+            if c.ndim != 2 or c.shape[0] % 2 or c.shape[1] != self.action_size:
+                raise UserError(f"{where}: gait reference coefficients of shape {c.shape}, expected "
+                                f"[2 x harmonics, {self.action_size}]: damaged metadata; export the policy again")
         for name, v in (("q_nom", self.q_nom), ("ctrl_lo", self.ctrl_lo), ("ctrl_hi", self.ctrl_hi)):
             if v.shape != (self.action_size,):
                 raise UserError(f"{where}: {name} has {v.shape} entries, the action has {self.action_size}")

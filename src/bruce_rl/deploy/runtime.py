@@ -7,8 +7,9 @@ the simulator's orientation), passed through the same Butterworth and deadband a
 (``bruce_rl.env.filters``, coefficients from the metadata) and pushed into the ``H``-frame
 history (with the gait clock, where the layout has one, advanced a control period a tick from 0 at
 ``reset`` and held while the command is near zero, as in training); the policy's action becomes
-``q_nom + action_scale * clip(a, -1, 1)``, clipped to the servos' range and low-passed as in
-``LocomotionEnv.step``. What training adds on purpose and the robot brings itself (observation
+``q_nom + action_scale * clip(a, -1, 1)`` (plus the gait reference at the clock's phase, ramped
+in and out with the command, where the policy has one), clipped to the servos' range and
+low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the robot brings itself (observation
 noise and delay, action delay) is not reproduced here.
 
 Only numpy and onnxruntime (through ``policy.py``) run here: no JAX, no MuJoCo.
@@ -25,7 +26,7 @@ import numpy as np
 from bruce_rl.deploy.madgwick import Madgwick
 from bruce_rl.deploy.policy import DeployConfig
 from bruce_rl.deploy.robot import RobotInterface, SensorReading
-from bruce_rl.env import filters, observation
+from bruce_rl.env import filters, gait_reference, observation
 from bruce_rl.files import UserError
 
 
@@ -49,6 +50,7 @@ class Controller:
         self.madgwick.reset(r.acc)
         self.last_action = np.zeros(cfg.action_size, np.float32)
         self.ticks = 0
+        self.stride = 0.0
         frame = self._raw_frame(r)
         self.history = np.broadcast_to(frame, (cfg.history, cfg.frame_size)).copy()
         self.last_frame = frame
@@ -84,7 +86,15 @@ class Controller:
         a = np.clip(np.asarray(action, np.float32).reshape(-1), -1.0, 1.0)
         base = {"position": cfg.q_nom, "residual": np.asarray(q_motor, np.float32),
                 "residual_previous": self.last_target}[cfg.action_space]
-        q = np.clip(base + cfg.action_scale * a, cfg.ctrl_lo, cfg.ctrl_hi)
+        q = base + cfg.action_scale * a
+        if cfg.gait_reference is not None:
+            # LocomotionEnv._stride and _targets, at the phase of the last observation's clock
+            moving = np.linalg.norm(self.command) > cfg.gait_clock_cmd_epsilon
+            rate = cfg.control_dt_s / max(cfg.gait_reference_ramp_s, cfg.control_dt_s)
+            self.stride = float(np.clip(self.stride + (rate if moving else -rate), 0.0, 1.0))
+            phase = np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi)
+            q = q + self.stride * (gait_reference.basis(phase, cfg.gait_reference.shape[0] // 2) @ cfg.gait_reference)
+        q = np.clip(q, cfg.ctrl_lo, cfg.ctrl_hi)
         self.action_filter, q = self.action_lpf.step(self.action_filter, q, xp=np)
         q = filters.deadband(self.last_target, q, cfg.action_filter.deadband, xp=np)
         self.last_action, self.last_target = a, q

@@ -7,7 +7,8 @@ Everything is read from sensors, looked up by name once at construction.
 Episodes start at rest in the standing keyframe (every closed chain satisfied); the variety
 between episodes comes from the randomisation, the delays and the kicks.
 
-Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual) -> action
+Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual; plus the
+gait reference of ``gait_reference.py`` where ``gait_reference``) -> action
 delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> deadband -> physics
 (``substeps`` steps) -> kicks -> observation (IMU yaw rate or all three rates, projected gravity,
 command, the gait clock where ``gait_clock``, ``q - q_nom``, last action; uniform noise,
