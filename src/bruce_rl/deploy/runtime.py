@@ -9,8 +9,8 @@ history (with the gait clock, where the layout has one, advanced a control perio
 ``reset`` and held while the command is near zero, as in training); the policy's action becomes
 ``q_nom + action_scale * clip(a, -1, 1)`` (plus the gait reference at the clock's phase, ramped
 in and out with the command, where the policy has one), clipped to the servos' range and
-low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the robot brings itself (observation
-noise and delay, action delay) is not reproduced here.
+low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the robot brings
+itself (observation noise and delay, action delay) is not reproduced here.
 
 Only numpy and onnxruntime (through ``policy.py``) run here: no JAX, no MuJoCo.
 """
