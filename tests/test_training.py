@@ -249,4 +249,5 @@ def test_cli_refuses_a_second_run_in_the_same_folder_and_resume_without_a_run(tm
     assert main(["train", "--stage", "jump", "--run-dir", str(tmp_path / "x")]) == 2
     assert main(["train", "--run-dir", str(tmp_path / "x"), "--set", "env.gyro_axes=xyz"]) == 2
     assert main(["train", "--run-dir", str(tmp_path / "x"), "--set", "env.gyro=xy"]) == 2
+    assert main(["train", "--run-dir", str(tmp_path / "x"), "--init-from", str(tmp_path / "none" / "step_1.msgpack")]) == 2
     assert not (tmp_path / "x").exists()

@@ -81,9 +81,25 @@ def open_run(run_dir: Path, cfg: TrainConfig, resume: bool) -> TrainConfig:
             env_config(cfg, stage)
         except ValueError as e:
             raise UserError(f"stage {stage}: {e}") from None
+    if cfg.init_from:          # and so does a warm start from nowhere
+        init_source(cfg.init_from)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(cfg_path, json.dumps(to_dict(cfg), indent=1))
     return cfg
+
+
+def init_source(init_from: str) -> Path:
+    """The checkpoint ``--init-from`` names: a ``step_*.msgpack``, or the latest in a checkpoints
+    folder or a stage folder holding one."""
+    src = Path(init_from)
+    for folder in (src, src / "checkpoints"):
+        if folder.is_dir() and checkpoint.latest(folder) is not None:
+            return checkpoint.latest(folder)
+    if not (src.is_file() and src.with_suffix(".json").is_file()):
+        raise UserError(f"--init-from {init_from}: no training checkpoint there (a policy folder holds no value "
+                        f"function or optimiser state): give a step_*.msgpack of a run's checkpoints folder, "
+                        f"or that folder, or its stage folder")
+    return src
 
 
 def _build_env(cfg: TrainConfig, stage: str, engine: str | None = None, run_dir: Path | None = None):
@@ -241,11 +257,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
         ts = _warm_started(ts, cfg.ppo, goal)
         say(f"[{stage}] warm start from {previous} ({prev.name}): parameters, value, normaliser, optimiser state")
     elif cfg.init_from:
-        src = Path(cfg.init_from)
-        for folder in (src, src / "checkpoints"):
-            if folder.is_dir() and checkpoint.latest(folder) is not None:
-                src = checkpoint.latest(folder)
-                break
+        src = init_source(cfg.init_from)
         ts, _ = checkpoint.load(src, ts)
         ts = _warm_started(ts, cfg.ppo, goal)
         previous = str(src)
