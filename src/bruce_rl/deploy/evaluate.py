@@ -43,7 +43,8 @@ def sim_survival(onnx_path: str | Path, episodes: int, seconds: float, seed: int
     falls = [t for t in fell_at if t is not None]
     return {"where": "runtime + SimRobot (MuJoCo C, 500 Hz)", "backend": backend, "episodes": episodes,
             "seconds": seconds, "command": [float(c) for c in command],
-            "mean_velocity_xy_mps": np.mean(velocity, axis=0).tolist() if velocity else None, "survival": 1.0 - len(falls) / episodes, "falls": len(falls),
+            "mean_velocity_xy_mps": np.mean(velocity, axis=0).tolist() if velocity else None,
+            "survival": 1.0 - len(falls) / episodes, "falls": len(falls),
             "mean_time_to_fall_s": float(np.mean(falls)) if falls else None, "control_ticks": ticks,
             "overruns": overruns, "inference_median_ms": float(np.median(infer) * 1e3) if infer else None,
             "wall_s": time.time() - t0}

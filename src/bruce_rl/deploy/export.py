@@ -99,10 +99,8 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
     reference = {}
     if env.get("gait_reference", False):
         from bruce_rl.env import gait_reference
-        ref = gait_reference.load()   # the one the environment adds (env/data/gait_reference.json)
-        if not np.isclose(ref.frequency_hz, float(shape["gait_frequency_hz"])):
-            raise UserError(f"the policy steps at {shape['gait_frequency_hz']} Hz but {gait_reference.DEFAULT_PATH} "
-                            f"was recorded at {ref.frequency_hz} Hz: export with the reference it was trained with")
+        # the one the environment adds (env/data/gait_reference.json), with the same checks
+        ref = gait_reference.for_clock(float(shape["gait_frequency_hz"]), meta["actuators"])
         reference = {"gait_reference": {"harmonics": ref.harmonics, "coefficients": ref.coefficients.tolist(),
                                         "ramp_s": float(env["gait_reference_ramp_s"]),
                                         "targets": "+ stride * sum_k A_k cos(k phi) + B_k sin(k phi)"}}

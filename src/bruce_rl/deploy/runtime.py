@@ -64,8 +64,8 @@ class Controller:
     def _raw_frame(self, r: SensorReading) -> np.ndarray:
         cfg, phase = self.cfg, None
         if self.layout.clock:
-            phase = np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi)
-            phase = observation.clock_phase(phase, self.command, cfg.gait_clock_cmd_epsilon, xp=np)
+            self.phase = np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi)
+            phase = observation.clock_phase(self.phase, self.command, cfg.gait_clock_cmd_epsilon, xp=np)
         return self.layout.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
                                  cfg.q_nom, self.last_action, xp=np, phase=phase).astype(np.float32)
 
@@ -89,11 +89,10 @@ class Controller:
         q = base + cfg.action_scale * a
         if cfg.gait_reference is not None:
             # LocomotionEnv._stride and _targets, at the phase of the last observation's clock
-            moving = np.linalg.norm(self.command) > cfg.gait_clock_cmd_epsilon
-            rate = cfg.control_dt_s / max(cfg.gait_reference_ramp_s, cfg.control_dt_s)
-            self.stride = float(np.clip(self.stride + (rate if moving else -rate), 0.0, 1.0))
-            phase = np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi)
-            q = q + self.stride * (gait_reference.basis(phase, cfg.gait_reference.shape[0] // 2) @ cfg.gait_reference)
+            self.stride = float(gait_reference.next_stride(self.stride, self.command, cfg.gait_clock_cmd_epsilon,
+                                                           cfg.control_dt_s, cfg.gait_reference_ramp_s))
+            q = q + self.stride * (gait_reference.basis(self.phase, cfg.gait_reference.shape[0] // 2)
+                                   @ cfg.gait_reference)
         q = np.clip(q, cfg.ctrl_lo, cfg.ctrl_hi)
         self.action_filter, q = self.action_lpf.step(self.action_filter, q, xp=np)
         q = filters.deadband(self.last_target, q, cfg.action_filter.deadband, xp=np)

@@ -83,6 +83,27 @@ class GaitReference:
             raise
 
 
+def next_stride(stride, command, cmd_epsilon: float, control_dt_s: float, ramp_s: float, xp=np):
+    """The reference's amplitude after one control step: up by ``dt / ramp`` while ``|command|`` is
+    above ``cmd_epsilon``, down by as much otherwise, within [0, 1] (environment and runtime alike)."""
+    rate = control_dt_s / max(ramp_s, control_dt_s)
+    moving = xp.linalg.norm(xp.asarray(command)) > cmd_epsilon
+    return xp.clip(stride + xp.where(moving, rate, -rate), 0.0, 1.0)
+
+
+def for_clock(frequency_hz: float, actuators) -> GaitReference:
+    """The shipped reference, checked against the gait clock and the motors it must drive."""
+    ref = load()
+    if ref.actuators != tuple(actuators):
+        raise ValueError(f"the gait reference drives {list(ref.actuators)}, not this model's {list(actuators)}: "
+                         f"record it again with `bruce-rl mpc --record-reference {DEFAULT_PATH}`")
+    if not np.isclose(ref.frequency_hz, frequency_hz):
+        raise ValueError(f"the gait reference was recorded at {ref.frequency_hz} Hz but the gait clock runs at "
+                         f"{frequency_hz} Hz: record it at the clock's frequency (`bruce-rl mpc --record-reference "
+                         f"FILE --hz {frequency_hz}`) or set reward_shape.gait_frequency_hz={ref.frequency_hz}")
+    return ref
+
+
 def load(path: str | Path | None = None) -> GaitReference:
     path = Path(path) if path is not None else DEFAULT_PATH
     if not path.is_file():

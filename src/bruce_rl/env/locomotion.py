@@ -124,7 +124,8 @@ class LocomotionEnv:
         self.foot_pos0 = jnp.asarray(m.geom_pos[self.foot_geoms], jnp.float32)
         self.fields0 = ModelFields.nominal(m)
         self._backlash_table(bm)
-        self.reference = self._gait_reference(config)
+        self.reference = (gait_reference.for_clock(config.reward_shape.gait_frequency_hz, ACTUATORS)
+                          if config.gait_reference else None)
         # Every episode starts at rest in the standing keyframe, whose constraints all hold: its
         # sensor readings are computed once here, so a reset needs no call into the engine (which
         # would cost a forward pass of every environment at every control step).
@@ -319,30 +320,14 @@ class LocomotionEnv:
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics)
 
-    @staticmethod
-    def _gait_reference(cfg: EnvConfig):
-        if not cfg.gait_reference:
-            return None
-        ref = gait_reference.load()
-        if ref.actuators != tuple(ACTUATORS):
-            raise ValueError(f"the gait reference drives {list(ref.actuators)}, not this model's {list(ACTUATORS)}: "
-                             f"record it again with `bruce-rl mpc --record-reference {gait_reference.DEFAULT_PATH}`")
-        hz = cfg.reward_shape.gait_frequency_hz
-        if not np.isclose(ref.frequency_hz, hz):
-            raise ValueError(f"the gait reference was recorded at {ref.frequency_hz} Hz but the gait clock runs at "
-                             f"{hz} Hz: record it at the clock's frequency (`bruce-rl mpc --record-reference FILE "
-                             f"--hz {hz}`) or set reward_shape.gait_frequency_hz={ref.frequency_hz}")
-        return ref
-
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):
         """The gait reference's amplitude: towards 1 while the command moves, towards 0 when idle."""
         cfg = self.cfg
         if self.reference is None:
             return state.stride
-        moving = jnp.linalg.norm(state.command) > cfg.reward_shape.cmd_epsilon
-        rate = cfg.control_dt_s / max(cfg.gait_reference_ramp_s, cfg.control_dt_s)
-        return jnp.clip(state.stride + jnp.where(moving, rate, -rate), 0.0, 1.0)
+        return gait_reference.next_stride(state.stride, state.command, cfg.reward_shape.cmd_epsilon,
+                                          cfg.control_dt_s, cfg.gait_reference_ramp_s, xp=jnp)
 
     def _targets(self, state: EnvState, action, stride):
         cfg = self.cfg

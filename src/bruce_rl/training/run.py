@@ -93,8 +93,9 @@ def init_source(init_from: str) -> Path:
     folder or a stage folder holding one."""
     src = Path(init_from)
     for folder in (src, src / "checkpoints"):
-        if folder.is_dir() and checkpoint.latest(folder) is not None:
-            return checkpoint.latest(folder)
+        newest = checkpoint.latest(folder) if folder.is_dir() else None
+        if newest is not None:
+            return newest
     if not (src.is_file() and src.with_suffix(".json").is_file()):
         raise UserError(f"--init-from {init_from}: no training checkpoint there (a policy folder holds no value "
                         f"function or optimiser state): give a step_*.msgpack of a run's checkpoints folder, "
