@@ -73,5 +73,24 @@ def test_first_call_of_a_new_batch_size_returns_current_sensors(setup):
     d = mujoco.MjData(m)
     d.qpos[:], d.ctrl[:] = q, m.key_ctrl[0]
     mujoco.mj_step(m, d)
-    mujoco.mj_forward(m, d)
     np.testing.assert_allclose(out[5][0], d.sensordata, atol=1e-4 * (1 + np.abs(d.sensordata).max()))
+
+
+def test_a_control_step_is_plain_mj_step_substeps(setup):
+    """The engine computes the sensors in the last substep only: state and sensors must be those of
+    ``substeps`` plain ``mj_step`` calls on one MjData (sensors of the state before the last one)."""
+    import mujoco
+
+    m, q0, v0, c0, acts = setup
+    engine = make_engine("mujoco", m, substeps=10)
+    q = np.asarray(q0, np.float64)
+    out = engine._run(q, np.zeros((B, m.nv)), np.zeros((B, m.na)), np.zeros((B, m.nv)), np.zeros(B),
+                      np.asarray(acts[0], np.float64), nstep=10)
+    for i in range(B):
+        d = mujoco.MjData(m)
+        d.qpos[:], d.ctrl[:] = q[i], np.asarray(acts[0][i], np.float64)
+        for _ in range(10):
+            mujoco.mj_step(m, d)
+        np.testing.assert_allclose(out[0][i], d.qpos, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(out[5][i], d.sensordata, rtol=1e-5, atol=1e-5 * (1 + np.abs(d.sensordata).max()))
+        assert np.abs(d.sensordata).max() > 0  # a real reading, not the zeros of disabled sensors

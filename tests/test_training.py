@@ -113,6 +113,18 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
         ev = result["stages"][stage]["eval"]
         assert ev["policy"]["episodes"] == 2 and 0.0 <= ev["zero_action"]["survival"] <= 1.0
     assert (run / "kicks" / "video.mp4").stat().st_size > 1000
+    # the stages are evaluated once training is over, so the budget goes to training
+    order = [i for i, m in enumerate(logs) if m.startswith(("[stand] evaluating", "[kicks] advanced"))]
+    assert [logs[i].split()[1] for i in order] == ["advanced", "evaluating"]
+    assert not any("eval_pending" in result["stages"][s] for s in ("stand", "kicks"))
+    # an evaluation left pending (a run killed before it) is done by the next --resume
+    progress = json.loads((run / "progress.json").read_text())
+    del progress["stages"]["stand"]["eval"]
+    progress["stages"]["stand"]["eval_pending"] = True
+    (run / "progress.json").write_text(json.dumps(progress))
+    again = train(cfg, run, resume=True, say=lambda _m: None)
+    assert again["stages"]["stand"]["eval"]["policy"]["episodes"] == 2
+    assert "eval_pending" not in again["stages"]["stand"]
     assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
     meta = json.loads((run / "kicks" / "policy" / "policy.json").read_text())
     assert meta["provenance"]["stage_steps"] == 2 * ITER and meta["actuators"][0] == "hip_yaw_r"

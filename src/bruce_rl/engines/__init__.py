@@ -8,7 +8,8 @@ vmappable, so the environment never knows which one runs:
 * ``mjx``: MJX's JAX implementation; ``warp``: MuJoCo Warp through MJX (``impl="warp"``).
 
 The state is explicit (:class:`PhysicsState`): positions, velocities, actuator activations,
-the solver's warm start and the time, plus the sensor readings of the new state. Passing the
+the solver's warm start and the time, plus the sensor readings as ``mj_step`` leaves them (of
+the state at the start of the last substep, 2 ms before the new state). Passing the
 warm start in and out makes MuJoCo C's steps pure functions of their inputs, so the same seed
 gives the same trajectory.
 """

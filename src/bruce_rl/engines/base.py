@@ -76,6 +76,12 @@ class MujocoEngine:
     The batch is a scratch space: every call writes the full state in, steps, and reads it back,
     so the callback is a pure function of its inputs. One batch is kept per batch size (the
     first call with a new size creates it).
+
+    The sensors are those ``mj_step`` leaves: of the state at the start of the control step's last
+    substep (2 ms before its end), as on MJX. They are computed in that substep only: the other
+    substeps run with ``mjDSBL_SENSOR`` (sensors do not act on the dynamics, so the state is
+    bit-identical), which, with no ``mj_forward`` after the last substep, makes a control step
+    ~20 % faster (``bruce-rl bench env``).
     """
 
     name = "mujoco"
@@ -96,6 +102,7 @@ class MujocoEngine:
             # sensordata made after a step reads zeros (mujoco 4.0.1), so bind every output now.
             for name in ("qpos", "qvel", "act", "qacc_warmstart", "time", "sensordata", "ctrl"):
                 sims.bind(name)
+            sims.expand("opt.disableflags")
             self._batches[n] = sims
         return self._batches[n]
 
@@ -144,7 +151,12 @@ class MujocoEngine:
             mujoco.set_mju_user_warning(lambda _msg: None)  # divergence is reported per env below
             try:
                 if nstep:
-                    sims.step(nstep=nstep, stage=mujoco.mjtStage.mjSTAGE_ACC)
+                    flags = sims.expand("opt.disableflags")
+                    if nstep > 1:
+                        flags[:] = self.model.opt.disableflags | mujoco.mjtDisableBit.mjDSBL_SENSOR
+                        sims.step(nstep=nstep - 1)
+                    flags[:] = self.model.opt.disableflags
+                    sims.step(nstep=1)
                 else:
                     sims.forward()  # init: sensors of the given state
             finally:
@@ -218,10 +230,9 @@ class MjxEngine:
                             actuator_gainprm=mx.actuator_gainprm.at[:, 0].set(fields.kp),
                             actuator_biasprm=mx.actuator_biasprm.at[:, 1].set(-fields.kp))
         d = self._data(state, ctrl)
+        # the sensors are those of the state before the last substep, as mjx.step and mj_step
+        # leave them (and the MuJoCo C engine returns them)
         d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: self._mjx.step(mx, dd), d)
-        # mjx.step leaves the sensors of the state before its last substep (as mj_step does):
-        # recompute them at the new state, as the MuJoCo C engine does.
-        d = self._mjx.forward(mx, d)
         return self._state(d, jnp.zeros((), bool))
 
 

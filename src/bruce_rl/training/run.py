@@ -213,12 +213,29 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, steps: in
             continue
         finished = _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say)
         if not finished:
+            _evaluate_pending(cfg, run_dir, progress, say)
             say(f"budget of this invocation reached in stage {stage}: continue with "
                 f"`bruce-rl train --run-dir {run_dir} --resume`")
             return progress.data
         previous = stage
+    _evaluate_pending(cfg, run_dir, progress, say)
     say(f"curriculum complete: {', '.join(cfg.stages)}")
     return progress.data
+
+
+def _evaluate_pending(cfg, run_dir: Path, progress, say) -> None:
+    """Each stage's evaluation and video, run once this invocation's training is over.
+
+    Deferred so that ``--minutes`` goes to training: evaluating a finished stage in the middle
+    of the curriculum (100 episodes of policy and zero action, then a video) took 79 s of the
+    README job's 15 minutes. A stage whose evaluation is pending keeps ``eval_pending`` in
+    ``progress.json`` until it is done, so a run killed before it is evaluated on ``--resume``.
+    """
+    for stage in cfg.stages:
+        rec = progress.stage(stage)
+        if rec.pop("eval_pending", False):
+            _end_of_stage(cfg, stage, run_dir / stage, rec, progress, say, _build_env(cfg, stage, "mujoco", run_dir))
+            progress.save()
 
 
 def _warm_started(ts, ppo_cfg, goal):
@@ -328,12 +345,14 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     if done:
         save()
         wall = wall0 + time.time() - t_stage
-        say(f"[{stage}] advanced after {steps:,} steps, {wall / 60:.1f} min: {reason}")
+        say(f"[{stage}] advanced after {steps:,} steps, {wall / 60:.1f} min: {reason} "
+            f"(evaluated once training is over)")
     else:
-        # Out of budget mid-stage: export and evaluate the policy as it stands, so a run cut short
-        # still says what it reached (``--resume`` continues training and overwrites both).
+        # Out of budget mid-stage: export (and, after training, evaluate) the policy as it stands, so
+        # a run cut short still says what it reached (``--resume`` continues training and overwrites both).
         wall = rec["wall_s"]
-        say(f"[{stage}] budget reached after {steps:,} steps: evaluating the policy as it stands")
+        say(f"[{stage}] budget reached after {steps:,} steps: exporting the policy as it stands "
+            f"(evaluated once training is over)")
     export_policy(stage_dir / "policy", cfg, stage, env, learner.unreplicate(rts), steps, wall,
                   warm_start=rec.get("warm_start"))
     plot_curves(logger.rows, stage_dir / "curves.png", stage)
@@ -341,9 +360,8 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
         rec.update(status="done", steps=steps, wall_s=wall, reason=reason, steps_per_s=steps / max(wall, 1e-9))
     else:
         rec["eval_steps"] = steps
+    rec["eval_pending"] = True
     progress.save()
-    _end_of_stage(cfg, stage, stage_dir, rec, progress, say,
-                  env if cfg.engine == "mujoco" else _build_env(cfg, stage, "mujoco", run_dir))
     return done
 
 
