@@ -60,7 +60,7 @@ def test_a_diverging_env_is_flagged_alone(setup):
     assert bool(jnp.all(jnp.isfinite(s.qpos)))
 
 
-def test_first_call_of_a_new_batch_size_returns_current_sensors(setup):
+def test_first_call_of_a_new_batch_size_returns_real_sensors(setup):
     """Regression: a fresh mujoco.batch returned zero sensordata on its first step."""
     import mujoco
 

@@ -80,8 +80,8 @@ class MujocoEngine:
     The sensors are those ``mj_step`` leaves: of the state at the start of the control step's last
     substep (2 ms before its end), as on MJX. They are computed in that substep only: the other
     substeps run with ``mjDSBL_SENSOR`` (sensors do not act on the dynamics, so the state is
-    bit-identical), which, with no ``mj_forward`` after the last substep, makes a control step
-    ~20 % faster (``bruce-rl bench env``).
+    bit-identical), which, with no ``mj_forward`` after the last substep, makes the environment's
+    control step 17-19 % faster (``bruce-rl bench env``; docs/training.md, "Making it faster").
     """
 
     name = "mujoco"
@@ -102,7 +102,7 @@ class MujocoEngine:
             # sensordata made after a step reads zeros (mujoco 4.0.1), so bind every output now.
             for name in ("qpos", "qvel", "act", "qacc_warmstart", "time", "sensordata", "ctrl"):
                 sims.bind(name)
-            sims.expand("opt.disableflags")
+            sims.expand("opt.disableflags")  # per simulation: _run switches the sensors off and on
             self._batches[n] = sims
         return self._batches[n]
 
