@@ -91,8 +91,7 @@ class Controller:
             # LocomotionEnv._stride and _targets, at the phase of the last observation's clock
             self.stride = float(gait_reference.next_stride(self.stride, self.command, cfg.gait_clock_cmd_epsilon,
                                                            cfg.control_dt_s, cfg.gait_reference_ramp_s))
-            q = q + self.stride * (gait_reference.basis(self.phase, cfg.gait_reference.shape[0] // 2)
-                                   @ cfg.gait_reference)
+            q = q + self.stride * gait_reference.offsets(cfg.gait_reference, self.phase)
         q = np.clip(q, cfg.ctrl_lo, cfg.ctrl_hi)
         self.action_filter, q = self.action_lpf.step(self.action_filter, q, xp=np)
         q = filters.deadband(self.last_target, q, cfg.action_filter.deadband, xp=np)

@@ -102,7 +102,6 @@ class MujocoEngine:
             # sensordata made after a step reads zeros (mujoco 4.0.1), so bind every output now.
             for name in ("qpos", "qvel", "act", "qacc_warmstart", "time", "sensordata", "ctrl"):
                 sims.bind(name)
-            sims.expand("opt.disableflags")  # per simulation: _run switches the sensors off and on
             self._batches[n] = sims
         return self._batches[n]
 

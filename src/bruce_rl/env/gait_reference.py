@@ -40,6 +40,12 @@ def basis(phase, harmonics: int, xp=np):
     return xp.stack([xp.cos(angles), xp.sin(angles)], axis=-1).reshape(angles.shape[:-1] + (2 * harmonics,))
 
 
+def offsets(coefficients, phase, xp=np):
+    """``Δq_ref(φ) = Σ_k A_k cos kφ + B_k sin kφ`` from ``coefficients`` ``[2K, n_motors]``."""
+    c = xp.asarray(coefficients, dtype=xp.float32)
+    return basis(phase, c.shape[0] // 2, xp) @ c
+
+
 @dataclasses.dataclass(frozen=True)
 class GaitReference:
     frequency_hz: float                   # the gait clock it was recorded at (one full cycle of both feet)
@@ -53,7 +59,7 @@ class GaitReference:
 
     def offsets(self, phase, xp=np):
         """``Δq_ref(φ)`` for the motors, shape ``phase.shape + (n_motors,)``."""
-        return basis(phase, self.harmonics, xp) @ xp.asarray(self.coefficients, dtype=xp.float32)
+        return offsets(self.coefficients, phase, xp)
 
     def to_json(self) -> dict:
         return {"format": FORMAT, "frequency_hz": self.frequency_hz, "harmonics": self.harmonics,
