@@ -99,10 +99,18 @@ def test_library_map_matches_model_transmissions(bruce):
 
 
 # ------------------------------------------------------------------ footstep planner
-# Hand-computed for the defaults (h = 0.33 m, T = 0.24 s, W = 0.152 m):
-#   omega = sqrt(9.81 / 0.33) = 5.45227 1/s,  E = exp(omega T) = exp(1.308545) = 3.70105
-#   vx = 0.1: step 0.024 m, b_x = 0.024 / (E - 1) = 0.0088854 m;  b_y = W / (E + 1) = 0.0323331 m
-_BX, _BY, _L, _W = 0.0088854, 0.0323331, 0.024, 0.152
+# The periodic LIPM/DCM gait of the planner's inputs (com height h, step time T, width W), in closed
+# form: omega = sqrt(g / h), E = exp(omega T); at vx the step is L = vx T, and the DCM offsets from
+# the stance foot at touchdown are b_x = L / (E - 1), b_y = W / (E + 1). For the defaults (0.33 m,
+# 0.24 s, 0.152 m): omega = 5.45227 1/s, E = 3.70079, b_x = 0.0088863 m, b_y = 0.0323350 m.
+def _periodic_gait(cfg: PlannerConfig, vx: float):
+    E = np.exp(np.sqrt(9.81 / cfg.com_height_m) * cfg.step_time_s)
+    length = vx * cfg.step_time_s
+    return length / (E - 1.0), cfg.step_width_m / (E + 1.0), length, cfg.step_width_m
+
+
+_BX, _BY, _L, _W = _periodic_gait(PlannerConfig(), 0.1)
+assert abs(_BX - 0.0088863) < 1e-6 and abs(_BY - 0.0323350) < 1e-6   # the hand figures above
 
 
 def test_plan_for_constant_command_is_periodic_and_symmetric():
@@ -201,3 +209,15 @@ def test_walks_in_place_for_three_seconds(bruce):
     assert d.qpos[2] > 0.33                 # base still up (0.377 m at home)
     assert ctl.steps_taken >= 6             # it stepped (0.24 s steps after 1 s of standing/shift)
     assert np.linalg.norm(d.qpos[:2]) < 0.3
+
+
+def test_the_evaluation_runs_several_mpc_jobs_one_after_another():
+    """Each job gets its own copy of the model (its floor); the second must not fail on the first's state."""
+    from bruce_rl.env.config import stage
+    from bruce_rl.evaluation import rollout, surfaces
+    from bruce_rl.evaluation.scenarios import Job
+
+    jobs = [Job("surfaces", f"surfaces/{s.name}", 0, 0.1, surface=s) for s in (surfaces.FOAM, surfaces.CONCRETE)]
+    trajs = rollout.run_mpc(jobs, 1.0, stage("stand"), progress=lambda _m: None)
+    assert [t.job.label for t in trajs] == [j.label for j in jobs]
+    assert all(t.fell_at is None and len(t.qpos) == 6 for t in trajs)

@@ -251,15 +251,23 @@ def test_settings_are_checked():
     assert env_config(cfg, "kicks").randomization.com_offset_m == 0.01 and cfg.kicks.max_steps == 2e6
 
 
-def test_cli_refuses_a_second_run_in_the_same_folder_and_resume_without_a_run(tmp_path):
+@pytest.mark.parametrize("argv,needle", [
+    (["--run-dir", "{run}", "--steps", "1"], "--resume"),                       # a second run in the same folder
+    (["--run-dir", "{none}", "--resume"], "holds no run"),
+    (["--stage", "jump", "--run-dir", "{x}"], "jump"),
+    (["--run-dir", "{x}", "--set", "env.gyro_axes=xyz"], "gyro_axes"),
+    (["--run-dir", "{x}", "--set", "env.gyro=xy"], "gyro"),
+    (["--run-dir", "{x}", "--init-from", "{none}/step_1.msgpack"], "--init-from"),
+    (["--run-dir", "{run}", "--resume", "--engine", "mjx"], "--engine"),
+    (["--run-dir", "{run}", "--resume", "--stage", "walk"], "--stage"),
+])
+def test_cli_refuses_bad_runs_naming_the_flag_and_writes_nothing(tmp_path, capsys, argv, needle):
     from bruce_rl.cli.main import main
 
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text("{}")
-    assert main(["train", "--run-dir", str(tmp_path / "run"), "--steps", "1"]) == 2
-    assert main(["train", "--run-dir", str(tmp_path / "none"), "--resume"]) == 2
-    assert main(["train", "--stage", "jump", "--run-dir", str(tmp_path / "x")]) == 2
-    assert main(["train", "--run-dir", str(tmp_path / "x"), "--set", "env.gyro_axes=xyz"]) == 2
-    assert main(["train", "--run-dir", str(tmp_path / "x"), "--set", "env.gyro=xy"]) == 2
-    assert main(["train", "--run-dir", str(tmp_path / "x"), "--init-from", str(tmp_path / "none" / "step_1.msgpack")]) == 2
-    assert not (tmp_path / "x").exists()
+    paths = {k: str(tmp_path / k) for k in ("run", "none", "x")}
+    assert main(["train", *(a.format(**paths) for a in argv)]) == 2
+    assert needle in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "none").exists()
+    assert [p.name for p in (tmp_path / "run").iterdir()] == ["config.json"]

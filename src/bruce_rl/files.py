@@ -7,8 +7,22 @@ import tempfile
 from pathlib import Path
 
 
-class UserError(Exception):
-    """A problem with the user's input: the CLI prints it without a traceback and exits with 2."""
+class UserError(ValueError):
+    """A problem with the user's input: the CLI prints it without a traceback and exits with 2.
+
+    Only this maps to exit 2; any other exception is a bug and keeps its traceback. It is a
+    ``ValueError`` so library callers that validate input with ``except ValueError`` still work."""
+
+
+def refuse_flags(flags: dict[str, object], why: str, alternative: str = "") -> None:
+    """A flag that does not apply is refused, never ignored: raise a ``UserError`` naming every
+    flag in ``flags`` (flag -> its value, None or False when not given) that was given, why it does
+    not apply and the fix (drop it, or ``alternative``)."""
+    given = [flag for flag, value in flags.items() if value is not None and value is not False]
+    if given:
+        one = len(given) == 1
+        fix = f"drop {'it' if one else 'them'}" + (f" ({alternative})" if alternative else "")
+        raise UserError(f"{why}: {', '.join(given)} {'does' if one else 'do'} not apply; {fix}")
 
 
 def atomic_write(path: str | Path, text: str | bytes) -> None:

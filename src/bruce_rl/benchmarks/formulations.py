@@ -18,6 +18,7 @@ import subprocess
 import sys
 from collections.abc import Callable
 
+from bruce_rl.files import UserError
 from bruce_rl.benchmarks import sim
 from bruce_rl.model import BuildOptions, build
 from bruce_rl.model.params import OG_BRUCE, BruceParams
@@ -77,7 +78,7 @@ def step_once(name: str, steps: int = 400, hold: int = 10, seed: int = 0) -> Non
 def instructions(name: str, steps: int = 400) -> int:
     """Instructions executed inside ``mj_step`` for ``steps`` steps of one simulation (valgrind)."""
     if shutil.which("valgrind") is None:
-        raise ValueError("--callgrind needs valgrind: apt-get install valgrind")
+        raise UserError("--callgrind needs valgrind: apt-get install valgrind")
     cmd = ["valgrind", "--tool=callgrind", "--toggle-collect=mj_step", "--callgrind-out-file=/dev/null",
            sys.executable, "-c", f"from bruce_rl.benchmarks.formulations import step_once; step_once({name!r}, {steps})"]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True)

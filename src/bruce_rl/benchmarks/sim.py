@@ -54,19 +54,19 @@ class SimBenchConfig:
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
-            raise ValueError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+            raise UserError(f"--engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if self.steps < 1 or self.hold < 1 or self.steps % self.hold:
-            raise ValueError(f"--steps ({self.steps}) must be a positive multiple of the hold ({self.hold} steps)")
+            raise UserError(f"--steps ({self.steps}) must be a positive multiple of the hold ({self.hold} steps)")
         if self.repeats < 1:
-            raise ValueError(f"--repeats must be >= 1, got {self.repeats}")
+            raise UserError(f"--repeats must be >= 1, got {self.repeats}")
         if self.envs is not None and self.envs < 1:
-            raise ValueError(f"--envs must be >= 1, got {self.envs}")
+            raise UserError(f"--envs must be >= 1, got {self.envs}")
         for v in self.variants:
             if v not in PAPER_VARIANTS:
-                raise ValueError(f"unknown variant {v!r}: choose from {', '.join(PAPER_VARIANTS)}")
+                raise UserError(f"unknown variant {v!r}: choose from {', '.join(PAPER_VARIANTS)}")
         for path in self.model_xml:
             if not Path(path).is_file():
-                raise ValueError(f"--model-xml {path}: no such file")
+                raise UserError(f"--model-xml {path}: no such file")
 
 
 # ---------------------------------------------------------------------- models and actions
@@ -236,7 +236,7 @@ def run(config: SimBenchConfig, progress: Callable[[str], None] = print, params=
         try:
             import warp  # noqa: F401
         except ImportError:
-            raise ValueError("--engine warp needs the warp-lang package: pip install warp-lang") from None
+            raise UserError("--engine warp needs the warp-lang package: pip install warp-lang") from None
     models: list[tuple[str, mujoco.MjModel]] = [(v, variant_model(v, config.four_bar, params, config.five_bar))
                                                 for v in config.variants]
     for path in config.model_xml:
@@ -312,7 +312,7 @@ def markdown(result: dict, with_paper: bool = True) -> str:
 
 
 def write_outputs(result: dict, json_path: str | None, markdown_path: str | None) -> None:
-    from bruce_rl.files import atomic_write
+    from bruce_rl.files import UserError, atomic_write
 
     if json_path:
         atomic_write(json_path, json.dumps(result, indent=2))

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from bruce_rl.files import UserError, atomic_write
+from bruce_rl.files import UserError, atomic_write, refuse_flags
 
 
 # ---------------------------------------------------------------------- model
@@ -186,20 +186,26 @@ def cmd_play(args: argparse.Namespace) -> int:
     from bruce_rl.env import play
 
     if args.controller == "mpc":
+        refuse_flags({"--policy": args.policy, "--stage": args.stage, "--engine": args.engine, "--seed": args.seed},
+                     "--controller mpc films the model-based baseline on the nominal robot in its own MuJoCo C loop")
         from bruce_rl.control.controller import ControllerConfig
         from bruce_rl.control.sim import make_sim, run
 
-        print(f"running the model-based controller for {args.seconds} s at vx={args.vx} m/s ...", flush=True)
+        vx = 0.1 if args.vx is None else args.vx
+        print(f"running the model-based controller for {args.seconds} s at vx={vx} m/s ...", flush=True)
         model, data = make_sim()
         frames: list = []
-        res = run(args.seconds, (args.vx, 0.0, 0.0), ControllerConfig(), model=model, data=data, frames=frames)
+        res = run(args.seconds, (vx, 0.0, 0.0), ControllerConfig(), model=model, data=data, frames=frames)
         print(f"{res.steps} steps, fell at {res.fell_at} s, {res.compute_ms_mean:.2f} ms per 2 ms step")
         out = play.write_video(model, np.asarray(frames), args.output or "play.mp4")
         print(f"wrote {out}")
         return 0
-    print(f"running the {args.policy} policy for {args.seconds} s ({args.stage or 'its'} stage, {args.engine} "
+    refuse_flags({"--vx": args.vx}, "--vx is the forward command of --controller mpc; a policy plays its own "
+                                    "stage's commands")
+    policy, engine, seed = args.policy or "zero", args.engine or "mujoco", args.seed or 0
+    print(f"running the {policy} policy for {args.seconds} s ({args.stage or 'its'} stage, {engine} "
           f"engine) ...", flush=True)
-    qpos, summary = play.rollout_qpos(args.policy, args.seconds, args.stage, args.engine, args.seed,
+    qpos, summary = play.rollout_qpos(policy, args.seconds, args.stage, engine, seed,
                                       progress=lambda msg: print(msg, flush=True))
     print(f"{summary['steps']} control steps, {summary['falls']} falls, return {summary['return']:.3f}")
     if args.output is None and os.environ.get("DISPLAY"):
@@ -229,8 +235,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.steps is not None and args.minutes is not None:
         raise UserError("give --steps or --minutes, not both")
+    if args.resume:
+        refuse_flags({"--config": args.config, "--set": args.set, "--stage": args.stage, "--engine": args.engine,
+                      "--init-from": args.init_from},
+                     "--resume continues a run with the configuration it was started with",
+                     "or start a new run in another --run-dir")
     settings = list(args.set or [])
-    if args.stage != "all":
+    if args.stage not in (None, "all"):
         stages = [s.strip() for s in args.stage.split(",")]
         bad = [s for s in stages if s not in STAGES]
         if bad:
@@ -240,8 +251,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         settings.append(f"engine={args.engine}")
     if args.init_from:
         settings.append("init_from=" + json.dumps(str(args.init_from)))
-    if args.resume and (args.config or args.set or args.init_from):
-        raise UserError("--resume continues a run with the configuration it was started with: drop --config/--set")
     cfg = tconfig.load(args.config, settings)
     run_dir = Path(args.run_dir)
     result = train(cfg, run_dir, resume=args.resume, steps=args.steps, minutes=args.minutes,
@@ -269,6 +278,8 @@ def cmd_model_parity(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from bruce_rl.env.config import STAGES as config_stages  # dataclasses only: cheap
+
     parser = argparse.ArgumentParser(prog="bruce-rl", description=__doc__)
     groups = parser.add_subparsers(dest="group", required=True)
 
@@ -303,21 +314,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_model_parity)
 
     p = groups.add_parser("play", help="run a policy in the environment: the viewer, or an MP4 when headless")
-    p.add_argument("--policy", default="zero",
-                   help="zero (hold the standing pose), random, or a trained policy folder (e.g. policies/walk)")
-    p.add_argument("--stage", default=None, choices=["stand", "kicks", "terrain", "walk"],
-                   help="disturbances of this stage (default: the policy's own, or stand)")
+    p.add_argument("--policy", default=None,
+                   help="zero (hold the standing pose; the default), random, or a trained policy folder (e.g. policies/walk)")
+    p.add_argument("--stage", default=None, choices=list(config_stages),
+                   help="play under this stage's kicks and terrain; a trained policy keeps its own observation, "
+                        "commands and randomisation (default: the policy's own stage, or stand)")
     p.add_argument("--controller", default="policy", choices=["policy", "mpc"],
                    help="mpc: film the model-based baseline (footstep QP + whole-body QP) instead")
-    p.add_argument("--vx", type=float, default=0.1, help="forward command of --controller mpc (m/s)")
-    p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx", "warp"])
+    p.add_argument("--vx", type=float, default=None, help="forward command of --controller mpc (m/s, default 0.1)")
+    p.add_argument("--engine", default=None, choices=["mujoco", "mjx", "warp"], help="physics of a policy (default mujoco)")
     p.add_argument("--seconds", type=float, default=5.0)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="seed of a policy's episode (default 0)")
     p.add_argument("-o", "--output", help="MP4 to write (default when no display: play.mp4)")
     p.set_defaults(func=cmd_play)
 
     p = groups.add_parser("train", help="curriculum PPO (Brax): stand, kicks, terrain, walk; resumable")
-    p.add_argument("--stage", default="all", help="stand, kicks, terrain, walk, a comma list of them, or all")
+    p.add_argument("--stage", default=None,
+                   help="stand, kicks, terrain, walk, a comma list of them, or all (the default)")
     p.add_argument("--engine", default=None, choices=["mujoco", "mjx", "warp"], help="physics (default mujoco)")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=int, help="env steps this invocation may spend (then --resume)")
@@ -339,8 +352,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_mpc_cli(groups)
     add_deploy_cli(groups)
     add_eval_cli(groups)
-
-    from bruce_rl.env.config import STAGES as config_stages  # dataclasses only: cheap
 
     bench = groups.add_parser("bench", help="benchmarks: commands that print numbers")
     bsub = bench.add_subparsers(dest="command", required=True)
@@ -407,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (UserError, ValueError) as exc:
+    except UserError as exc:  # a crash is a crash: only input errors are printed without a traceback
         print(f"bruce-rl: error: {exc}", file=sys.stderr)
         return 2
 

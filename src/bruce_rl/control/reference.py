@@ -15,6 +15,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
+from bruce_rl.files import UserError
 from bruce_rl.control.controller import Controller, ControllerConfig
 from bruce_rl.control.sim import make_sim
 from bruce_rl.env import gait_reference
@@ -24,14 +25,14 @@ from bruce_rl.model.builder import ACTUATORS
 def record(frequency_hz: float = 1.9, command=(0.0, 0.0, 0.0), seconds: float = 8.0, settle_s: float = 1.0,
            harmonics: int = 4, control_dt_s: float = 0.02, progress: bool = True) -> gait_reference.GaitReference:
     if frequency_hz <= 0:
-        raise ValueError(f"the gait frequency must be > 0 Hz, got {frequency_hz}")
+        raise UserError(f"the gait frequency must be > 0 Hz, got {frequency_hz}")
     base = ControllerConfig()
     step_s = 0.5 / frequency_hz
     pc = base.planner
     if not pc.step_time_min_s <= step_s <= pc.step_time_max_s:
-        raise ValueError(f"{frequency_hz} Hz needs steps of {step_s:.3f} s, outside the planner's "
-                         f"[{pc.step_time_min_s}, {pc.step_time_max_s}] s: choose a frequency in "
-                         f"[{0.5 / pc.step_time_max_s:.2f}, {0.5 / pc.step_time_min_s:.2f}] Hz")
+        raise UserError(f"{frequency_hz} Hz needs steps of {step_s:.3f} s, outside the planner's "
+                        f"[{pc.step_time_min_s}, {pc.step_time_max_s}] s: choose a frequency in "
+                        f"[{0.5 / pc.step_time_max_s:.2f}, {0.5 / pc.step_time_min_s:.2f}] Hz")
     cfg = dataclasses.replace(base, planner=dataclasses.replace(pc, step_time_s=step_s))
     model, data = make_sim()
     ctl = Controller(cfg).reset(model, data)

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bruce_rl.files import UserError
+
 DEFAULT_PATH = Path(__file__).with_name("data") / "gait_reference.json"
 FORMAT = "bruce-rl gait reference 1"
 
@@ -69,11 +71,11 @@ class GaitReference:
     @classmethod
     def from_json(cls, d: dict, where: str = "gait reference") -> "GaitReference":
         if not isinstance(d, dict) or d.get("format") != FORMAT:
-            raise ValueError(f"{where} is not a {FORMAT!r} file: write one with `bruce-rl mpc --record-reference FILE`")
+            raise UserError(f"{where} is not a {FORMAT!r} file: write one with `bruce-rl mpc --record-reference FILE`")
         c = np.asarray(d["coefficients"], np.float64)
         if c.ndim != 2 or c.shape != (2 * int(d["harmonics"]), len(d["actuators"])):
-            raise ValueError(f"{where}: coefficients of shape {c.shape} do not match {d['harmonics']} harmonics x "
-                             f"{len(d['actuators'])} actuators")
+            raise UserError(f"{where}: coefficients of shape {c.shape} do not match {d['harmonics']} harmonics x "
+                            f"{len(d['actuators'])} actuators")
         return cls(float(d["frequency_hz"]), c, tuple(d["actuators"]), dict(d.get("source", {})))
 
     def save(self, path: str | Path) -> None:
@@ -101,12 +103,12 @@ def for_clock(frequency_hz: float, actuators) -> GaitReference:
     """The shipped reference, checked against the gait clock and the motors it must drive."""
     ref = load()
     if ref.actuators != tuple(actuators):
-        raise ValueError(f"the gait reference drives {list(ref.actuators)}, not this model's {list(actuators)}: "
-                         f"record it again with `bruce-rl mpc --record-reference {DEFAULT_PATH}`")
+        raise UserError(f"the gait reference drives {list(ref.actuators)}, not this model's {list(actuators)}: "
+                        f"record it again with `bruce-rl mpc --record-reference {DEFAULT_PATH}`")
     if not np.isclose(ref.frequency_hz, frequency_hz):
-        raise ValueError(f"the gait reference was recorded at {ref.frequency_hz} Hz but the gait clock runs at "
-                         f"{frequency_hz} Hz: record it at the clock's frequency (`bruce-rl mpc --record-reference "
-                         f"FILE --hz {frequency_hz}`) or set reward_shape.gait_frequency_hz={ref.frequency_hz}")
+        raise UserError(f"the gait reference was recorded at {ref.frequency_hz} Hz but the gait clock runs at "
+                        f"{frequency_hz} Hz: record it at the clock's frequency (`bruce-rl mpc --record-reference "
+                        f"FILE --hz {frequency_hz}`) or set reward_shape.gait_frequency_hz={ref.frequency_hz}")
     return ref
 
 

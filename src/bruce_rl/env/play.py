@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bruce_rl.files import UserError
+
 POLICIES = ("zero", "random")
 
 
@@ -36,15 +38,17 @@ def rollout_qpos(policy: str | Path, seconds: float, stage: str | None = None, e
     if str(policy) not in POLICIES:
         path = Path(policy)
         if not (path / "policy.json").is_file() and not path.with_suffix(".json").is_file():
-            raise ValueError(f"--policy must be one of {', '.join(POLICIES)} or a trained policy folder "
-                             f"(with policy.json), got {policy!r}")
+            raise UserError(f"--policy must be one of {', '.join(POLICIES)} or a trained policy folder "
+                            f"(with policy.json), got {policy!r}")
         from bruce_rl.training.checkpoint import load_policy
         from bruce_rl.training.config import from_dict
         from bruce_rl.training.ppo import deterministic_policy
 
         network, params, meta = load_policy(path)
         act = jax.jit(deterministic_policy(network, params))
-        cfg = from_dict(EnvConfig, meta["env"]) if stage is None else stage_config(stage)
+        cfg = from_dict(EnvConfig, meta["env"])
+        if stage is not None:
+            cfg = with_stage_disturbances(cfg, stage)
         stage = stage or meta["stage"]
     else:
         stage = stage or "stand"
@@ -75,6 +79,20 @@ def rollout_qpos(policy: str | Path, seconds: float, stage: str | None = None, e
                               "policy": str(policy), "model": env.model}
 
 
+def with_stage_disturbances(cfg, stage: str):
+    """``cfg`` (a policy's environment) under another stage's disturbances and floor: which kicks
+    are on, and the terrain. Everything else (observation, actions, commands, rewards, noise,
+    randomisation, the kicks' sizes) stays the policy's own."""
+    import dataclasses
+
+    from bruce_rl.env.config import stage as stage_config
+
+    other = stage_config(stage)
+    kicks = dataclasses.replace(cfg.disturbances, kicks=other.disturbances.kicks,
+                                small_kicks=other.disturbances.small_kicks)
+    return dataclasses.replace(cfg, disturbances=kicks, terrain=other.terrain)
+
+
 def write_video(model, qpos: np.ndarray, path: str | Path, fps: int = 50, width: int = 640, height: int = 480) -> Path:
     """Render ``qpos[t]`` from the tracking camera into an MP4, written atomically."""
     import imageio.v2 as imageio
@@ -82,9 +100,9 @@ def write_video(model, qpos: np.ndarray, path: str | Path, fps: int = 50, width:
 
     path = Path(path)
     if path.suffix.lower() != ".mp4":
-        raise ValueError(f"the video must be an .mp4 file, got {path}")
+        raise UserError(f"the video must be an .mp4 file, got {path}")
     if not path.parent.exists():
-        raise ValueError(f"folder {path.parent} does not exist")
+        raise UserError(f"folder {path.parent} does not exist")
     data = mujoco.MjData(model)
     tmp = path.with_name(f".{path.name}.tmp.mp4")
     try:

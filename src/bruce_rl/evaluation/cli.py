@@ -13,11 +13,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     only = tuple(args.only.split(",")) if args.only else None
     from bruce_rl.evaluation.scenarios import SCENARIOS
-    from bruce_rl.files import UserError
+    from bruce_rl.files import UserError, refuse_flags
 
     if only and any(o not in SCENARIOS for o in only):
         raise UserError(f"--only takes a comma list of {', '.join(SCENARIOS)}, got {args.only!r}")
-    evaluate(policy=args.policy, engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
+    if args.controller == "mpc":
+        refuse_flags({"--policy": args.policy, "--engine-gap": args.engine_gap,
+                      "--engine": args.engine if args.engine != "mujoco" else None},
+                     "--controller mpc runs the model-based baseline in its own MuJoCo C loop",
+                     "or use --controller rl")
+    evaluate(policy=args.policy or "zero", engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
              controller=args.controller, engine_gap_engine=args.engine_gap, only=only or SCENARIOS,
              videos=not args.no_video)
     return 0
@@ -35,7 +40,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def add_cli(subparsers) -> None:
     p = subparsers.add_parser("eval", help="sim-to-sim evaluation suite of a policy (the paper's §V experiments)")
-    p.add_argument("--policy", default="zero", help="policy folder (policy.json + policy.msgpack) or 'zero'")
+    p.add_argument("--policy", default=None,
+                   help="policy folder (policy.json + policy.msgpack) or 'zero' (the default for --controller rl)")
     p.add_argument("--controller", default="rl", choices=["rl", "mpc"],
                    help="rl: the policy; mpc: the model-based baseline through the same scenarios")
     p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx"], help="physics engine (default MuJoCo C)")

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from bruce_rl.files import UserError
 from bruce_rl.engines.base import MujocoEngine
 from bruce_rl.env import observation
 from bruce_rl.env.config import EnvConfig
@@ -159,7 +160,7 @@ class Runner:
         surface_engine = isinstance(env.engine, SurfaceEngine)
         for j in jobs:
             if j.surface.name != "training" and not surface_engine:
-                raise ValueError(f"job {j.label}: surfaces other than the training floor need the MuJoCo C engine")
+                raise UserError(f"job {j.label}: surfaces other than the training floor need the MuJoCo C engine")
         # Longest job first onto the least loaded slot (LPT): the suite lasts about its longest job.
         queues: list[list[int]] = [[] for _ in range(n)]
         load = np.zeros(n)
@@ -274,12 +275,12 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
     from bruce_rl.control.sim import make_sim
 
     progress = progress or say
-    base, _ = make_sim()
+    nominal, _ = make_sim()
     out = []
     for j in jobs:
         if j.randomized:
             continue
-        model = copy.deepcopy(base)
+        model = copy.deepcopy(nominal)
         surf.apply(model, j.surface)
         data = mujoco.MjData(model)
         mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
@@ -288,8 +289,8 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
         steps = min(j.steps(cfg.control_dt_s), int(round(max_s / cfg.control_dt_s)))
         pushes = j.push_steps(cfg.control_dt_s)
         touch = [model.sensor(f"foot_touch_{s}").id for s in "rl"]
-        base = model.joint("floating_base")
-        qa, da = int(base.qposadr[0]), int(base.dofadr[0])
+        root = model.joint("floating_base")
+        qa, da = int(root.qposadr[0]), int(root.dofadr[0])
         qpos = np.zeros((steps + 1, model.nq), np.float32)
         vel = np.zeros((steps + 1, 6), np.float32)
         contact = np.zeros((steps + 1, 2), bool)

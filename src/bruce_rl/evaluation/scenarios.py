@@ -12,6 +12,7 @@ import dataclasses
 
 import numpy as np
 
+from bruce_rl.files import UserError
 from bruce_rl.env.config import Disturbances
 from bruce_rl.evaluation import surfaces as surf
 
@@ -112,10 +113,10 @@ def suite(name: str, episodes: int | None = None) -> Suite:
                   robustness=Robustness(randomized_s=10.0, push_mps=(0.7,), frictions=(0.2,), friction_s=5.0),
                   mpc_max_s=3.0)
     else:
-        raise ValueError(f"unknown suite {name!r}: choose paper or quick")
+        raise UserError(f"unknown suite {name!r}: choose paper or quick")
     if episodes is not None:
         if episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {episodes}")
+            raise UserError(f"--episodes must be >= 1, got {episodes}")
         s = dataclasses.replace(s, episodes=episodes)
     return s
 

@@ -27,6 +27,7 @@ from collections.abc import Iterable, Mapping
 import mujoco
 import numpy as np
 
+from bruce_rl.files import UserError
 from bruce_rl.mechanisms import differential, five_bar, four_bar, mjcf, planar
 from bruce_rl.mechanisms.backlash import ConstraintSoftness, rigid_softness, softness_for_deadband
 from bruce_rl.model.params import OG_BRUCE, BruceParams, mirror
@@ -62,8 +63,8 @@ def parse_mechanisms(value: str | Iterable[str]) -> frozenset[str]:
         items = list(value)
     unknown = [v for v in items if v not in MECHANISMS]
     if unknown:
-        raise ValueError(f"unknown mechanism {', '.join(map(repr, unknown))}: valid names are "
-                         f"{', '.join(MECHANISMS)} (or 'all' / 'none')")
+        raise UserError(f"unknown mechanism {', '.join(map(repr, unknown))}: valid names are "
+                        f"{', '.join(MECHANISMS)} (or 'all' / 'none')")
     return frozenset(items)
 
 
@@ -83,17 +84,17 @@ class BuildOptions:
     def __post_init__(self) -> None:
         object.__setattr__(self, "mechanisms", parse_mechanisms(self.mechanisms))
         if self.four_bar not in FOUR_BAR_REPRESENTATIONS:
-            raise ValueError(f"four-bar representation must be one of {FOUR_BAR_REPRESENTATIONS}, got {self.four_bar!r}")
+            raise UserError(f"four-bar representation must be one of {FOUR_BAR_REPRESENTATIONS}, got {self.four_bar!r}")
         if self.five_bar not in FIVE_BAR_REPRESENTATIONS:
-            raise ValueError(f"five-bar representation must be one of {FIVE_BAR_REPRESENTATIONS}, got {self.five_bar!r}")
+            raise UserError(f"five-bar representation must be one of {FIVE_BAR_REPRESENTATIONS}, got {self.five_bar!r}")
         if self.terrain not in TERRAINS:
-            raise ValueError(f"terrain must be one of {TERRAINS}, got {self.terrain!r}")
+            raise UserError(f"terrain must be one of {TERRAINS}, got {self.terrain!r}")
         for name, value in self.backlash_deg.items():
             parse_mechanisms([name])
             if not np.isfinite(value) or value < 0.0 or value > 10.0:
-                raise ValueError(f"backlash of {name} must be in [0, 10] deg, got {value!r}")
+                raise UserError(f"backlash of {name} must be in [0, 10] deg, got {value!r}")
         if not 0.0 <= self.terrain_max_height_m <= 0.2:
-            raise ValueError(f"terrain_max_height_m must be in [0, 0.2] m, got {self.terrain_max_height_m!r}")
+            raise UserError(f"terrain_max_height_m must be in [0, 0.2] m, got {self.terrain_max_height_m!r}")
 
     def closed(self, mechanism: str) -> bool:
         return mechanism in self.mechanisms

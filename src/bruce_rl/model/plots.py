@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from bruce_rl.files import UserError
 from bruce_rl.mechanisms import differential, planar
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -40,8 +41,8 @@ def write_plots(kin: LegKinematics, out_dir: str | pathlib.Path) -> list[pathlib
     """
     out = pathlib.Path(out_dir)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"write_plots: out_dir {str(out)!r} exists and is not a directory; "
-                         f"pass a directory path (it is created if missing)")
+        raise UserError(f"write_plots: out_dir {str(out)!r} exists and is not a directory; "
+                        f"pass a directory path (it is created if missing)")
     out.mkdir(parents=True, exist_ok=True)
 
     import matplotlib

@@ -64,15 +64,15 @@ class PPOConfig:
     def __post_init__(self) -> None:
         seqs = self.batch_size * self.num_minibatches
         if seqs % self.num_envs:
-            raise ValueError(f"ppo.batch_size x ppo.num_minibatches ({seqs}) must be a multiple of ppo.num_envs "
-                             f"({self.num_envs}): each iteration rolls out every environment the same number of times")
+            raise UserError(f"ppo.batch_size x ppo.num_minibatches ({seqs}) must be a multiple of ppo.num_envs "
+                            f"({self.num_envs}): each iteration rolls out every environment the same number of times")
         if self.learning_rate_schedule not in ("NONE", "ADAPTIVE_KL"):
-            raise ValueError(f"ppo.learning_rate_schedule must be NONE or ADAPTIVE_KL, got {self.learning_rate_schedule!r}")
+            raise UserError(f"ppo.learning_rate_schedule must be NONE or ADAPTIVE_KL, got {self.learning_rate_schedule!r}")
         if self.distribution not in ("normal", "tanh_normal"):
-            raise ValueError(f"ppo.distribution must be normal or tanh_normal, got {self.distribution!r}")
+            raise UserError(f"ppo.distribution must be normal or tanh_normal, got {self.distribution!r}")
         for name in ("num_envs", "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch"):
             if getattr(self, name) < 1:
-                raise ValueError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
+                raise UserError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
 
     @property
     def steps_per_iteration(self) -> int:
@@ -120,9 +120,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         bad = [s for s in self.stages if s not in STAGES]
         if bad:
-            raise ValueError(f"unknown stage(s) {bad}: stages are {', '.join(STAGES)}")
+            raise UserError(f"unknown stage(s) {bad}: stages are {', '.join(STAGES)}")
         if self.engine not in ("mujoco", "mjx", "warp"):
-            raise ValueError(f"engine must be mujoco, mjx or warp, got {self.engine!r}")
+            raise UserError(f"engine must be mujoco, mjx or warp, got {self.engine!r}")
 
     def goal(self, stage: str) -> StageGoal:
         return getattr(self, stage)

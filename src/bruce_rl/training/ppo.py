@@ -30,6 +30,7 @@ from brax.training.agents.ppo import losses as ppo_losses
 from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import optimizer as ppo_optimizer
 
+from bruce_rl.files import UserError
 from bruce_rl.env.locomotion import LocomotionEnv
 from bruce_rl.training.config import PPOConfig
 
@@ -156,7 +157,7 @@ class Learner:
         self.devices = jax.local_devices()
         n = len(self.devices)
         if cfg.num_envs % n:
-            raise ValueError(f"ppo.num_envs ({cfg.num_envs}) must be a multiple of the {n} local devices")
+            raise UserError(f"ppo.num_envs ({cfg.num_envs}) must be a multiple of the {n} local devices")
         self.network = make_networks(cfg, env.observation_size, env.privileged_size, env.action_size)
         self.make_policy = ppo_networks.make_inference_fn(self.network)
         self.optimizer = make_optimizer(cfg)
