@@ -29,12 +29,16 @@ def test_every_variant_gets_the_same_actions():
 def _check_rows(result, variants, compiled):
     assert [r["variant"] for r in result["rows"]] == list(variants)
     for r in result["rows"]:
-        assert r["us_per_step"]["median"] > 0 and r["steps_per_s"]["median"] > 0
-        assert r["us_per_step"]["min"] <= r["us_per_step"]["median"] <= r["us_per_step"]["max"]
+        us, sps = r["us_per_step"], r["steps_per_s"]
+        assert us["median"] > 0
+        # one wall time per round gives both: the fastest round is the lowest time per step
+        assert us["min"] * sps["max"] == pytest.approx(1e6) and us["max"] * sps["min"] == pytest.approx(1e6)
         assert r["unstable"] == 0
         assert (r["compile_s"] is not None and r["compile_s"] > 0) == compiled
         assert "time_change_pct" in r
-    assert result["rows"][0]["time_change_pct"] == pytest.approx(0.0)
+    first = result["rows"][0]["us_per_step"]["median"]       # changes are relative to the first (serial) row
+    for r in result["rows"][1:]:
+        assert r["time_change_pct"] == pytest.approx(100.0 * (r["us_per_step"]["median"] / first - 1.0))
     assert result["machine"]["mujoco"]
 
 

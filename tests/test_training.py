@@ -111,7 +111,9 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
         assert (d / "curves.png").stat().st_size > 1000
         assert (d / "policy" / "policy.json").is_file()
         ev = result["stages"][stage]["eval"]
-        assert ev["policy"]["episodes"] == 2 and 0.0 <= ev["zero_action"]["survival"] <= 1.0
+        assert ev["policy"]["episodes"] == 2 and ev["zero_action"]["episodes"] == 2
+    # servos holding the nominal pose stand through a 0.8 s episode without kicks
+    assert result["stages"]["stand"]["eval"]["zero_action"]["survival"] == 1.0
     assert (run / "kicks" / "video.mp4").stat().st_size > 1000
     # the stages are evaluated once training is over, so the budget goes to training
     order = [i for i, m in enumerate(logs) if m.startswith(("[stand] evaluating", "[kicks] advanced"))]

@@ -28,6 +28,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from bruce_rl.files import UserError
+
 ENGINES = ("mujoco", "mjx", "warp")
 PAPER_VARIANTS = ("serial", "four_bar", "five_bar", "differential", "all")
 #: The paper's row (MJX, 8,192 envs x 400 steps, RTX 4090): serial 0.52 us/step and 1,907,040
@@ -312,7 +314,7 @@ def markdown(result: dict, with_paper: bool = True) -> str:
 
 
 def write_outputs(result: dict, json_path: str | None, markdown_path: str | None) -> None:
-    from bruce_rl.files import UserError, atomic_write
+    from bruce_rl.files import atomic_write
 
     if json_path:
         atomic_write(json_path, json.dumps(result, indent=2))
