@@ -33,5 +33,8 @@ def test_same_actions_give_close_trajectories_on_mujoco_and_mjx():
     g_gap = np.abs(tilt["mujoco"] - tilt["mjx"]).max()
     print(f"engine gap over 1 s: base velocity {v_gap:.2e} m/s, gravity direction {g_gap:.2e}")
     assert v_gap < 0.05 and g_gap < 0.02
-    # and the motion is not trivially zero: the actions move the robot
-    assert np.abs(base["mujoco"]).max() > 10 * max(v_gap, 1e-4) or np.abs(base["mujoco"]).max() > 0.02
+    # a gap is accepted only against motion well beyond it: the actions move and tilt the robot
+    v_range = np.abs(base["mujoco"]).max()
+    g_range = np.abs(tilt["mujoco"] - tilt["mujoco"][:1]).max()
+    print(f"motion over 1 s: base velocity up to {v_range:.2e} m/s, gravity direction change {g_range:.2e}")
+    assert v_range > 20 * v_gap and g_range > 20 * g_gap

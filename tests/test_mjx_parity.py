@@ -25,6 +25,9 @@ def test_mjx_matches_mujoco_closed_chains():
     assert report["mjx_finite"], report
     assert report["c_finite"], report
     assert report["base_pos_max_diff_m"] is not None and report["base_pos_max_diff_m"] < 0.02, report
+    # a gap is accepted only against motion well beyond it: the noisy controls move the robot
+    assert report["base_travel_max_m"] > 5 * report["base_pos_max_diff_m"], report
+    assert report["qpos_travel_max"] > 5 * report["qpos_max_diff"], report
     violation = report["eq_violation_mjx"]
     # Loop closures (five-bar, four-bar): point constraints, m.
     assert math.isfinite(violation["connect_max_m"]) and violation["connect_max_m"] < 1e-3, violation

@@ -225,7 +225,8 @@ def mjx_vs_mujoco(model: mujoco.MjModel, seconds: float = 1.0, key: int = 0, ctr
     non-quaternion qpos (rad or m), the Euclidean base-position distance (m) and the base rotation
     angle (rad), and the max over actuators of ``actuator_length``; ``*_max`` is the maximum over
     the whole rollout, ``*_final`` the value at its end, ``at_s`` the values at 0.1 s, 0.5 s and
-    the end. Equality violation per engine: ``efc_pos_norm_max`` is the max over states of the
+    the end; ``qpos_travel_max`` and ``base_travel_max_m`` how far MuJoCo C's rollout moved from
+    its start (the scale the gaps are judged against). Equality violation per engine: ``efc_pos_norm_max`` is the max over states of the
     Euclidean norm of all equality rows of ``efc_pos`` (mixed units: connects in m, tendon
     couplings in rad), ``connect_max_m`` / ``tendon_max`` the worst single constraint of each type.
     ``x64=True`` runs MJX in float64 (``jax.enable_x64``), separating precision from the model
@@ -255,6 +256,13 @@ def mjx_vs_mujoco(model: mujoco.MjModel, seconds: float = 1.0, key: int = 0, ctr
         report[f"{name}_max_diff{unit}"] = _finite_or_none(np.max(g))
         report[f"{name}_final_diff{unit}"] = _finite_or_none(g[-1])
     report["qpos_note"] = "qpos gaps exclude quaternion coordinates"
+    # how far MuJoCo C's rollout moved: a gap means something only against motion well beyond it
+    quat = _quaternion_qpos(model)
+    keep = np.setdiff1d(np.arange(model.nq), quat)
+    report["qpos_travel_max"] = _finite_or_none(np.max(np.abs(c["qpos"][:, keep] - c["qpos"][:1, keep])))
+    base = _base_qposadr(model)
+    report["base_travel_max_m"] = None if base is None else _finite_or_none(
+        np.max(np.linalg.norm(c["qpos"][:, base:base + 3] - c["qpos"][:1, base:base + 3], axis=1)))
     at: dict = {}
     for t in sorted({*(t for t in CHECKPOINTS_S if t < nstep * dt - 0.5 * dt), nstep * dt}):
         k = min(nstep, int(round(t / dt)))
