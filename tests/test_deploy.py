@@ -22,9 +22,9 @@ ACT = 16
 
 
 def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer_spread=True, out_gain=1.0,
-                out_bias=None, gyro="yaw", gait_clock=False, gait_reference=False):
+                out_bias=None, gyro="yaw", gait_clock=False, gait_reference=False, edit=None):
     """A policy folder as training writes it (``save_policy``), without training. ``out_bias``:
-    added to the output layer's bias (a constant action)."""
+    added to the output layer's bias (a constant action); ``edit(params)``: sets the parameters by hand."""
     from bruce_rl.env import observation
     from bruce_rl.env.config import stage
     from bruce_rl.env.locomotion import PRIVILEGED_SIZE
@@ -44,6 +44,8 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
             lambda p, x: x * out_gain if "Dense_0" in jax.tree_util.keystr(p) else x, params)
     if out_bias is not None:
         params["params"]["Dense_0"]["bias"] = params["params"]["Dense_0"]["bias"] + jnp.asarray(out_bias, jnp.float32)
+    if edit is not None:
+        params = edit(params)
     norm = tree["normalizer"]
     if normalizer_spread:
         rng = np.random.default_rng(seed)
@@ -407,3 +409,341 @@ def test_runtime_modules_import_no_jax():
         mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
         assert not {m for m in mods if m.split(".")[0] in ("jax", "flax", "brax")}, (name, mods)
         assert "bruce_rl.training" not in mods and "bruce_rl.env.locomotion" not in mods, (name, mods)
+
+
+# ---------------------------------------------------------------------- the start: gravity at rest
+
+
+def _exported_mjcf_robot_model():
+    """BRUCE as ``bruce-rl model export`` writes it and MuJoCo loads it back: the MJCF's keyframe
+    rounds the base height to 6 digits, 0.4 um above the floor."""
+    import mujoco
+
+    from bruce_rl.model import build
+
+    bm = build()
+    return dataclasses.replace(bm, model=mujoco.MjModel.from_xml_string(bm.to_xml()))
+
+
+@pytest.fixture(scope="module")
+def stand_onnx(tmp_path_factory):
+    """The committed standing policy (``policies/stand``), exported."""
+    from pathlib import Path
+
+    from bruce_rl.deploy.export import export
+
+    out = tmp_path_factory.mktemp("stand") / "stand.onnx"
+    return export(Path(__file__).parents[1] / "policies" / "stand", out)["output"]
+
+
+def test_runtime_waits_for_gravity_where_the_first_reading_is_free_fall(stand_onnx):
+    """The exported MJCF's robot starts 0.4 um in the air: its first accelerometer readings are free
+    fall (~0 m/s^2), not gravity. A filter started from one points gravity anywhere and the
+    standing policy falls within a second; the runtime waits until the robot has landed and is at
+    rest, starts within ~2 deg of the true tilt, and the same policy stands."""
+    from bruce_rl.deploy.evaluate import sim_survival
+    from bruce_rl.deploy.madgwick import quat_from_accelerometer
+    from bruce_rl.deploy.robot import SimRobot
+    from bruce_rl.deploy.runtime import GravityWait, wait_for_gravity
+
+    bm = _exported_mjcf_robot_model()
+    robot = SimRobot(bm=bm)
+    robot.reset(0)
+    assert robot.data.ncon == 0, "the scenario needs a keyframe that does not touch the floor"
+    assert np.linalg.norm(robot.read().acc) < 0.5                         # free fall, within the sensor noise
+    _, gravity, waited = wait_for_gravity(robot, 500.0, GravityWait())
+    assert 0.1 <= waited < 1.0 and robot.data.ncon > 0                  # landed, settled, 50 samples at rest
+    assert abs(np.linalg.norm(gravity) - 9.81) < 0.5
+    up_est, up_true = _rot(quat_from_accelerometer(gravity))[2], _rot(robot.true_quat())[2]
+    assert _angle_deg(up_est, up_true) < 3.0
+
+    # "before": a wait that accepts any first sample, i.e. the filter started from it
+    anything = GravityWait(tolerance_mps2=math.inf, gyro_max_rps=math.inf, samples=1)
+    before = sim_survival(stand_onnx, episodes=2, seconds=2.0, seed=0, bm=bm, wait=anything)
+    assert before["survival"] == 0.0 and before["mean_time_to_fall_s"] < 1.0, before
+    after = sim_survival(stand_onnx, episodes=2, seconds=2.0, seed=0, bm=bm)
+    assert after["survival"] == 1.0 and after["control_ticks"] == 2 * 100, after
+    assert 0.1 <= after["wait_for_gravity_s"]["mean"] <= after["wait_for_gravity_s"]["max"] < 1.0, after
+
+
+def _imu_not_ready(**kw):
+    """SimRobot at rest behind a driver whose IMU never delivers (zeros, what drivers commonly
+    report before the IMU is initialised)."""
+    from bruce_rl.deploy.robot import SimRobot
+
+    class Robot(SimRobot):
+        def read(self):
+            return dataclasses.replace(super().read(), acc=np.zeros(3), gyro=np.zeros(3))
+
+    return Robot(**kw)
+
+
+@pytest.mark.parametrize("case", ["imu_not_ready", "free_fall"])
+def test_runtime_refuses_to_start_without_gravity(case, tmp_path):
+    """No gravity reading within the timeout: a UserError that names the problem (the readings,
+    what rest reads) and the fix; no target has been sent (the servos still hold the keyframe)."""
+    import mujoco
+
+    from bruce_rl.deploy.policy import OnnxPolicy
+    from bruce_rl.deploy.robot import SimRobot
+    from bruce_rl.deploy.runtime import Controller, GravityWait, run
+
+    sent = []
+    if case == "imu_not_ready":
+        robot = _imu_not_ready(randomization=None)
+    else:
+        robot = SimRobot(randomization=None)
+        robot.data.qpos[2] += 10.0          # dropped from 10 m: 1.4 s of free fall
+        mujoco.mj_forward(robot.model, robot.data)
+    robot.send = sent.append
+    ctrl0 = robot.data.ctrl.copy()
+    policy = OnnxPolicy(_linear_onnx(tmp_path / "zero.onnx", np.zeros((5 * 41, ACT))))
+    with pytest.raises(UserError, match=r"no gravity reading .* \|a\| = 0\.\d\d to 0\.\d\d m/s\^2 .* "
+                                        r"stand the robot still on its feet") as e:
+        run(robot, Controller(policy, policy.config), 1.0, wait=GravityWait(timeout_s=0.5))
+    assert "0 consecutive samples at rest, 50 needed" in str(e.value)
+    assert sent == [] and np.array_equal(robot.data.ctrl, ctrl0)
+    assert robot.time() == pytest.approx(0.5, abs=0.01)                 # it gave up at the timeout
+
+
+def test_gravity_wait_settings_are_checked():
+    from bruce_rl.deploy.runtime import GravityWait
+
+    for bad in ({"samples": 0}, {"timeout_s": 0.0}, {"tolerance_mps2": -1.0}, {"gyro_max_rps": 0.0}):
+        with pytest.raises(ValueError, match="GravityWait needs"):
+            GravityWait(**bad)
+
+
+# ---------------------------------------------------------------------- deploy-sim --compare-env
+
+
+def _knees_bent_when_commanded(folder):
+    """A policy that holds the nominal pose at a zero command and bends both knees fully when the
+    command asks for forward speed: knee actions swish(20 vx), 3.9 at vx = 0.2 (clipped to 1)."""
+    from bruce_rl.env import observation
+    from bruce_rl.model import ACTUATORS
+
+    vx = _offsets(observation.Layout("yaw", False))["command"]
+
+    def edit(params):
+        p = params["params"]
+        hidden, out = p["MLP_0"]["hidden_0"], p["Dense_0"]
+        hidden["kernel"] = jnp.zeros_like(hidden["kernel"]).at[vx, 0].set(20.0)
+        hidden["bias"] = jnp.zeros_like(hidden["bias"])
+        knees = [i for i, a in enumerate(ACTUATORS) if "knee" in a]
+        out["kernel"] = jnp.zeros_like(out["kernel"]).at[0, jnp.asarray(knees)].set(1.0)
+        out["bias"] = jnp.zeros_like(out["bias"])
+        return params
+
+    return make_policy(folder, hidden=(4,), normalizer_spread=False, edit=edit)
+
+
+def test_deploy_sim_compare_env_runs_the_env_at_the_command_and_seed(tmp_path):
+    """``deploy-sim --compare-env --command 0.2 0 0 --seed 3``: the environment side gets the
+    command (the policy bends its knees only when commanded to move, so it falls there only with
+    the command; the stand stage's own command is zero) and the seed, as the runtime side does."""
+    import argparse
+
+    from bruce_rl.deploy.cli import add_cli
+    from bruce_rl.deploy.export import export
+    from bruce_rl.deploy.policy import OnnxPolicy
+    from bruce_rl.model import ACTUATORS
+
+    folder = _knees_bent_when_commanded(tmp_path / "gated")
+    # the gate itself, on the exported network: zero action at rest, full knee bend at vx = 0.2
+    pol = OnnxPolicy(export(folder, tmp_path / "gated.onnx")["output"])
+    obs = np.zeros(pol.config.observation_size, np.float32)
+    np.testing.assert_array_equal(pol(obs), 0.0)
+    obs[_offsets(pol.config.observation_layout)["command"]] = 0.2
+    knee = np.array(["knee" in a for a in ACTUATORS])
+    assert pol(obs)[knee].min() > 1.0 and np.abs(pol(obs)[~knee]).max() == 0.0
+
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    out = tmp_path / "sim.json"
+    args = parser.parse_args(["deploy-sim", "--policy", str(folder), "--episodes", "2", "--seconds", "1.5",
+                              "--command", "0.2", "0", "0", "--seed", "3", "--compare-env", "--json", str(out)])
+    assert args.func(args) == 0
+    got = json.loads(out.read_text())
+    for side in ("runtime", "env"):
+        assert got[side]["survival"] == 0.0 and got[side]["mean_time_to_fall_s"] < 1.5, got[side]
+        assert got[side]["command"] == [0.2, 0.0, 0.0] and got[side]["seed"] == 3, got[side]
+
+
+def test_fixed_command_makes_every_draw_the_command():
+    """The environment's own command sampler (``LocomotionEnv._sample_command``, at reset and every
+    resample) on ``fixed_command``'s config draws the command, from the walk stage's random ones."""
+    from bruce_rl.deploy.evaluate import fixed_command
+    from bruce_rl.env.config import stage
+    from bruce_rl.env.locomotion import LocomotionEnv
+    from bruce_rl.model import build
+
+    walk = dataclasses.replace(stage("walk"), terrain="flat")
+    env = LocomotionEnv(build(), dataclasses.replace(walk, commands=fixed_command(walk.commands, (0.2, -0.05, 0.3))))
+    draws = jax.vmap(env._sample_command)(jax.random.split(jax.random.PRNGKey(0), 64))
+    np.testing.assert_allclose(draws, np.broadcast_to([0.2, -0.05, 0.3], (64, 3)), atol=1e-7)
+    with pytest.raises(UserError, match="three numbers"):
+        fixed_command(walk.commands, (0.2, 0.0))
+
+
+# ---------------------------------------------------------------------- closed loop through the runtime
+
+
+def _offsets(layout) -> dict:
+    """Start index of each entry of one observation frame."""
+    out, i = {}, 0
+    for name, size in layout.entries:
+        out[name] = i
+        i += size
+    return out
+
+
+def _linear_onnx(path, kernel, action_space="residual_previous"):
+    """An ONNX policy ``a = obs @ kernel`` (no hidden layer, identity normaliser) written by the
+    export's own graph and metadata builder (``export.build_model``), for the stand stage with all
+    three gyro rates and ``action_space``."""
+    import types
+
+    from bruce_rl.deploy.export import build_model
+    from bruce_rl.env import observation
+    from bruce_rl.env.config import stage
+    from bruce_rl.model import ACTUATORS, build
+    from bruce_rl.training.config import to_dict
+
+    env_cfg = dataclasses.replace(stage("stand"), gyro="xyz", action_space=action_space)
+    n = env_cfg.history * observation.Layout("xyz", False).size
+    assert kernel.shape == (n, ACT)
+    bm = build()
+    lo, hi = bm.model.actuator_ctrlrange.T
+    norm = types.SimpleNamespace(mean={"state": np.zeros(n, np.float32)}, std={"state": np.ones(n, np.float32)})
+    params = {"params": {"MLP_0": {}, "Dense_0": {"kernel": np.asarray(kernel, np.float32),
+                                                   "bias": np.zeros(ACT, np.float32)}}}
+    meta = {"env": to_dict(env_cfg), "ppo": {"distribution": "normal", "normalize_observations": True},
+            "observation_size": n, "action_size": ACT, "actuators": list(ACTUATORS)}
+    model = build_model(norm, params, meta, bm.q_nom, lo, hi, {"policy": "tests/test_deploy.py (hand-written)"})
+    path.write_bytes(model.SerializeToString())
+    return path
+
+
+def _platform_model():
+    """BRUCE standing on a 0.6 x 0.6 m board (a mocap body, the floor's contact settings) whose top
+    is the floor's height; the floor itself 1 m lower. Returns (model, the feet's centre)."""
+    import mujoco
+
+    from bruce_rl.model import build
+
+    bm = build()
+    d = mujoco.MjData(bm.model)
+    mujoco.mj_resetDataKeyframe(bm.model, d, bm.model.key("home").id)
+    mujoco.mj_forward(bm.model, d)
+    centre = np.mean([d.contact[i].pos for i in range(d.ncon)], axis=0) * [1, 1, 0]
+    floor = bm.spec.geom("floor")
+    board = bm.spec.worldbody.add_body(name="board", mocap=True, pos=centre - [0, 0, 0.02])
+    board.add_geom(name="board", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.3, 0.3, 0.02], friction=floor.friction,
+                   condim=floor.condim, solref=floor.solref, solimp=floor.solimp)
+    floor.pos = [0.0, 0.0, -1.0]
+    return dataclasses.replace(bm, model=bm.spec.compile()), centre
+
+
+def _tilting_board(bm, centre, angle_rad, rate_rps, **kw):
+    """SimRobot on the board of ``_platform_model``, which tilts nose-down about the feet's centre
+    (the y axis) at ``rate_rps`` from 0.2 s after the runtime's first target, up to ``angle_rad``:
+    a ramp the robot is carried onto while standing. The board moves every physics step, the
+    robot only through its contacts."""
+    import mujoco
+
+    from bruce_rl.deploy.robot import SimRobot
+
+    class Robot(SimRobot):
+        def reset(self, seed):
+            super().reset(seed)
+            self.started = None
+
+        def send(self, targets):
+            if self.started is None:
+                self.started = self.time()
+            super().send(targets)
+
+        def board_angle(self):
+            if self.started is None:
+                return 0.0
+            return min(angle_rad, max(0.0, self.data.time - self.started - 0.2) * rate_rps)
+
+        def sleep_until(self, t):
+            half = 0.5 * self.model.opt.timestep
+            while self.data.time < t - half:
+                a = self.board_angle()
+                self.data.mocap_quat[0] = [math.cos(a / 2), 0.0, math.sin(a / 2), 0.0]
+                self.data.mocap_pos[0] = centre + [-0.02 * math.sin(a), 0.0, -0.02 * math.cos(a)]
+                mujoco.mj_step(self.model, self.data)
+
+    return Robot(bm=bm, **kw)
+
+
+def _posture_feedback(kg, kw, kq):
+    """The hand-written policy's kernel. With ``residual_previous`` each tick adds ``scale * a`` to
+    the held targets, so every term integrates:
+
+    * ankles (both): ``+kg`` x projected gravity x per tick (turn the ankles until the body is
+      upright: a slope needs a steady ankle angle, which only an integral keeps without error) and
+      ``+kw`` x the pitch rate (integrated, a proportional term on the tilt's change that acts at once);
+    * every other motor: ``-kq`` x its own ``q - q_nom`` (targets pulled back to the nominal pose).
+
+    Positive forward pitch is +x gravity, +y rate (``test_projected_gravity_signs_match_the_environment``);
+    a positive ankle action pitches the body back (measured: +0.05 rad tips it backwards)."""
+    from bruce_rl.env import observation
+    from bruce_rl.env.config import stage
+    from bruce_rl.model import ACTUATORS
+
+    at = _offsets(observation.Layout("xyz", False))
+    scale = stage("stand").action_scale
+    k = np.zeros((5 * 41, ACT))
+    for j, name in enumerate(ACTUATORS):
+        if name.startswith("ankle_motor"):
+            k[at["projected_gravity"] + 0, j] = kg / scale
+            k[at["gyro"] + 1, j] = kw / scale
+        else:
+            k[at["q_minus_q_nom"] + j, j] = -kq / scale
+    return k
+
+
+def test_closed_loop_feedback_stands_on_a_tilting_board_only_with_the_right_signs(tmp_path):
+    """A hand-written linear feedback on gravity, gyro and encoders, written as an ONNX file by the
+    export's builder and run by the runtime (OnnxPolicy, Madgwick, history, action pipeline) on
+    SimRobot (noisy sensors, randomised masses and gains), while the board it stands on tilts to 12
+    deg at 4 deg/s. Holding the nominal pose (the zero action) tips forward once the board is at
+    8-10 deg; the feedback turns the ankles and keeps the body near upright; with any one of its
+    three signs flipped (what a runtime delivering that signal with the wrong sign would do to it)
+    it falls. Measured over seeds 0-7: the right one stands in all, the four others fall in all, the
+    zero action at 2.3-2.6 s, a flipped sign at 1.2-2.9 s."""
+    from bruce_rl.deploy.policy import OnnxPolicy
+    from bruce_rl.deploy.robot import SensorNoise
+    from bruce_rl.deploy.runtime import Controller, run
+    from bruce_rl.env.observation import projected_gravity
+
+    bm, centre = _platform_model()
+    angle = math.radians(12.0)
+    # no IMU mounting error: this feedback levels the IMU, it cannot know how the IMU sits on the body
+    robot = _tilting_board(bm, centre, angle, math.radians(4.0), noise=SensorNoise(imu_tilt_rad=0.0))
+    gains = {"right": (0.02, 0.02, 0.1), "zero action": (0.0, 0.0, 0.0), "gravity flipped": (-0.02, 0.02, 0.1),
+             "gyro flipped": (0.02, -0.02, 0.1), "encoders flipped": (0.02, 0.02, -0.1)}
+    fell_at, tilt_deg = {}, []
+    for name, (kg, kw, kq) in gains.items():
+        k = _posture_feedback(kg, kw, kq)
+        policy = OnnxPolicy(_linear_onnx(tmp_path / f"{name}.onnx", k))
+        obs = np.random.default_rng(0).normal(0, 1, (3, k.shape[0])).astype(np.float32)
+        np.testing.assert_allclose(policy(obs), obs @ k, atol=1e-5)      # the file is the linear map
+        for seed in (0, 1):
+            robot.reset(seed)
+            log = run(robot, Controller(policy, policy.config), 4.0, stop=robot.fell)
+            fell_at[name, seed] = log.seconds if log.stopped_early else None
+            if name == "right":
+                assert robot.board_angle() == pytest.approx(angle)
+                tilt_deg.append(math.degrees(math.acos(-projected_gravity(robot.true_quat(), xp=np)[2])))
+    assert fell_at["right", 0] is None and fell_at["right", 1] is None, fell_at
+    # the body, not the board, is level: within 5 deg of upright (12 had it kept its pose on the
+    # board; measured 2.6-3.5 deg, the integral still closing the gap 0.8 s after the board stopped)
+    assert max(tilt_deg) < 5.0, tilt_deg
+    for (name, seed), t in fell_at.items():
+        if name != "right":
+            assert t is not None and t < 3.5, (name, seed, fell_at)

@@ -60,10 +60,11 @@ def cmd_sim(args) -> int:
     if args.compare_env:
         if not Path(args.policy).is_dir():
             raise UserError("--compare-env needs the policy folder (the JAX policy), not an ONNX file")
-        out["env"] = env_survival(args.policy, args.episodes, args.seconds)
+        out["env"] = env_survival(args.policy, args.episodes, args.seconds, seed=args.seed, command=tuple(args.command))
     for k, v in out.items():
         print(f"{v['where']}: survival {v['survival']:.0%} over {v['episodes']} episodes of {v['seconds']} s "
-              f"({v['falls']} falls, mean time to fall {v['mean_time_to_fall_s']})")
+              f"at command {v['command']}, seed {v['seed']} ({v['falls']} falls, mean time to fall "
+              f"{v['mean_time_to_fall_s']})")
     v = out["runtime"]
     if v["mean_velocity_xy_mps"] is not None:
         print(f"runtime: command {v['command']}, mean base velocity (x, y) "
@@ -85,11 +86,14 @@ def add_cli(subparsers) -> None:
     s.add_argument("--policy", required=True, help="ONNX file or policy folder")
     s.add_argument("--episodes", type=int, default=10)
     s.add_argument("--seconds", type=float, default=20.0)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="episodes' seed, both sides (the runtime's SimRobot seeds "
+                                                       "SEED + i, the environment PRNGKey(SEED): the same "
+                                                       "randomisation ranges, not the same episodes)")
     s.add_argument("--backend", choices=["onnx", "numpy"], default="onnx")
     s.add_argument("--command", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("VX", "VY", "YAW_RATE"),
                    help="constant velocity command (m/s, m/s, rad/s); default standing")
-    s.add_argument("--compare-env", action="store_true", help="also evaluate the JAX policy in the training env")
+    s.add_argument("--compare-env", action="store_true", help="also evaluate the JAX policy in the training env "
+                                                              "(same --command, --seed, --episodes, --seconds)")
     s.add_argument("--json", help="write the figures to this JSON file")
     s.set_defaults(func=cmd_sim)
 

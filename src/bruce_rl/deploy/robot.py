@@ -31,7 +31,10 @@ class SensorReading:
 
 
 class RobotInterface(abc.ABC):
-    """What the runtime needs from a robot. A hardware driver implements these five members."""
+    """What the runtime needs from a robot. A hardware driver implements these five members.
+
+    ``read`` may return anything while the robot is being set down or its IMU starts up: the
+    runtime sends nothing until the accelerometer reads gravity at rest (``runtime.GravityWait``)."""
 
     #: Motor names in the order of ``SensorReading.q_motor`` and of ``send``'s targets.
     actuators: tuple[str, ...]

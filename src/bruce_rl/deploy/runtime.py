@@ -12,6 +12,11 @@ in and out with the command, where the policy has one), clipped to the servos' r
 low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the robot brings
 itself (observation noise and delay, action delay) is not reproduced here.
 
+The filter starts from gravity, so ``run`` starts only once the accelerometer reads gravity at
+rest (``GravityWait``): a robot still being set down, in free fall or with its IMU not ready
+reads anything but gravity, and a filter started from that reading tilts the policy's projected
+gravity by up to 180 degrees (beta = 0.05 takes seconds to undo it; the policy falls first).
+
 Only numpy and onnxruntime (through ``policy.py``) run here: no JAX, no MuJoCo.
 """
 
@@ -29,6 +34,36 @@ from bruce_rl.deploy.robot import RobotInterface, SensorReading
 from bruce_rl.env import filters, gait_reference, observation
 from bruce_rl.files import UserError
 
+STANDARD_GRAVITY = 9.81   # m/s^2: the model's |g|, and what an accelerometer at rest reads
+
+
+@dataclasses.dataclass(frozen=True)
+class GravityWait:
+    """When ``run`` may start the Madgwick filter: ``samples`` consecutive IMU samples with
+    ``| |acc| - 9.81 | <= tolerance_mps2`` and ``|gyro| <= gyro_max_rps``; none within ``timeout_s``
+    of robot time refuses to start (``UserError``). The filter starts from their mean.
+
+    ASSUMED values: 0.5 m/s^2 passes a MEMS accelerometer's few-percent scale error; 0.1 rad/s
+    passes a gyro bias of a few deg/s but not a robot being carried; 50 samples are 0.1 s at 500
+    Hz, longer than the impact of being set down (SimRobot's "home" keyframe settles in ~0.3 s);
+    5 s is time to let go of the robot.
+    """
+
+    tolerance_mps2: float = 0.5
+    gyro_max_rps: float = 0.1
+    samples: int = 50
+    timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (self.tolerance_mps2 > 0 and self.gyro_max_rps > 0 and self.samples >= 1 and self.timeout_s > 0):
+            raise ValueError(f"GravityWait needs tolerance_mps2 > 0, gyro_max_rps > 0, samples >= 1 and "
+                             f"timeout_s > 0, got {self}")
+
+    def at_rest(self, r: SensorReading) -> bool:
+        # NaN compares False: a reading with NaN is not gravity
+        return bool(abs(float(np.linalg.norm(r.acc)) - STANDARD_GRAVITY) <= self.tolerance_mps2
+                    and float(np.linalg.norm(r.gyro)) <= self.gyro_max_rps)
+
 
 class Controller:
     """The state the runtime carries between ticks, as ``EnvState`` carries it in training."""
@@ -43,11 +78,12 @@ class Controller:
         self.mask = self.layout.sensor_mask
         self.inference_s: list[float] = []
 
-    def reset(self, r: SensorReading) -> None:
-        """At rest: orientation from gravity, history filled with the first frame and the filters
-        at rest on it, targets at the nominal pose (as ``LocomotionEnv.reset``)."""
+    def reset(self, r: SensorReading, gravity=None) -> None:
+        """At rest: orientation from gravity (``gravity``, an accelerometer reading at rest, default
+        ``r.acc``; ``run`` passes the mean of ``GravityWait``'s samples), history filled with the
+        first frame and the filters at rest on it, targets at the nominal pose (as ``LocomotionEnv.reset``)."""
         cfg = self.cfg
-        self.madgwick.reset(r.acc)
+        self.madgwick.reset(r.acc if gravity is None else gravity)
         self.last_action = np.zeros(cfg.action_size, np.float32)
         self.ticks = 0
         self.stride = 0.0
@@ -112,16 +148,55 @@ class RunLog:
     overruns: int = 0              # control ticks missed because a step took longer than its period
     imu_samples: int = 0
     stopped_early: bool = False
-    seconds: float = 0.0
+    seconds: float = 0.0           # of control, from the start (after the wait for gravity)
+    wait_s: float = 0.0            # robot time spent waiting for gravity at rest before the start
+
+
+def wait_for_gravity(robot: RobotInterface, imu_hz: float, wait: GravityWait,
+                     stop: Callable[[], bool] | None = None) -> tuple[SensorReading, np.ndarray, float] | None:
+    """``(last reading, mean accelerometer of the run of samples at rest, seconds waited)`` once
+    ``wait`` is met, reading at ``imu_hz`` and sending nothing (the servos hold what they held);
+    None if ``stop`` fired first. Raises ``UserError`` after ``wait.timeout_s``."""
+    r = robot.read()
+    t_start, t_prev = r.time_s, None
+    run_acc: list[np.ndarray] = []
+    longest, norms, gyros = 0, [], []
+    while True:
+        if t_prev is None or r.time_s > t_prev:     # a new sample (a driver may repeat the last one)
+            t_prev = r.time_s
+            norms.append(float(np.linalg.norm(r.acc)))
+            gyros.append(float(np.linalg.norm(r.gyro)))
+            if wait.at_rest(r):
+                run_acc.append(np.asarray(r.acc, float))
+            else:
+                run_acc.clear()
+            longest = max(longest, len(run_acc))
+            if len(run_acc) >= wait.samples:
+                return r, np.mean(run_acc, axis=0), r.time_s - t_start
+        if stop is not None and stop():
+            return None
+        if r.time_s - t_start >= wait.timeout_s:
+            break
+        robot.sleep_until(r.time_s + 1.0 / imu_hz)
+        r = robot.read()
+    raise UserError(
+        f"no gravity reading to start the orientation filter from: for {wait.timeout_s:g} s the accelerometer read "
+        f"|a| = {np.nanmin(norms):.2f} to {np.nanmax(norms):.2f} m/s^2 (median {np.nanmedian(norms):.2f}; at rest it "
+        f"reads {STANDARD_GRAVITY} +- {wait.tolerance_mps2:g}) and the gyro up to {np.nanmax(gyros):.2f} rad/s (at "
+        f"rest <= {wait.gyro_max_rps:g}); at most {longest} consecutive samples at rest, {wait.samples} needed. The "
+        f"robot is not standing still (held, being set down, falling) or the IMU is not ready or not in m/s^2 and "
+        f"rad/s: stand the robot still on its feet, check that the driver's accelerometer reads about "
+        f"+{STANDARD_GRAVITY} m/s^2 along the IMU's up axis at rest, and start again")
 
 
 def run(robot: RobotInterface, controller: Controller, seconds: float,
-        stop: Callable[[], bool] | None = None, on_tick: Callable[[SensorReading, np.ndarray], None] | None = None
-        ) -> RunLog:
-    """Drive ``robot`` for ``seconds``: the IMU filter at ``imu_hz``, the policy every ``control_dt_s``.
+        stop: Callable[[], bool] | None = None, on_tick: Callable[[SensorReading, np.ndarray], None] | None = None,
+        wait: GravityWait = GravityWait()) -> RunLog:
+    """Drive ``robot`` for ``seconds`` of control once it reads gravity at rest (``wait``): the IMU
+    filter at ``imu_hz``, the policy every ``control_dt_s``.
 
-    ``stop`` is polled after every sample (a fall detector, an e-stop); ``on_tick`` sees each
-    control step's reading and targets.
+    ``stop`` is polled after every sample, the wait's included (a fall detector, an e-stop);
+    ``on_tick`` sees each control step's reading and targets.
     """
     cfg = controller.cfg
     if tuple(robot.actuators) != tuple(cfg.actuators):
@@ -130,8 +205,12 @@ def run(robot: RobotInterface, controller: Controller, seconds: float,
     imu_dt, ctrl_dt = 1.0 / cfg.imu_rate_hz, cfg.control_dt_s
     eps = 1e-6
     log = RunLog()
-    r = robot.read()
-    controller.reset(r)
+    started = wait_for_gravity(robot, cfg.imu_rate_hz, wait, stop)
+    if started is None:
+        log.stopped_early = True
+        return log
+    r, gravity, log.wait_s = started
+    controller.reset(r, gravity)
     t0 = t_prev = r.time_s
     next_control = t0
     while r.time_s - t0 < seconds - eps:
