@@ -94,3 +94,107 @@ def test_a_control_step_is_plain_mj_step_substeps(setup):
         np.testing.assert_allclose(out[0][i], d.qpos, rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(out[5][i], d.sensordata, rtol=1e-5, atol=1e-5 * (1 + np.abs(d.sensordata).max()))
         assert np.abs(d.sensordata).max() > 0  # a real reading, not the zeros of disabled sensors
+
+
+def test_a_call_without_fields_runs_the_nominal_model_after_randomised_ones(setup):
+    """Regression: the batch kept the per-simulation fields of the last call with fields, so a later
+    ``init`` or ``step(..., fields=None)`` ran that randomised robot instead of the nominal one."""
+    import dataclasses
+
+    from bruce_rl.engines import ModelFields
+
+    m, q0, v0, c0, acts = setup
+    nominal = ModelFields.nominal(m)
+    odd = dataclasses.replace(nominal, body_mass=nominal.body_mass * 1.5, kp=nominal.kp * 0.5,
+                              body_ipos=nominal.body_ipos + 0.01, eq_solref=nominal.eq_solref.at[:, 0].multiply(1.5))
+    batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B, *x.shape)), odd)
+    engine = make_engine("mujoco", m, substeps=10)
+    s = jax.vmap(engine.init)(q0, v0, c0)
+    randomised = jax.vmap(engine.step)(s, acts[0], batched)
+    after_init = jax.vmap(engine.init)(q0, v0, c0)
+    after_step = jax.vmap(engine.step)(after_init, acts[0])
+    fresh = make_engine("mujoco", m, substeps=10)
+    want_init = jax.vmap(fresh.init)(q0, v0, c0)
+    want_step = jax.vmap(fresh.step)(want_init, acts[0])
+    for got, want in ((after_init, want_init), (after_step, want_step)):
+        np.testing.assert_array_equal(np.asarray(got.qpos), np.asarray(want.qpos))
+        np.testing.assert_array_equal(np.asarray(got.sensordata), np.asarray(want.sensordata))
+    # the randomised step did run another robot (so the comparison above can fail)
+    assert np.abs(np.asarray(randomised.qpos) - np.asarray(want_step.qpos)).max() > 1e-4
+
+
+def test_warp_sizes_hold_what_mujoco_builds():
+    """``warp_sizes``: contacts for all worlds, constraint rows of one world. The expectation is MuJoCo
+    C's constraint builder over a fall: the rows of everything but contacts it made, plus the
+    world's contacts at its rows per contact, fit in ``njmax``; the contacts it made, in a world's share."""
+    import mujoco
+
+    from bruce_rl.engines.base import WARP_CONTACTS_PER_WORLD, WARP_CONTACTS_PER_WORLD_HFIELD, warp_sizes
+    from bruce_rl.model import BuildOptions
+
+    contact = (mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL, mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC,
+               mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
+    for terrain, per_world in (("flat", WARP_CONTACTS_PER_WORLD), ("rough", WARP_CONTACTS_PER_WORLD_HFIELD)):
+        m = build(BuildOptions(terrain=terrain)).model
+        sizes = warp_sizes(m, 256)
+        assert sizes["naconmax"] == 256 * per_world and warp_sizes(m, 1)["naconmax"] == per_world
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+        rng = np.random.default_rng(0)
+        d.qvel[0] = 1.5                                        # a fall: the body's geoms touch the ground too
+        most, need = 0, 0
+        for t in range(600):
+            if t % 10 == 0:
+                d.ctrl[:] = m.key_ctrl[0] + rng.normal(0, 0.3, m.nu)
+            mujoco.mj_step(m, d)
+            rows = np.isin(d.efc_type[:d.nefc], contact)
+            if d.ncon:
+                need = max(need, int((~rows).sum()) + rows.sum() // d.ncon * per_world)
+            most = max(most, d.ncon)
+        assert 0 < most <= per_world and 0 < need <= sizes["njmax"], (terrain, most, need, sizes)
+
+
+def test_per_batch_hands_the_batch_size_to_the_function():
+    """MuJoCo Warp's data is made inside the vmapped step: ``_per_batch`` gives it the batch size
+    (alone, under vmap with unbatched arguments, and inside jit + scan)."""
+    from bruce_rl.engines.base import _per_batch
+
+    f = _per_batch(lambda nworld, x, y: x + y + 1000.0 * nworld)
+    assert float(f(jnp.ones(()), jnp.ones(()))) == 1002.0
+    np.testing.assert_array_equal(np.asarray(jax.vmap(f, in_axes=(0, None))(jnp.zeros(5), jnp.ones(()))), 5001.0)
+
+    def scanned(xs):
+        return jax.lax.scan(lambda c, x: (c, jax.vmap(f)(x, x)), 0.0, xs)[1]
+
+    np.testing.assert_array_equal(np.asarray(jax.jit(scanned)(jnp.zeros((2, 7)))), 7000.0)
+
+
+def test_importing_the_engines_prints_no_warp_noise_and_warp_fails_cleanly():
+    """mujoco-mjx prints "Failed to import warp" when warp-lang is missing (the normal case): none of
+    it reaches the screen, through the engines or Brax (which imports mjx); ``--engine warp`` gets one
+    clear ``UserError``."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    code = """
+import logging
+logging.basicConfig(level=logging.DEBUG)
+import bruce_rl.engines as engines
+import brax.training.acting
+from bruce_rl.files import UserError
+from bruce_rl.model import build
+m = build().model
+engines.make_engine("mjx", m, 1)
+try:
+    engines.make_engine("warp", m, 1)
+except UserError as e:
+    print("USERERROR", e)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    text = out.stdout + out.stderr
+    assert "Failed to import" not in text, text
+    if importlib.util.find_spec("warp") is None:
+        lines = [line for line in out.stdout.splitlines() if line.startswith("USERERROR")]
+        assert len(lines) == 1 and "warp-lang" in lines[0] and "No module named 'warp'" in lines[0], out.stdout

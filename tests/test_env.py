@@ -123,13 +123,14 @@ def test_bench_balance_capture_point_feedback_stabilises_with_its_sign_and_toppl
     up, the opposite sign (leaning into every deviation) throws it over."""
     from bruce_rl.benchmarks import balance
 
-    r = balance.run(stage="stand", episodes=4, seconds=2.0, noise=(), gains=(5.0, -100.0), fit_frames=(2,),
+    r = balance.run(stage="stand", episodes=4, seconds=2.0, noise=(), gains=(5.0, -100.0), fit_frames=(1, 2),
                     fit_seconds=1.0, progress=lambda _: None)
     surv = {row["controller"]: row["survival"] for row in r["rows"]}
     assert surv["zero"] == 1.0 and surv["capture-point(5)"] == 1.0
     assert surv["capture-point(-100)"] == 0.0
-    fit = next(row for row in r["rows"] if row["controller"] == "linear fit(2)")
-    assert 0.0 <= fit["r2"] <= 1.0
+    r2 = {row["controller"]: row["r2"] for row in r["rows"] if "r2" in row}
+    # least squares on the same samples: two frames hold every regressor of one, so fit at least as well
+    assert r2["linear fit(2)"] >= r2["linear fit(1)"] - 1e-9 and r2["linear fit(1)"] > 0.0
 
 
 def test_balance_state_is_the_com_and_the_feet_midpoint(env):

@@ -1,6 +1,7 @@
 """Environment details checked against independent references: the terrain against MuJoCo's own
-ray casts, the displaced IMU against a MuJoCo accelerometer placed there, the observation filter
-against scipy, episode bookkeeping by hand."""
+ray casts, the displaced IMU against a MuJoCo accelerometer placed there, the observed gravity
+against the deployment runtime's Madgwick filter, the observation filter against scipy, episode
+bookkeeping by hand."""
 
 from __future__ import annotations
 
@@ -98,6 +99,169 @@ def test_displaced_imu_reads_what_a_mujoco_accelerometer_there_reads():
     centred = d.sensor("imu_acc").data
     assert np.linalg.norm(expected - centred) > 0.05                     # the displacement is visible ...
     np.testing.assert_allclose(np.asarray(acc), expected, atol=2e-3 * np.linalg.norm(expected))  # ... and exact
+
+
+def _gravity_slice(env):
+    """Where the projected gravity sits in a frame (by the layout's names)."""
+    start = 0
+    for name, n in env.layout.entries:
+        if name == "projected_gravity":
+            return slice(start, start + 3)
+        start += n
+    raise AssertionError("no projected gravity in the frame")
+
+
+def _sensor(m, sd, name):
+    i = m.sensor(name).id
+    return np.asarray(sd[m.sensor_adr[i]:m.sensor_adr[i] + m.sensor_dim[i]], np.float64)
+
+
+def test_madgwick_step_and_start_are_the_runtimes_filter():
+    """``observation.madgwick_correct`` is ``deploy.madgwick.Madgwick.update`` without the gyro, and
+    ``quat_from_gravity`` its reset, in numpy and (float32) JAX."""
+    from bruce_rl.deploy.madgwick import Madgwick, quat_from_accelerometer
+    from bruce_rl.env import observation
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        acc = rng.normal(size=3) * 5.0
+        f = Madgwick(0.05, q)
+        f.update([0.0, 0.0, 0.0], acc, 0.002)
+        np.testing.assert_allclose(observation.madgwick_correct(q, acc, 0.05, 0.002, xp=np), f.quat, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(observation.madgwick_correct(jnp.asarray(q, jnp.float32),
+                                                                           jnp.asarray(acc, jnp.float32), 0.05, 0.002)),
+                                   f.quat, atol=1e-6)
+        np.testing.assert_allclose(observation.quat_from_gravity(acc, xp=np), quat_from_accelerometer(acc), atol=1e-12)
+    # free fall (a zero reading) leaves the estimate alone, as the runtime's filter does
+    np.testing.assert_array_equal(observation.madgwick_correct(q, np.zeros(3), 0.05, 0.002, xp=np), q)
+
+
+def test_displaced_accelerometer_biases_the_observed_gravity_as_the_filter_does():
+    """Regression: the IMU displacement was drawn and computed, then unused (the projected gravity came
+    from the true orientation). Now the policy's gravity is the Madgwick filter's, fed the displaced
+    accelerometer: two robots moving identically, one IMU 7 cm off the site, observe gravities that
+    differ by what the deployment runtime's filter (``deploy/madgwick.py``) makes of the rigid-body
+    readings ``a + alpha x r + omega x (omega x r)`` (scipy rotations, numpy), and with no
+    displacement the same filter's. ``gravity_estimate="exact"`` keeps the true orientation."""
+    from scipy.spatial.transform import Rotation
+
+    from bruce_rl.deploy.madgwick import Madgwick
+
+    base = stage("stand")
+    cfg = dataclasses.replace(base, disturbances=dataclasses.replace(base.disturbances, obs_noise=0.0),
+                              latency=dataclasses.replace(base.latency, obs_delay_std_s=0.0))
+    bm = build()
+    m = bm.model
+    offsets = np.array([[0.0, 0.0, 0.0], [0.05, -0.04, 0.03]])
+    steps = 15
+    actions = [jnp.full((2, 16), 0.2 * np.sin(2 * np.pi * t / 10), jnp.float32) for t in range(steps)]
+    env = LocomotionEnv(bm, cfg)
+    grav = _gravity_slice(env)
+    key = jax.random.PRNGKey(4)
+    s = jax.vmap(env.reset)(jnp.stack([key, key]))
+    s = dataclasses.replace(s, randomized=dataclasses.replace(s.randomized, imu_offset=jnp.asarray(offsets, jnp.float32)))
+    step = jax.jit(jax.vmap(env.step))
+    sd, obs = [np.asarray(s.physics.sensordata[0], np.float64)], []
+    for a in actions:
+        s = step(s, a)
+        assert np.asarray(s.step).tolist() == [len(obs) + 1] * 2                # no episode ended
+        np.testing.assert_array_equal(np.asarray(s.physics.qpos[0]), np.asarray(s.physics.qpos[1]))  # same motion
+        sd.append(np.asarray(s.physics.sensordata[0], np.float64))
+        obs.append(np.asarray(s.obs[:, grav], np.float64))
+    got = np.array(obs)                                                         # [step, robot, 3]
+    rnd = jax.tree_util.tree_map(lambda x: x[1], s.randomized)                  # the displaced robot's draw
+    tilt = Rotation.from_rotvec(np.asarray(rnd.imu_tilt, np.float64))
+
+    def imu(x, r):
+        site = Rotation.from_quat(_sensor(m, x, "imu_quat"), scalar_first=True)
+        w, alpha = _sensor(m, x, "imu_gyro"), site.inv().apply(_sensor(m, x, "imu_angacc"))
+        acc = _sensor(m, x, "imu_acc") + np.cross(alpha, r) + np.cross(w, np.cross(w, r))
+        return site * tilt, tilt.inv().apply(acc)
+
+    down = np.array([0.0, 0.0, -1.0])
+    expected = []
+    for r in offsets:
+        true, _ = imu(sd[0], r)
+        f = Madgwick(cfg.madgwick_beta)
+        f.reset(true.inv().apply(-down))                   # the filter starts at rest, from gravity
+        error = Rotation.from_quat(f.quat, scalar_first=True) * true.inv()
+        g = []
+        for x in sd[1:]:
+            true, acc = imu(x, r)
+            # the filter's estimate follows the true rotation, then takes its accelerometer steps
+            f = Madgwick(cfg.madgwick_beta, (error * true).as_quat(scalar_first=True))
+            for _ in range(cfg.substeps):
+                f.update([0.0, 0.0, 0.0], acc, m.opt.timestep)
+            est = Rotation.from_quat(f.quat, scalar_first=True)
+            error = est * true.inv()
+            g.append(est.inv().apply(down))
+        expected.append(g)
+    expected = np.transpose(np.array(expected), (1, 0, 2))    # [step, robot, 3]
+    np.testing.assert_allclose(got, expected, atol=3e-4)
+    shift = got[:, 1] - got[:, 0]
+    assert np.abs(shift).max() > 2e-3                                       # the displacement acts ...
+    np.testing.assert_allclose(shift, expected[:, 1] - expected[:, 0], atol=3e-4)   # ... by the filter's amount
+    # "exact": the frame's gravity is the true orientation's, wherever the accelerometer is
+    exact = LocomotionEnv(bm, dataclasses.replace(cfg, gravity_estimate="exact"))
+    error = exact.imu_estimate_reset(jnp.asarray(sd[0], jnp.float32), rnd)
+    for x in sd[1:]:
+        quat, error = exact.imu_estimate(jnp.asarray(x, jnp.float32), rnd, error)
+        frame = exact._frame(jnp.asarray(x, jnp.float32), rnd, jnp.zeros(3), jnp.zeros(16), key, jnp.zeros(2), quat)
+        np.testing.assert_allclose(np.asarray(frame[grav]), imu(x, np.zeros(3))[0].inv().apply(down), atol=2e-5)
+    with pytest.raises(ValueError, match="gravity_estimate"):
+        EnvConfig(gravity_estimate="true")
+
+
+def test_once_per_control_step_filter_follows_the_runtimes_500_hz_filter():
+    """The environment has its sensors once per control step, the robot's filter runs at 500 Hz on
+    every IMU sample. Over 3 s of shoves, with the deployment runtime's filter fed every physics
+    step's gyro and a MuJoCo accelerometer placed at the displaced IMU as the reference, the
+    environment's estimate stays much closer to it than either is to the true gravity."""
+    from bruce_rl.deploy.madgwick import Madgwick
+    from bruce_rl.env import observation
+
+    bm = build()
+    env = LocomotionEnv(bm, EnvConfig())
+    r = np.array([0.006, -0.006, 0.006])                       # the paper's largest displacement
+    spec = bm.spec.copy()
+    imu_site = spec.site("imu")
+    spec.body("base_link").add_site(name="imu_moved", pos=list(np.asarray(imu_site.pos) + r), quat=list(imu_site.quat))
+    spec.add_sensor(name="acc_moved", type=mujoco.mjtSensor.mjSENS_ACCELEROMETER,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname="imu_moved")
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    for _ in range(500):                                       # settle: both filters start at rest
+        mujoco.mj_step(m, d)
+    rnd = dataclasses.replace(env._randomize(jax.random.PRNGKey(0)), imu_offset=jnp.asarray(r, jnp.float32),
+                              imu_tilt=jnp.zeros(3))
+    n = env.model.nsensordata
+    estimate = jax.jit(env.imu_estimate)
+    error = env.imu_estimate_reset(jnp.asarray(d.sensordata[:n], jnp.float32), rnd)
+    reference = Madgwick(env.cfg.madgwick_beta)
+    reference.reset(d.sensor("acc_moved").data)
+    rng = np.random.default_rng(0)
+    gap, off = [], []
+    for k in range(150):
+        if k % 25 == 0:
+            d.qvel[0:2] += rng.uniform(-0.08, 0.08, 2)          # a shove
+        if k % 5 == 0:
+            d.ctrl[:] = m.key_ctrl[0] + rng.normal(0, 0.02, m.nu)
+        for _ in range(env.cfg.substeps):
+            mujoco.mj_step(m, d)
+            reference.update(d.sensor("imu_gyro").data, d.sensor("acc_moved").data, m.opt.timestep)
+        quat, error = estimate(jnp.asarray(d.sensordata[:n], jnp.float32), rnd, error)
+        ref = observation.projected_gravity(reference.quat, xp=np)
+        gap.append(np.linalg.norm(np.asarray(observation.projected_gravity(quat)) - ref))
+        off.append(np.linalg.norm(ref - observation.projected_gravity(d.sensor("imu_quat").data, xp=np)))
+    assert d.sensor("base_pos").data[2] > 0.3                  # it stayed up
+    gap, off = np.array(gap), np.array(off)
+    print(f"500 Hz filter vs truth: mean {off.mean():.4f}, max {off.max():.4f}; environment's vs 500 Hz: "
+          f"mean {gap.mean():.4f}, max {gap.max():.4f}")
+    assert off.mean() > 0.004                                  # the filter does leave the truth ...
+    assert gap.mean() < 0.35 * off.mean() and gap.max() < 0.4 * off.max()   # ... and ours follows it
 
 
 def test_all_rates_gyro_frame_holds_the_tilted_imus_three_rates():

@@ -176,9 +176,17 @@ def test_surface_parameters_reach_the_floor_of_each_simulation():
     eng.set_surface(3, 2, surfaces.FOAM)
     b = eng._batch(3)
     g = m.geom("floor").id
-    assert b.expand("geom_friction")[1, g, 0] == 0.45 and b.expand("geom_friction")[2, g, 0] == 1.2
-    assert b.expand("geom_priority")[1, g] == 1 and b.expand("geom_priority")[0, g] == 0
-    assert b.expand("geom_solref")[0, g, 0] == m.geom_solref[g, 0]       # slot 0 keeps the training floor
+    for slot, s in ((1, surfaces.CONCRETE), (2, surfaces.FOAM)):
+        np.testing.assert_array_equal(b.expand("geom_friction")[slot, g], s.friction)
+        np.testing.assert_array_equal(b.expand("geom_solref")[slot, g], s.solref)
+        np.testing.assert_array_equal(b.expand("geom_solimp")[slot, g], s.solimp)
+        assert b.expand("geom_priority")[slot, g] == s.priority
+    # slot 0 keeps the training floor, and no slot touches another geom (the feet)
+    for name in ("geom_friction", "geom_solref", "geom_solimp", "geom_priority"):
+        np.testing.assert_array_equal(b.expand(name)[0], getattr(m, name))
+        others = np.arange(m.ngeom) != g
+        np.testing.assert_array_equal(b.expand(name)[1:, others], np.broadcast_to(getattr(m, name)[others],
+                                                                                  b.expand(name)[1:, others].shape))
 
 
 def test_bad_policy_path_is_a_user_error(tmp_path):
@@ -197,7 +205,8 @@ def _make_policy(path):
     from bruce_rl.env.locomotion import PRIVILEGED_SIZE
     from bruce_rl.model import ACTUATORS
     from bruce_rl.training.checkpoint import save_policy
-    from bruce_rl.training.config import PPOConfig, to_dict
+    from bruce_rl.config_io import to_dict
+    from bruce_rl.training.config import PPOConfig
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(num_envs=8, batch_size=8, num_minibatches=1, policy_hidden=(16, 16), value_hidden=(16, 16))
@@ -216,12 +225,12 @@ def _make_policy(path):
 @pytest.fixture(scope="module")
 def pushed(tmp_path_factory):
     """The quick suite's push scenarios on a fresh policy, in MuJoCo C, with the forward push's video."""
-    from bruce_rl.evaluation.suite import evaluate
+    from bruce_rl.evaluation.suite import run_suite
 
     root = tmp_path_factory.mktemp("eval")
     policy = _make_policy(root / "policy")
     trajs: list = []
-    results = evaluate(policy=str(policy), suite_name="quick", out=root / "out", only=("push",),
+    results = run_suite(policy=str(policy), suite_name="quick", out=root / "out", only=("push",),
                        progress=lambda _m: None, trajectories=trajs)
     return root / "out", results, {t.job.label: t for t in trajs}
 

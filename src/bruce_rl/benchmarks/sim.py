@@ -147,11 +147,13 @@ def prepare_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, impl: str
     """MJX (``impl="jax"``) or MuJoCo Warp (``impl="warp"``): one jitted scan of a vmapped step."""
     import jax
     import jax.numpy as jnp
-    from mujoco import mjx
+
+    from bruce_rl.engines import warp_sizes
+    from mujoco import mjx   # after bruce_rl.engines, which imports it without the warp notes
 
     envs = actions.shape[1]
     key = _keyframe(model)
-    extra = dict(naconmax=envs * 32, njmax=256) if impl == "warp" else {}
+    extra = warp_sizes(model, envs) if impl == "warp" else {}   # as the Warp engine sizes its data
     mx = mjx.put_model(model, impl=impl)
     d0 = mjx.make_data(model, impl=impl, **extra)
     if key >= 0:

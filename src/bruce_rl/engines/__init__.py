@@ -5,7 +5,12 @@ vmappable, so the environment never knows which one runs:
 
 * ``mujoco``: MuJoCo C through ``mujoco.batch.Batch`` (all cores), called from JAX with
   ``jax.pure_callback``; under ``vmap`` the whole batch goes to C in one call.
-* ``mjx``: MJX's JAX implementation; ``warp``: MuJoCo Warp through MJX (``impl="warp"``).
+* ``mjx``: MJX's JAX implementation; ``warp``: MuJoCo Warp through MJX (``impl="warp"``), its
+  buffers sized for the batch by ``warp_sizes`` (as ``bruce-rl bench sim`` should size them).
+
+Importing this package imports ``mujoco.mjx`` without the "Failed to import warp" lines it prints
+where the optional warp-lang is missing (``base._import_mjx``); import it before Brax, which
+imports mjx too.
 
 The state is explicit (:class:`PhysicsState`): positions, velocities, actuator activations,
 the solver's warm start and the time, plus the sensor readings as ``mj_step`` leaves them (of
@@ -14,6 +19,6 @@ warm start in and out makes MuJoCo C's steps pure functions of their inputs, so 
 gives the same trajectory.
 """
 
-from bruce_rl.engines.base import ENGINES, Engine, ModelFields, PhysicsState, make_engine
+from bruce_rl.engines.base import ENGINES, Engine, ModelFields, PhysicsState, make_engine, warp_available, warp_sizes
 
-__all__ = ["ENGINES", "Engine", "ModelFields", "PhysicsState", "make_engine"]
+__all__ = ["ENGINES", "Engine", "ModelFields", "PhysicsState", "make_engine", "warp_available", "warp_sizes"]

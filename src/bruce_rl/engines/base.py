@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
+import io
 import os
+import sys
 import threading
 from typing import Protocol
 
@@ -12,8 +16,107 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from bruce_rl.files import UserError
+
 ENGINES = ("mujoco", "mjx", "warp")
 _CLOCK_OFFSET_S = 1.0e4
+#: What ``mujoco.mjx`` prints (to stdout) when the optional warp-lang is missing.
+_MJX_WARP_NOTES = ("Failed to import warp", "Failed to import mujoco_warp")
+
+
+def _import_mjx():
+    """``(mujoco.mjx or None, what its import said about warp)``, without printing it.
+
+    mujoco-mjx imports MuJoCo Warp when it is imported and prints "Failed to import warp: ..."
+    where warp-lang is not installed, which is the normal case here (MuJoCo C and MJX need no
+    warp) and reads as an error. Its words are kept for ``make_engine("warp")``'s message; any other
+    output is passed on. Brax imports mjx too: a module that imports brax should import this one
+    first, or mjx has already printed by the time this runs.
+    """
+    if "mujoco.mjx" in sys.modules:
+        import mujoco.mjx as mjx
+        return mjx, ""
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            import mujoco.mjx as mjx
+    except ImportError:
+        mjx = None
+    lines = out.getvalue().splitlines()
+    notes = [line for line in lines if line.startswith(_MJX_WARP_NOTES)]
+    for line in lines:
+        if line not in notes:
+            print(line)
+    return mjx, "; ".join(notes)
+
+
+_mjx, _MJX_IMPORT_NOTES = _import_mjx()
+
+
+def warp_available() -> tuple[bool, str]:
+    """Whether MuJoCo Warp can run here, and if not why (mjx's own words where it gave them)."""
+    if _mjx is None:
+        return False, "mujoco-mjx is not installed"
+    from mujoco.mjx import warp as mjxw
+
+    if getattr(mjxw, "WARP_INSTALLED", False) and getattr(mjxw, "mujoco_warp", None) is not None:
+        return True, ""
+    # "Failed to import warp: No module named 'warp'" -> "No module named 'warp'"
+    first = _MJX_IMPORT_NOTES.split("; ")[0]
+    return False, first.split(": ", 1)[-1] if first else "warp-lang is not installed"
+
+
+#: MuJoCo Warp's contact buffer per world. BRUCE's collision geoms made at most 7 contacts at a
+#: time on the flat floor and 33 on the height field (MuJoCo C, 6 falls of 3 s under random
+#: targets each; a capsule on a height field makes up to mjMAXCONPAIR = 50): 32 (the simulation
+#: benchmark's number) and 128.
+WARP_CONTACTS_PER_WORLD = 32
+WARP_CONTACTS_PER_WORLD_HFIELD = 128
+
+
+def warp_sizes(model: mujoco.MjModel, nworld: int) -> dict[str, int]:
+    """``make_data(impl="warp", **warp_sizes(model, nworld))``: ``naconmax``, the contacts of all
+    ``nworld`` simulations together (MuJoCo Warp pools them: its own default is sized for one world),
+    and ``njmax``, the constraint rows of one world.
+
+    The rows are an upper bound for that many contacts: every equality constraint's rows (connect 3,
+    weld 6, joint and tendon 1), a row for every limited joint and tendon and every dof or tendon
+    with friction loss, and each contact's rows (pyramidal cones 2 (condim - 1), elliptic condim,
+    condim 1: 1) at the largest condim of the model's geoms.
+    """
+    if nworld < 1:
+        raise ValueError(f"nworld must be >= 1, got {nworld}")
+    contacts = WARP_CONTACTS_PER_WORLD_HFIELD if model.nhfield else WARP_CONTACTS_PER_WORLD
+    eq_rows = {int(mujoco.mjtEq.mjEQ_CONNECT): 3, int(mujoco.mjtEq.mjEQ_WELD): 6}
+    rows = sum(eq_rows.get(int(t), 1) for t in model.eq_type)
+    rows += int(np.sum(model.jnt_limited)) + int(np.sum(model.tendon_limited))
+    rows += int(np.sum(model.dof_frictionloss > 0)) + int(np.sum(model.tendon_frictionloss > 0))
+    condim = int(model.geom_condim.max()) if model.ngeom else 1
+    elliptic = model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    per_contact = 1 if condim == 1 else (condim if elliptic else 2 * (condim - 1))
+    return {"naconmax": int(nworld) * contacts, "njmax": rows + per_contact * contacts}
+
+
+def _per_batch(fn):
+    """``fn(nworld, *args)`` of one simulation as a function of ``*args`` that knows its batch:
+    under ``vmap`` it runs ``vmap(fn)`` with ``nworld`` = the batch size, alone with 1.
+
+    MuJoCo Warp sizes its contact buffer for all the worlds of a batch at ``make_data``, which runs
+    inside the vmapped step where the batch size is not visible: ``custom_vmap`` hands it over. A
+    vmap nested in another sees the inner batch size only.
+    """
+    @jax.custom_batching.custom_vmap
+    def one(*args):
+        return fn(1, *args)
+
+    @one.def_vmap
+    def batched(axis_size, in_batched, *args):
+        args = jax.tree_util.tree_map(lambda x, b: x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x))),
+                                      args, tuple(in_batched))
+        out = jax.vmap(functools.partial(fn, axis_size))(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return one
 
 
 @jax.tree_util.register_dataclass
@@ -75,7 +178,10 @@ class MujocoEngine:
 
     The batch is a scratch space: every call writes the full state in, steps, and reads it back,
     so the callback is a pure function of its inputs. One batch is kept per batch size (the
-    first call with a new size creates it).
+    first call with a new size creates it). The model fields of ``ModelFields`` are inputs too: a
+    call without them (``init``, ``step(..., fields=None)``) runs the nominal model, whose values
+    are written back into a batch that a call with fields changed. Per-simulation fields outside
+    ``ModelFields`` that a subclass sets on the batch (the evaluation's floor surfaces) stay.
 
     The sensors are those ``mj_step`` leaves: of the state at the start of the control step's last
     substep (2 ms before its end), as on MJX. They are computed in that substep only: the other
@@ -91,6 +197,7 @@ class MujocoEngine:
         self.substeps = substeps
         self.nthreads = nthreads or os.cpu_count() or 1
         self._batches: dict[int, object] = {}
+        self._randomized: set[int] = set()   # batch sizes whose batch holds another model's fields
         self._lock = threading.Lock()
 
     def _batch(self, n: int):
@@ -104,6 +211,31 @@ class MujocoEngine:
                 sims.bind(name)
             self._batches[n] = sims
         return self._batches[n]
+
+    def _write_fields(self, sims, n: int, fields) -> None:
+        """Per-simulation model fields (``ModelFields`` order) into the batch of size ``n``; the
+        nominal model's where ``fields`` is empty (only if a call with fields changed them)."""
+        m = self.model
+        if fields:
+            mass, ipos, bpos, kp, gpos, solref, solimp = fields
+            bias = -kp
+            self._randomized.add(n)
+        elif n in self._randomized:
+            mass, ipos, bpos, kp, gpos, solref, solimp, bias = (
+                m.body_mass, m.body_ipos, m.body_pos, m.actuator_gainprm[:, 0], m.geom_pos, m.eq_solref, m.eq_solimp,
+                m.actuator_biasprm[:, 1])
+            self._randomized.discard(n)
+        else:
+            return
+        sims.expand("body_mass")[:] = mass
+        sims.expand("body_ipos")[:] = ipos
+        sims.expand("body_pos")[:] = bpos
+        sims.expand("actuator_gainprm")[:, :, 0] = kp
+        sims.expand("actuator_biasprm")[:, :, 1] = bias
+        sims.expand("geom_pos")[:] = gpos
+        if m.neq:
+            sims.expand("eq_solref")[:] = solref
+            sims.expand("eq_solimp")[:] = solimp
 
     def _shapes(self, lead: tuple[int, ...]):
         m = self.model
@@ -135,17 +267,7 @@ class MujocoEngine:
             sims.bind("qacc_warmstart")[:] = warm
             sims.bind("time")[:] = clock
             sims.bind("ctrl")[:] = ctrl
-            if fields:
-                mass, ipos, bpos, kp, gpos, solref, solimp = fields
-                sims.expand("body_mass")[:] = mass
-                sims.expand("body_ipos")[:] = ipos
-                sims.expand("body_pos")[:] = bpos
-                sims.expand("actuator_gainprm")[:, :, 0] = kp
-                sims.expand("actuator_biasprm")[:, :, 1] = -kp
-                sims.expand("geom_pos")[:] = gpos
-                if self.model.neq:
-                    sims.expand("eq_solref")[:] = solref
-                    sims.expand("eq_solimp")[:] = solimp
+            self._write_fields(sims, n, fields)
             previous = mujoco.get_mju_user_warning()
             mujoco.set_mju_user_warning(lambda _msg: None)  # divergence is reported per env below
             try:
@@ -191,23 +313,33 @@ class MujocoEngine:
 
 # ---------------------------------------------------------------------- MJX and MuJoCo Warp
 class MjxEngine:
-    """MJX (``impl="jax"``) or MuJoCo Warp (``impl="warp"``), ``substeps`` steps in a ``fori_loop``."""
+    """MJX (``impl="jax"``) or MuJoCo Warp (``impl="warp"``), ``substeps`` steps in a ``fori_loop``.
+
+    MuJoCo Warp's data is sized for the batch it runs in (``warp_sizes``, as ``bruce-rl bench sim``
+    sizes it): under ``vmap`` the batch size reaches ``make_data`` through ``_per_batch``.
+    """
 
     def __init__(self, model: mujoco.MjModel, substeps: int, impl: str = "jax"):
-        from mujoco import mjx
-
+        if _mjx is None:
+            raise UserError("engines 'mjx' and 'warp' need the mujoco-mjx package: pip install mujoco-mjx")
         self.name = "mjx" if impl == "jax" else "warp"
         self.model = model
         self.substeps = substeps
-        self._mjx = mjx
+        self._mjx = _mjx
         self._impl = impl
-        self.mx = mjx.put_model(model, impl=impl)
+        self.mx = _mjx.put_model(model, impl=impl)
+        if impl == "warp":
+            self._init_fn, self._step_fn = _per_batch(self._init), _per_batch(self._step)
+        else:  # MJX's data does not depend on the batch
+            self._init_fn, self._step_fn = functools.partial(self._init, 1), functools.partial(self._step, 1)
 
-    def _data(self, state: PhysicsState, ctrl):
+    def _data(self, state: PhysicsState, ctrl, nworld: int):
         # Made inside the trace (zeros, not captured device arrays): captured arrays become HLO
         # constants and made one jitted step compile for over three minutes here.
-        return self._mjx.make_data(self.model, impl=self._impl).replace(qpos=state.qpos, qvel=state.qvel, act=state.act, qacc_warmstart=state.qacc_warmstart,
-                                time=state.time, ctrl=ctrl)
+        sizes = warp_sizes(self.model, nworld) if self._impl == "warp" else {}
+        return self._mjx.make_data(self.model, impl=self._impl, **sizes).replace(
+            qpos=state.qpos, qvel=state.qvel, act=state.act, qacc_warmstart=state.qacc_warmstart, time=state.time,
+            ctrl=ctrl)
 
     def _state(self, d, diverged_before) -> PhysicsState:
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
@@ -215,12 +347,18 @@ class MjxEngine:
                             jnp.logical_or(diverged_before, ~finite))
 
     def init(self, qpos, qvel, ctrl) -> PhysicsState:
+        return self._init_fn(qpos, qvel, ctrl)
+
+    def step(self, state: PhysicsState, ctrl, fields: ModelFields | None = None) -> PhysicsState:
+        return self._step_fn(state, ctrl, fields)
+
+    def _init(self, nworld: int, qpos, qvel, ctrl) -> PhysicsState:
         m = self.model
         s = PhysicsState(qpos, qvel, jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()), jnp.zeros(m.nsensordata),
                          jnp.zeros((), bool))
-        return self._state(self._mjx.forward(self.mx, self._data(s, ctrl)), jnp.zeros((), bool))
+        return self._state(self._mjx.forward(self.mx, self._data(s, ctrl, nworld)), jnp.zeros((), bool))
 
-    def step(self, state: PhysicsState, ctrl, fields: ModelFields | None = None) -> PhysicsState:
+    def _step(self, nworld: int, state: PhysicsState, ctrl, fields: ModelFields | None) -> PhysicsState:
         mx = self.mx
         if fields is not None:
             mx = mx.replace(body_mass=fields.body_mass, body_ipos=fields.body_ipos, body_pos=fields.body_pos,
@@ -228,7 +366,7 @@ class MjxEngine:
                             eq_solref=fields.eq_solref, eq_solimp=fields.eq_solimp,
                             actuator_gainprm=mx.actuator_gainprm.at[:, 0].set(fields.kp),
                             actuator_biasprm=mx.actuator_biasprm.at[:, 1].set(-fields.kp))
-        d = self._data(state, ctrl)
+        d = self._data(state, ctrl, nworld)
         # the sensors are those of the state before the last substep, as mjx.step and mj_step
         # leave them (and the MuJoCo C engine returns them)
         d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: self._mjx.step(mx, dd), d)
@@ -241,9 +379,9 @@ def make_engine(name: str, model: mujoco.MjModel, substeps: int) -> Engine:
     if name == "mjx":
         return MjxEngine(model, substeps, "jax")
     if name == "warp":
-        try:
-            import warp  # noqa: F401
-        except ImportError:
-            raise ValueError("engine 'warp' needs the warp-lang package: pip install 'bruce-rl[warp]'") from None
+        ok, why = warp_available()
+        if not ok:
+            raise UserError(f"engine 'warp' needs NVIDIA Warp (warp-lang), which does not load here ({why}): "
+                            f"pip install 'bruce-rl[warp]', or choose --engine mujoco or mjx")
         return MjxEngine(model, substeps, "warp")
-    raise ValueError(f"unknown engine {name!r}: choose from {', '.join(ENGINES)}")
+    raise UserError(f"unknown engine {name!r}: choose from {', '.join(ENGINES)}")

@@ -37,10 +37,10 @@ class Randomization:
 class Disturbances:
     """[P] "Disturbances".
 
-    The IMU displacement moves the simulated accelerometer off the base origin (a rigid-body
+    The IMU displacement moves the simulated accelerometer off the base site (a rigid-body
     effect, alpha x r + omega x (omega x r)); the gyro and the orientation of a rigid IMU do not
-    change with it, so it reaches the policy only where gravity is estimated from the
-    accelerometer (the Madgwick filter of the deployment runtime).
+    change with it. It reaches the policy through the projected gravity, which the Madgwick filter
+    estimates from gyro and accelerometer as on the robot (``EnvConfig.gravity_estimate``).
     """
 
     obs_noise: float = 0.03                       # [P] ±0.03 on IMU and joint readings (uniform)
@@ -145,6 +145,12 @@ class EnvConfig:
     # ASSUMED: the reference's amplitude ramps over this time when the command starts or stops moving
     # (replayed open loop, it tipped the robot over within 1.6 s when switched on at once, not with 0.5 s)
     gait_reference_ramp_s: float = 0.5
+    # the policy's projected gravity (eq. projected_g): "madgwick" from the Madgwick filter's
+    # orientation, as on the robot (§IV-B; gyro and the tilted, displaced accelerometer); "exact"
+    # from the tilted IMU's true orientation (before the displacement acted; the accelerometer unused)
+    gravity_estimate: str = "madgwick"
+    # ASSUMED: the filter's gain, the deployment runtime's default (deploy/export.py DEFAULT_BETA)
+    madgwick_beta: float = 0.05
     action_scale: float = 0.5                     # q_t = q_nom + scale * a_t, ASSUMED
     action_space: str = "position"                # position | residual | residual_previous (§IV-B)
     min_base_height_m: float = 0.2                # a fall ends the episode (ASSUMED)
@@ -181,6 +187,11 @@ class EnvConfig:
                              f"{self.action_space!r} (whose targets would accumulate it): use position")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
+        if self.gravity_estimate not in ("madgwick", "exact"):
+            raise ValueError(f"gravity_estimate must be madgwick (the robot's filter) or exact (the IMU's true "
+                             f"orientation), got {self.gravity_estimate!r}")
+        if not self.madgwick_beta >= 0:
+            raise ValueError(f"madgwick_beta must be >= 0, got {self.madgwick_beta}")
 
 
 def stage(name: str) -> EnvConfig:

@@ -10,8 +10,9 @@ between episodes comes from the randomisation, the delays and the kicks.
 Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual; plus the
 gait reference of ``gait_reference.py`` where ``gait_reference``) -> action
 delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> deadband -> physics
-(``substeps`` steps) -> kicks -> observation (IMU yaw rate or all three rates, projected gravity,
-command, the gait clock where ``gait_clock``, ``q - q_nom``, last action; uniform noise,
+(``substeps`` steps) -> kicks -> observation (IMU yaw rate or all three rates, projected gravity
+of the Madgwick filter's orientation (``imu_estimate``), command, the gait clock where ``gait_clock``,
+``q - q_nom``, last action; uniform noise,
 Butterworth, deadband and a delay interpolated between control steps on the sensor part; history
 H) -> reward terms (``rewards.py``, scaled by the config) -> termination (fall) -> reset of the
 environments that ended or whose simulation diverged (counted in ``metrics["diverged"]``).
@@ -24,8 +25,8 @@ every body, actuator Kp offset, base COM offset, foot contact offsets, the mecha
 (one row of a table of constraint impedances built for a grid of deadbands) and constraint
 stiffness (solref time constant) as per-environment model fields; the terrain (the height and
 patch of the height field, through its body's position: bumps of height h rise through the flat
-floor when the field is lowered by max - h); the action delay and the IMU tilt and displacement;
-see ``config.Randomization``.
+floor when the field is lowered by max - h); the action delay and the IMU tilt and displacement
+(of the accelerometer, which the Madgwick filter's gravity follows); see ``config.Randomization``.
 """
 
 from __future__ import annotations
@@ -88,6 +89,9 @@ class EnvState:
     done: jax.Array
     truncated: jax.Array         # the episode hit its time limit (bootstrap, do not terminate)
     metrics: dict
+    # [4] wxyz: the Madgwick filter's orientation of the IMU = this x the true one (a world-frame
+    # rotation; about the vertical alone while the filter's gravity is exact): ``imu_estimate``
+    attitude_error: jax.Array
 
 
 class LocomotionEnv:
@@ -133,7 +137,6 @@ class LocomotionEnv:
         mujoco.mj_resetDataKeyframe(m, data, key)
         mujoco.mj_forward(m, data)
         self.sensordata0 = jnp.asarray(data.sensordata, jnp.float32)
-        self.imu_acc0 = jnp.asarray(data.sensordata[self._sens["imu_acc"][0]:][:3], jnp.float32)
         self.action_lpf = filters.Butterworth.design(config.filters.action_cutoff_hz, 1.0 / config.control_dt_s)
         self.obs_lpf = filters.Butterworth.design(config.filters.obs_cutoff_hz, 1.0 / config.control_dt_s)
         self._terrain(bm, data)
@@ -239,10 +242,11 @@ class LocomotionEnv:
 
     # ------------------------------------------------------------------ observation
     def imu(self, sensordata, rnd: Randomized):
-        """Gyro, accelerometer and orientation as the tilted, displaced IMU reports them.
+        """Gyro, accelerometer and true orientation of the tilted, displaced IMU.
 
         The IMU frame is the base site's turned by the tilt; the accelerometer sits ``imu_offset``
-        (site frame) from the site: ``a_r = a + alpha x r + omega x (omega x r)`` (rigid body).
+        (site frame) from the site: ``a_r = a + alpha x r + omega x (omega x r)`` (rigid body),
+        which reaches the policy through the filter's gravity (``imu_estimate``).
         """
         site_quat = self._read(sensordata, "imu_quat")
         omega = self._read(sensordata, "imu_gyro")                                   # site frame
@@ -254,8 +258,44 @@ class LocomotionEnv:
         to_imu = _quat_conj(tilt)
         return _quat_rotate(to_imu, omega), _quat_rotate(to_imu, acc), quat
 
-    def _frame(self, sensordata, rnd, command, last_action, key, phase):
-        gyro, _, quat = self.imu(sensordata, rnd)
+    def imu_estimate(self, sensordata, rnd: Randomized, attitude_error):
+        """``(orientation, attitude_error)``: the Madgwick filter's estimate of the IMU's orientation
+        (wxyz) after this control step, and the error carried to the next.
+
+        The robot runs ``deploy/madgwick.py`` at 500 Hz (§IV-B): the gyro's rotation plus a step of
+        ``beta dt`` towards the orientation whose gravity matches the accelerometer's, so what an
+        accelerating, displaced accelerometer adds to gravity pulls the estimate along. Here the
+        sensors exist once per control step, so the gyro's part is exact (the estimate is carried
+        as its error to the true orientation, which the rotation leaves alone) and the
+        accelerometer's is the filter's step for each of the control step's ``substeps`` IMU
+        samples (one per physics step, 500 Hz), all with this step's reading. ``gravity_estimate
+        ="exact"``: the true orientation.
+        """
+        _, acc, quat = self.imu(sensordata, rnd)
+        if self.cfg.gravity_estimate == "exact":
+            return quat, attitude_error
+        q = _quat_mul(attitude_error, quat)
+        for _ in range(self.cfg.substeps):
+            q = observation.madgwick_correct(q, acc, self.cfg.madgwick_beta, self.model.opt.timestep)
+        return q, _quat_mul(q, _quat_conj(quat))
+
+    def imu_estimate_reset(self, sensordata, rnd: Randomized):
+        """The error at an episode's start: the filter starts at rest, from gravity (zero yaw, as
+        ``deploy.madgwick.Madgwick.reset``). The reading of an IMU at rest, not the keyframe's
+        accelerometer: the keyframe is not at rest (its accelerometer reads 5.9 m/s^2 at 1.2 deg
+        from gravity while the robot settles), the robot at its start is."""
+        _, _, quat = self.imu(sensordata, rnd)
+        if self.cfg.gravity_estimate == "exact":
+            return jnp.array([1.0, 0.0, 0.0, 0.0])
+        up = -observation.projected_gravity(quat)      # specific force at rest, IMU frame
+        return _quat_mul(observation.quat_from_gravity(up), _quat_conj(quat))
+
+    def _frame(self, sensordata, rnd, command, last_action, key, phase, quat=None):
+        """One noisy observation frame; ``quat``: the IMU orientation the projected gravity comes
+        from (``imu_estimate``; default: the filter's at an episode's start)."""
+        gyro, _, true_quat = self.imu(sensordata, rnd)
+        if quat is None:
+            quat = _quat_mul(self.imu_estimate_reset(sensordata, rnd), true_quat)
         clock = observation.clock_phase(phase[0], command, self.cfg.reward_shape.cmd_epsilon)
         f = self.layout.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action,
                               phase=clock)
@@ -318,7 +358,8 @@ class LocomotionEnv:
                         self._privileged(physics.sensordata, rnd, command, phase, contact, zeros), history, frame,
                         zeros, self.q_nom, latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, jnp.zeros(()), jnp.zeros(2),
-                        contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics)
+                        contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
+                        self.imu_estimate_reset(physics.sensordata, rnd))
 
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):
@@ -363,7 +404,8 @@ class LocomotionEnv:
         sd = physics.sensordata
         shape, scales = cfg.reward_shape, cfg.reward_scales
         phase = jnp.mod(state.phase + 2 * jnp.pi * shape.gait_frequency_hz * cfg.control_dt_s, 2 * jnp.pi)
-        raw = self._frame(sd, state.randomized, state.command, action, k_obs, phase)
+        quat, attitude_error = self.imu_estimate(sd, state.randomized, state.attitude_error)
+        raw = self._frame(sd, state.randomized, state.command, action, k_obs, phase, quat)
         obs_filter, frame_now = self._filter_frame(state.obs_filter, state.last_frame, raw)
         delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s)
         frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
@@ -417,7 +459,7 @@ class LocomotionEnv:
         new = EnvState(physics, history.reshape(-1),
                        self._privileged(sd, state.randomized, command, phase, contact, action), history,
                        frame_now, action, target, buffer, filt, obs_filter, command, phase, stride, air_time * (1.0 - contact),
-                       contact, state.randomized, step_count, key, reward, done, truncated, metrics)
+                       contact, state.randomized, step_count, key, reward, done, truncated, metrics, attitude_error)
         # Environments that ended, fell or diverged start a new episode (new randomisation).
         # The step's reward, flags and metrics describe the episode that just ended.
         fresh = dataclasses.replace(self.reset(k_reset), reward=reward, done=done, truncated=truncated,

@@ -10,6 +10,10 @@ follows a clock the paper's policy cannot see; the runtime keeps the same clock)
 while the command is below the rewards' epsilon (``clock_phase``). Every function takes the array
 module ``xp`` (``jax.numpy`` in the environment, ``numpy`` in the deployment runtime, which runs
 without JAX), so both compute exactly the same thing.
+
+On the robot ``g_proj`` comes from the Madgwick filter's orientation (§IV-B), in training by
+default too: ``madgwick_correct`` is the filter's accelerometer step (``deploy/madgwick.py``
+takes it together with the gyro's), ``quat_from_gravity`` its start.
 """
 
 from __future__ import annotations
@@ -96,6 +100,38 @@ def projected_gravity(quat_wxyz, xp=None):
     xp = _xp(xp)
     w, x, y, z = quat_wxyz[..., 0], quat_wxyz[..., 1], quat_wxyz[..., 2], quat_wxyz[..., 3]
     return -xp.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
+
+
+def quat_from_gravity(up, xp=None):
+    """The zero-yaw orientation (wxyz, IMU -> world) whose up axis in the IMU frame is ``up``: the
+    Madgwick filter's start from an accelerometer at rest (``deploy.madgwick.quat_from_accelerometer``)."""
+    xp = _xp(xp)
+    ax, ay, az = up[..., 0], up[..., 1], up[..., 2]
+    roll = xp.arctan2(ay, az)
+    pitch = xp.arctan2(-ax, xp.sqrt(ay * ay + az * az))
+    cr, sr, cp, sp = xp.cos(roll / 2), xp.sin(roll / 2), xp.cos(pitch / 2), xp.sin(pitch / 2)
+    return xp.stack([cp * cr, cp * sr, sp * cr, -sp * sr], axis=-1)   # q_y(pitch) q_x(roll)
+
+
+def madgwick_correct(quat, acc, beta, dt, xp=None):
+    """One accelerometer step of Madgwick's filter (IMU form; Madgwick 2010, eqs. 25-26, 33-34,
+    42-44): the estimate ``quat`` (wxyz, IMU -> world) moves by ``beta dt`` along the normalised
+    gradient of ``|R^T (0,0,1) - acc / |acc||^2``, then is renormalised. ``deploy.madgwick.Madgwick.update``
+    adds the gyro's rate before the same step; a zero reading (free fall) or a zero gradient
+    leaves ``quat`` as it is."""
+    xp = _xp(xp)
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+    norm_a = xp.sqrt(xp.sum(acc * acc, axis=-1))
+    a = acc / xp.maximum(norm_a, 1e-9)[..., None]
+    f1 = 2.0 * (x * z - w * y) - a[..., 0]
+    f2 = 2.0 * (w * x + y * z) - a[..., 1]
+    f3 = 1.0 - 2.0 * (x * x + y * y) - a[..., 2]
+    s = xp.stack([-2.0 * y * f1 + 2.0 * x * f2, 2.0 * z * f1 + 2.0 * w * f2 - 4.0 * x * f3,
+                  -2.0 * w * f1 + 2.0 * z * f2 - 4.0 * y * f3, 2.0 * x * f1 + 2.0 * y * f2], axis=-1)
+    norm_s = xp.sqrt(xp.sum(s * s, axis=-1))
+    k = xp.where((norm_a > 1e-9) & (norm_s > 1e-12), beta / xp.maximum(norm_s, 1e-12), 0.0)
+    q = quat - (k * dt)[..., None] * s
+    return q / xp.sqrt(xp.sum(q * q, axis=-1))[..., None]
 
 
 def push_history(history, new_frame, xp=None):

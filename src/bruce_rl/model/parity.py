@@ -148,6 +148,8 @@ def _rollout_mjx(model: mujoco.MjModel, key: int, ctrl: np.ndarray) -> dict:
     """MJX (JAX backend): jit(lax.scan(mjx.step)); same records as :func:`_rollout_c`."""
     import jax
     import jax.numpy as jp
+
+    import bruce_rl.engines  # noqa: F401  (imports mjx without its "Failed to import warp" notes)
     from mujoco import mjx
 
     try:
