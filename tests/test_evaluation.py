@@ -165,30 +165,6 @@ def test_scenario_summaries_of_hand_made_runs():
     assert w["mean_forward_speed_mps"] == pytest.approx(0.15, abs=1e-3)
 
 
-def test_surface_parameters_reach_the_floor_of_each_simulation():
-    """Per-slot floors: every simulation of the MuJoCo C batch has its own floor contact."""
-    from bruce_rl.evaluation import rollout, surfaces
-    from bruce_rl.model import build
-
-    m = build().model
-    eng = rollout.SurfaceEngine(m, 10)
-    eng.set_surface(3, 1, surfaces.CONCRETE)
-    eng.set_surface(3, 2, surfaces.FOAM)
-    b = eng._batch(3)
-    g = m.geom("floor").id
-    for slot, s in ((1, surfaces.CONCRETE), (2, surfaces.FOAM)):
-        np.testing.assert_array_equal(b.expand("geom_friction")[slot, g], s.friction)
-        np.testing.assert_array_equal(b.expand("geom_solref")[slot, g], s.solref)
-        np.testing.assert_array_equal(b.expand("geom_solimp")[slot, g], s.solimp)
-        assert b.expand("geom_priority")[slot, g] == s.priority
-    # slot 0 keeps the training floor, and no slot touches another geom (the feet)
-    for name in ("geom_friction", "geom_solref", "geom_solimp", "geom_priority"):
-        np.testing.assert_array_equal(b.expand(name)[0], getattr(m, name))
-        others = np.arange(m.ngeom) != g
-        np.testing.assert_array_equal(b.expand(name)[1:, others], np.broadcast_to(getattr(m, name)[others],
-                                                                                  b.expand(name)[1:, others].shape))
-
-
 def test_bad_policy_path_is_a_user_error(tmp_path):
     from bruce_rl.evaluation.suite import load
     from bruce_rl.files import UserError

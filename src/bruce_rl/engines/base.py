@@ -140,22 +140,32 @@ class PhysicsState:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ModelFields:
-    """Per-environment model parameters (domain randomisation): replace the model's values."""
+    """Per-environment model parameters (domain randomisation, evaluation surfaces): replace the
+    model's values. Every field but ``kp`` is the ``MjModel`` field of its name."""
 
     body_mass: jax.Array       # [nbody]
     body_ipos: jax.Array       # [nbody, 3]
     body_pos: jax.Array        # [nbody, 3] (moves the terrain: geoms of static bodies ignore geom_pos)
     kp: jax.Array              # [nu] position-servo gain (gainprm[0] = kp, biasprm[1] = -kp)
     geom_pos: jax.Array        # [ngeom, 3]
+    geom_friction: jax.Array   # [ngeom, 3] sliding, torsional, rolling (a contact takes the max of its two geoms)
+    geom_solref: jax.Array     # [ngeom, 2] contact stiffness (a contact mixes its two geoms')
+    geom_solimp: jax.Array     # [ngeom, 5] contact impedance (mixed likewise)
     eq_solref: jax.Array       # [neq, 2] constraint stiffness (time constant, damping ratio)
     eq_solimp: jax.Array       # [neq, 5] constraint impedance: the backlash deadband
 
     @classmethod
     def nominal(cls, model: mujoco.MjModel) -> "ModelFields":
         f = jnp.float32
-        return cls(jnp.asarray(model.body_mass, f), jnp.asarray(model.body_ipos, f), jnp.asarray(model.body_pos, f),
-                   jnp.asarray(model.actuator_gainprm[:, 0], f), jnp.asarray(model.geom_pos, f),
-                   jnp.asarray(model.eq_solref, f), jnp.asarray(model.eq_solimp, f))
+        return cls(**{name: jnp.asarray(_model_value(model, name), f) for name in MODEL_FIELDS})
+
+
+#: ``ModelFields``' names, in order (the MuJoCo C callback passes them positionally).
+MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(ModelFields))
+
+
+def _model_value(model: mujoco.MjModel, name: str) -> np.ndarray:
+    return model.actuator_gainprm[:, 0] if name == "kp" else getattr(model, name)
 
 
 class Engine(Protocol):
@@ -180,8 +190,7 @@ class MujocoEngine:
     so the callback is a pure function of its inputs. One batch is kept per batch size (the
     first call with a new size creates it). The model fields of ``ModelFields`` are inputs too: a
     call without them (``init``, ``step(..., fields=None)``) runs the nominal model, whose values
-    are written back into a batch that a call with fields changed. Per-simulation fields outside
-    ``ModelFields`` that a subclass sets on the batch (the evaluation's floor surfaces) stay.
+    are written back into a batch that a call with fields changed.
 
     The sensors are those ``mj_step`` leaves: of the state at the start of the control step's last
     substep (2 ms before its end), as on MJX. They are computed in that substep only: the other
@@ -213,29 +222,23 @@ class MujocoEngine:
         return self._batches[n]
 
     def _write_fields(self, sims, n: int, fields) -> None:
-        """Per-simulation model fields (``ModelFields`` order) into the batch of size ``n``; the
+        """Per-simulation model fields (``MODEL_FIELDS`` order) into the batch of size ``n``; the
         nominal model's where ``fields`` is empty (only if a call with fields changed them)."""
         m = self.model
         if fields:
-            mass, ipos, bpos, kp, gpos, solref, solimp = fields
-            bias = -kp
+            values = dict(zip(MODEL_FIELDS, fields))
             self._randomized.add(n)
         elif n in self._randomized:
-            mass, ipos, bpos, kp, gpos, solref, solimp, bias = (
-                m.body_mass, m.body_ipos, m.body_pos, m.actuator_gainprm[:, 0], m.geom_pos, m.eq_solref, m.eq_solimp,
-                m.actuator_biasprm[:, 1])
+            values = {name: _model_value(m, name) for name in MODEL_FIELDS}
             self._randomized.discard(n)
         else:
             return
-        sims.expand("body_mass")[:] = mass
-        sims.expand("body_ipos")[:] = ipos
-        sims.expand("body_pos")[:] = bpos
-        sims.expand("actuator_gainprm")[:, :, 0] = kp
-        sims.expand("actuator_biasprm")[:, :, 1] = bias
-        sims.expand("geom_pos")[:] = gpos
-        if m.neq:
-            sims.expand("eq_solref")[:] = solref
-            sims.expand("eq_solimp")[:] = solimp
+        for name, value in values.items():
+            if name == "kp":
+                sims.expand("actuator_gainprm")[:, :, 0] = value
+                sims.expand("actuator_biasprm")[:, :, 1] = -value
+            elif getattr(m, name).size:          # no equality rows on the serial model
+                sims.expand(name)[:] = value
 
     def _shapes(self, lead: tuple[int, ...]):
         m = self.model
@@ -294,8 +297,7 @@ class MujocoEngine:
 
     def _call(self, qpos, qvel, act, warm, time, ctrl, nstep: int, fields: ModelFields | None = None):
         shapes = self._shapes(tuple(qpos.shape[:-1]))
-        extra = () if fields is None else (fields.body_mass, fields.body_ipos, fields.body_pos, fields.kp, fields.geom_pos,
-                                           fields.eq_solref, fields.eq_solimp)
+        extra = () if fields is None else tuple(getattr(fields, name) for name in MODEL_FIELDS)
         out = jax.pure_callback(lambda *a: self._run(*a, nstep=nstep), shapes, qpos, qvel, act, warm, time, ctrl,
                                 *extra, vmap_method="broadcast_all")
         return PhysicsState(*out)
@@ -361,9 +363,7 @@ class MjxEngine:
     def _step(self, nworld: int, state: PhysicsState, ctrl, fields: ModelFields | None) -> PhysicsState:
         mx = self.mx
         if fields is not None:
-            mx = mx.replace(body_mass=fields.body_mass, body_ipos=fields.body_ipos, body_pos=fields.body_pos,
-                            geom_pos=fields.geom_pos,
-                            eq_solref=fields.eq_solref, eq_solimp=fields.eq_solimp,
+            mx = mx.replace(**{name: getattr(fields, name) for name in MODEL_FIELDS if name != "kp"},
                             actuator_gainprm=mx.actuator_gainprm.at[:, 0].set(fields.kp),
                             actuator_biasprm=mx.actuator_biasprm.at[:, 1].set(-fields.kp))
         d = self._data(state, ctrl, nworld)

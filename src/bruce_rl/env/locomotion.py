@@ -62,6 +62,13 @@ class Randomized:
     timeconst_scale: jax.Array   # solref time-constant scale
     terrain_pos: jax.Array       # [3] position of the height field's body (rough terrain only)
     imu_offset: jax.Array        # [3] IMU displacement from the base site, m
+    # The floor under the feet (evaluation surfaces; training keeps the model's floor): where
+    # ``floor_custom``, the floor and the feet geoms take these contact parameters, so the
+    # foot-floor contact has exactly them (MuJoCo takes the max of two frictions and mixes the rest).
+    floor_friction: jax.Array    # [3] sliding, torsional, rolling
+    floor_solref: jax.Array      # [2]
+    floor_solimp: jax.Array      # [5]
+    floor_custom: jax.Array      # bool
 
 
 @jax.tree_util.register_dataclass
@@ -125,6 +132,7 @@ class LocomotionEnv:
         self.base_qadr, self.base_dadr = int(free.qposadr[0]), int(free.dofadr[0])
         self.base_com0 = jnp.asarray(m.body_ipos[self.base_id], jnp.float32)
         self.foot_geoms = [m.geom(f"foot_{s}").id for s in "rl"]
+        self.floor_geom = m.geom("floor").id
         self.foot_pos0 = jnp.asarray(m.geom_pos[self.foot_geoms], jnp.float32)
         self.fields0 = ModelFields.nominal(m)
         self._backlash_table(bm)
@@ -191,7 +199,8 @@ class LocomotionEnv:
         self.solimp_table = jnp.asarray(_solimp_table(bm.options, bm.params, float(lo), float(hi), n), jnp.float32)
 
     # ------------------------------------------------------------------ sensors
-    def _read(self, sensordata, name):
+    def sensor(self, sensordata, name: str):
+        """The reading of the model's sensor ``name`` in one simulation's ``sensordata``."""
         adr, dim = self._sens[name]
         return sensordata[adr:adr + dim]
 
@@ -205,7 +214,8 @@ class LocomotionEnv:
         return jnp.stack([sensordata[a] for a, _ in self._act_frc])
 
     # ------------------------------------------------------------------ randomisation
-    def _randomize(self, key) -> Randomized:
+    def randomize(self, key) -> Randomized:
+        """A robot drawn from the configured randomisation (``config.Randomization``)."""
         r, lat, dist = self.cfg.randomization, self.cfg.latency, self.cfg.disturbances
         k = jax.random.split(key, 11)
         scale = jax.random.uniform(k[0], self.body_mass0.shape, minval=r.mass_scale[0], maxval=r.mass_scale[1])
@@ -230,7 +240,32 @@ class LocomotionEnv:
             terrain = jnp.concatenate([shift, (height - top)[None]])
         return Randomized(self.body_mass0 * scale, jnp.maximum(kp, 1.0), com, feet, delay, tilt, solref,
                           self.solimp_table[row], jnp.asarray(self.backlash_grid, jnp.float32)[row], tc, terrain,
-                          imu_offset)
+                          imu_offset, *self._model_floor())
+
+    def _model_floor(self):
+        """The model's own floor contact parameters (not applied: ``floor_custom`` false)."""
+        g = self.floor_geom
+        f = self.fields0
+        return f.geom_friction[g], f.geom_solref[g], f.geom_solimp[g], jnp.zeros((), bool)
+
+    def nominal_randomization(self) -> Randomized:
+        """The nominal robot: the model as built (its backlash, masses, gains), no IMU tilt or
+        displacement, the model's floor, and an action delay of one control step (20 ms, the middle
+        of training's Uniform{0,1,2}; ASSUMED for the hardware)."""
+        delay = min(1, self.cfg.latency.max_action_delay_steps)
+        backlash = self.bm.options.backlash_deg
+        f = self.fields0
+        return Randomized(self.body_mass0, self.kp0, self.base_com0, self.foot_pos0, jnp.asarray(delay, jnp.int32),
+                          jnp.zeros(3), f.eq_solref, f.eq_solimp,
+                          jnp.asarray(float(np.mean(list(backlash.values()))) if backlash else 0.0, jnp.float32),
+                          jnp.asarray(1.0), self.terrain_pos0, jnp.zeros(3), *self._model_floor())
+
+    @staticmethod
+    def with_floor(rnd: Randomized, friction, solref, solimp) -> Randomized:
+        """``rnd`` on another floor: the foot-floor contact gets these parameters."""
+        f32 = jnp.float32
+        return dataclasses.replace(rnd, floor_friction=jnp.asarray(friction, f32), floor_solref=jnp.asarray(solref, f32),
+                                   floor_solimp=jnp.asarray(solimp, f32), floor_custom=jnp.ones((), bool))
 
     def _sample_command(self, key):
         c = self.cfg.commands
@@ -248,11 +283,11 @@ class LocomotionEnv:
         (site frame) from the site: ``a_r = a + alpha x r + omega x (omega x r)`` (rigid body),
         which reaches the policy through the filter's gravity (``imu_estimate``).
         """
-        site_quat = self._read(sensordata, "imu_quat")
-        omega = self._read(sensordata, "imu_gyro")                                   # site frame
-        alpha = _quat_rotate(_quat_conj(site_quat), self._read(sensordata, "imu_angacc"))  # world -> site
+        site_quat = self.sensor(sensordata, "imu_quat")
+        omega = self.sensor(sensordata, "imu_gyro")                                   # site frame
+        alpha = _quat_rotate(_quat_conj(site_quat), self.sensor(sensordata, "imu_angacc"))  # world -> site
         r = rnd.imu_offset
-        acc = self._read(sensordata, "imu_acc") + jnp.cross(alpha, r) + jnp.cross(omega, jnp.cross(omega, r))
+        acc = self.sensor(sensordata, "imu_acc") + jnp.cross(alpha, r) + jnp.cross(omega, jnp.cross(omega, r))
         tilt = _rotvec_to_quat(rnd.imu_tilt)
         quat = _quat_mul(site_quat, tilt)
         to_imu = _quat_conj(tilt)
@@ -313,16 +348,16 @@ class LocomotionEnv:
     def balance_state(self, sensordata):
         """``(com_xy, com_vel_xy, com_height, support_xy)``: the whole robot's CoM and its velocity
         (world frame), the CoM's height above the feet and the midpoint of the feet, from sensors."""
-        com = self._read(sensordata, "com_pos")
-        feet = jnp.stack([self._read(sensordata, f"foot_pos_{s}") for s in "rl"])
-        return com[:2], self._read(sensordata, "com_linvel")[:2], com[2] - jnp.mean(feet[:, 2]), jnp.mean(feet[:, :2], axis=0)
+        com = self.sensor(sensordata, "com_pos")
+        feet = jnp.stack([self.sensor(sensordata, f"foot_pos_{s}") for s in "rl"])
+        return com[:2], self.sensor(sensordata, "com_linvel")[:2], com[2] - jnp.mean(feet[:, 2]), jnp.mean(feet[:, :2], axis=0)
 
     def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action):
         """The critic's observation: ground truth the policy cannot see (asymmetric actor-critic)."""
-        foot_z = jnp.stack([self._read(sd, f"foot_pos_{s}")[2] for s in "rl"])
+        foot_z = jnp.stack([self.sensor(sd, f"foot_pos_{s}")[2] for s in "rl"])
         return jnp.concatenate([
-            self._read(sd, "imu_linvel"), self._read(sd, "imu_gyro"),
-            observation.projected_gravity(self._read(sd, "imu_quat")), self._read(sd, "base_pos")[2:3],
+            self.sensor(sd, "imu_linvel"), self.sensor(sd, "imu_gyro"),
+            observation.projected_gravity(self.sensor(sd, "imu_quat")), self.sensor(sd, "base_pos")[2:3],
             self._motor_positions(sd) - self.q_nom, self._motor_velocities(sd), 0.1 * self._motor_forces(sd),
             contact, foot_z, jnp.sin(phase), jnp.cos(phase), command, last_action,
             rnd.body_mass[self.base_id][None] / self.body_mass0[self.base_id], rnd.kp / self.kp0 - 1.0,
@@ -332,9 +367,16 @@ class LocomotionEnv:
 
     # ------------------------------------------------------------------ reset
     def reset(self, key) -> EnvState:
+        """A new episode: the randomisation and the command drawn from ``key``."""
+        k_rnd, k_cmd, k_start = jax.random.split(key, 3)
+        return self.start(k_start, self.randomize(k_rnd), self._sample_command(k_cmd))
+
+    def start(self, key, rnd: Randomized, command) -> EnvState:
+        """A new episode of the robot ``rnd`` (``nominal_randomization``, ``with_floor``, or
+        drawn) under ``command`` [vx, vy, yaw rate]: at rest in the standing keyframe, its
+        observation, history, filters and privileged observation built from them."""
         cfg = self.cfg
-        k_rnd, k_cmd, k_obs, k_next = jax.random.split(key, 4)
-        rnd = self._randomize(k_rnd)
+        k_obs, k_next = jax.random.split(key)
         m = self.model
         qpos, sensordata = self.qpos0, self.sensordata0
         if self.rough:
@@ -346,7 +388,7 @@ class LocomotionEnv:
             qpos, sensordata = qpos.at[self.base_qadr + 2].add(lift), sensordata.at[adr].add(lift)
         physics = PhysicsState(qpos, jnp.zeros(m.nv), jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
                                sensordata, jnp.zeros((), bool))
-        command = self._sample_command(k_cmd)
+        command = jnp.asarray(command, jnp.float32)
         zeros = jnp.zeros(self.nu)
         phase, contact = jnp.array([0.0, jnp.pi]), jnp.ones(2)
         frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs, phase)
@@ -385,10 +427,18 @@ class LocomotionEnv:
 
     def _fields(self, rnd: Randomized) -> ModelFields:
         nominal = self.fields0
-        geom_pos = nominal.geom_pos.at[jnp.asarray(self.foot_geoms)].set(rnd.foot_pos)
+        feet = jnp.asarray(self.foot_geoms)
+        geom_pos = nominal.geom_pos.at[feet].set(rnd.foot_pos)
         body_pos = nominal.body_pos.at[self.terrain_body].set(rnd.terrain_pos) if self.rough else nominal.body_pos
+        contact = jnp.asarray([self.floor_geom, *self.foot_geoms])
+
+        def floor(field, value):
+            return jnp.where(rnd.floor_custom, field.at[contact].set(value), field)
+
         return ModelFields(rnd.body_mass, nominal.body_ipos.at[self.base_id].set(rnd.base_com), body_pos, rnd.kp,
-                           geom_pos, rnd.eq_solref, rnd.eq_solimp)
+                           geom_pos, floor(nominal.geom_friction, rnd.floor_friction),
+                           floor(nominal.geom_solref, rnd.floor_solref), floor(nominal.geom_solimp, rnd.floor_solimp),
+                           rnd.eq_solref, rnd.eq_solimp)
 
     def step(self, state: EnvState, action) -> EnvState:
         cfg = self.cfg
@@ -414,14 +464,14 @@ class LocomotionEnv:
         history = observation.push_history(state.history, frame)
 
         # rewards
-        v_local = self._read(sd, "imu_linvel")
-        omega = self._read(sd, "imu_gyro")
-        gravity = observation.projected_gravity(self._read(sd, "imu_quat"))
-        contact = jnp.stack([self._read(sd, f"foot_touch_{s}")[0] > 1.0 for s in "rl"]).astype(jnp.float32)
+        v_local = self.sensor(sd, "imu_linvel")
+        omega = self.sensor(sd, "imu_gyro")
+        gravity = observation.projected_gravity(self.sensor(sd, "imu_quat"))
+        contact = jnp.stack([self.sensor(sd, f"foot_touch_{s}")[0] > 1.0 for s in "rl"]).astype(jnp.float32)
         first_contact = contact * (1.0 - state.contact)
         air_time = state.air_time + cfg.control_dt_s
-        foot_z = jnp.stack([self._read(sd, f"foot_pos_{s}")[2] for s in "rl"])
-        base_z = self._read(sd, "base_pos")[2]
+        foot_z = jnp.stack([self.sensor(sd, f"foot_pos_{s}")[2] for s in "rl"])
+        base_z = self.sensor(sd, "base_pos")[2]
         fell = (base_z < cfg.min_base_height_m) | (gravity[2] > -jnp.cos(cfg.max_tilt_rad))
         step_count = state.step + 1
         timeout = step_count >= cfg.episode_steps
@@ -437,8 +487,8 @@ class LocomotionEnv:
             "action_magnitude": rewards.action_magnitude(action),
             "feet_air_time": rewards.feet_air_time(air_time, first_contact, state.command, shape.air_time_threshold_s,
                                                    shape.cmd_epsilon),
-            "foot_slip": rewards.foot_slip(jnp.stack([self._read(sd, f"foot_linvel_{s}") for s in "rl"]),
-                                           jnp.stack([self._read(sd, f"foot_angvel_{s}") for s in "rl"]), contact),
+            "foot_slip": rewards.foot_slip(jnp.stack([self.sensor(sd, f"foot_linvel_{s}") for s in "rl"]),
+                                           jnp.stack([self.sensor(sd, f"foot_angvel_{s}") for s in "rl"]), contact),
             "feet_phase": rewards.feet_phase(foot_z, rewards.phase_swing_height(phase, shape.swing_height_m),
                                              state.command, shape.feet_phase_sigma, shape.cmd_epsilon),
             "stand_still": rewards.stand_still(self._motor_positions(sd), self.q_nom, state.command, shape.cmd_epsilon),

@@ -7,9 +7,10 @@ the batched step (~20 s here) however many scenarios it holds. Per job, on top o
 
 * the command is written into ``EnvState.command`` before every step (the env would resample it);
 * pushes are added to the free joint's linear velocity after the step that ends at their time;
-* the floor's contact parameters are per slot, written into the MuJoCo C batch's per-simulation
-  model fields (``SurfaceEngine``; ``ModelFields`` has no geom friction);
-* nominal jobs replace the episode's randomisation with the nominal robot (``nominal_randomized``).
+* the floor's contact parameters are per slot, part of the slot's robot
+  (``LocomotionEnv.with_floor``), so surfaces run on every engine;
+* nominal jobs start the nominal robot (``LocomotionEnv.nominal_randomization``), randomised
+  ones a drawn robot, each through ``LocomotionEnv.start``.
 
 The env is built with its kicks off (the randomised robustness jobs get the stage's kicks as
 explicit pushes, ``scenarios.training_kicks``) and an episode longer than any job (no timeout).
@@ -30,11 +31,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from bruce_rl.files import UserError
-from bruce_rl.engines.base import MujocoEngine
 from bruce_rl.env import observation
 from bruce_rl.env.config import EnvConfig
-from bruce_rl.env.locomotion import LocomotionEnv, Randomized
+from bruce_rl.env.locomotion import LocomotionEnv
 from bruce_rl.evaluation import metrics
 from bruce_rl.evaluation import surfaces as surf
 from bruce_rl.evaluation.scenarios import Job
@@ -43,6 +42,20 @@ from bruce_rl.evaluation.scenarios import Job
 def say(message: str) -> None:
     """Progress to the screen, flushed (the output is often a log file)."""
     print(message, flush=True)
+
+
+#: A slot's floor as one row: friction [3], solref [2], solimp [5]; NaN friction = the model's own.
+FLOOR_SIZE = 10
+
+
+def floor_row(surface: surf.Surface) -> np.ndarray:
+    if surface.name == surf.TRAINING.name:
+        return np.full(FLOOR_SIZE, np.nan, np.float32)
+    return np.asarray([*surface.friction, *surface.solref, *surface.solimp], np.float32)
+
+
+def floor_is_custom(row):
+    return ~jnp.isnan(row[0])
 
 
 @dataclasses.dataclass
@@ -75,48 +88,11 @@ class Trajectory:
         return self.qpos[:, self.base_qadr + 3:self.base_qadr + 7]
 
 
-class SurfaceEngine(MujocoEngine):
-    """MuJoCo C with per-simulation floor contact parameters (friction, solref, solimp, priority)."""
-
-    def set_surface(self, nsim: int, row: int, surface: surf.Surface) -> None:
-        b = self._batch(nsim)
-        g = surf.floor_id(self.model)
-        b.expand("geom_friction")[row, g] = surface.friction
-        b.expand("geom_solref")[row, g] = surface.solref
-        b.expand("geom_solimp")[row, g] = surface.solimp
-        b.expand("geom_priority")[row, g] = surface.priority
-
-
 def eval_config(cfg: EnvConfig, longest_steps: int) -> EnvConfig:
     """The policy's config for evaluation: what reaches the observation (history, scales, filters,
     noise, latency) unchanged; kicks off (jobs push explicitly), flat floor, no timeout."""
     return dataclasses.replace(cfg, terrain="flat", episode_steps=longest_steps + 10,
                                disturbances=dataclasses.replace(cfg.disturbances, kicks=False, small_kicks=False))
-
-
-def nominal_randomized(env: LocomotionEnv, like: Randomized) -> Randomized:
-    """The nominal robot: the model as built, no IMU tilt or displacement, an action delay of one
-    control step (20 ms, the middle of training's Uniform{0,1,2}; ASSUMED for the hardware)."""
-    delay = min(1, env.cfg.latency.max_action_delay_steps)
-    backlash = env.bm.options.backlash_deg
-    return Randomized(env.body_mass0, env.kp0, env.base_com0, env.foot_pos0,
-                      jnp.asarray(delay, like.action_delay.dtype), jnp.zeros(3), env.fields0.eq_solref,
-                      env.fields0.eq_solimp, jnp.asarray(float(np.mean(list(backlash.values()))) if backlash else 0.0),
-                      jnp.asarray(1.0), env.terrain_pos0, jnp.zeros(3))
-
-
-def _restart_one(env: LocomotionEnv, state, rnd: Randomized, command, key):
-    """``state`` (fresh from ``env.reset``) with randomisation ``rnd`` and ``command``: the reset's
-    observation, history, filter state and privileged observation rebuilt from them (as
-    ``LocomotionEnv.reset`` builds them; flat floor, at rest in the keyframe)."""
-    zeros = jnp.zeros(env.nu)
-    sd = state.physics.sensordata
-    frame = env._frame(sd, rnd, command, zeros, key, state.phase)
-    history = jnp.broadcast_to(frame, (env.cfg.history, env.layout.size))
-    return dataclasses.replace(
-        state, randomized=rnd, command=command, obs=history.reshape(-1), history=history, last_frame=frame,
-        obs_filter=env.obs_lpf.init(frame),
-        privileged=env._privileged(sd, rnd, command, state.phase, state.contact, zeros))
 
 
 class Runner:
@@ -125,10 +101,9 @@ class Runner:
     def __init__(self, env: LocomotionEnv, policy: Callable | None, nslots: int):
         self.env, self.n = env, nslots
         self.dt = env.cfg.control_dt_s
-        sens = env._sens
-        touch = [sens[f"foot_touch_{s}"][0] for s in "rl"]
-        lv = sens["base_linvel"][0]
         dadr = env.base_dadr
+        touch = jax.vmap(lambda sd: jnp.concatenate([env.sensor(sd, f"foot_touch_{s}") for s in "rl"]))
+        base_linvel = jax.vmap(lambda sd: env.sensor(sd, "base_linvel"))
         act = policy if policy is not None else (lambda obs: jnp.zeros((obs.shape[0], env.action_size)))
 
         def step(state, command, dv):
@@ -136,31 +111,30 @@ class Runner:
             state = jax.vmap(env.step)(state, act(state.obs))
             qvel = state.physics.qvel.at[:, dadr:dadr + 2].add(dv)
             state = dataclasses.replace(state, physics=dataclasses.replace(state.physics, qvel=qvel))
-            contact = state.physics.sensordata[:, jnp.asarray(touch)] > metrics.CONTACT_N
-            sensor_vel = state.physics.sensordata[:, lv:lv + 3]
+            contact = touch(state.physics.sensordata) > metrics.CONTACT_N
+            sensor_vel = base_linvel(state.physics.sensordata)
             return state, (state.physics.qpos, qvel[:, dadr:dadr + 6], contact, sensor_vel, state.metrics["fell"] > 0)
 
-        def restart(state, mask, keys, nominal, command):
-            fresh = jax.vmap(env.reset)(keys)
-            nom = nominal_randomized(env, jax.tree_util.tree_map(lambda x: x[0], fresh.randomized))
-            rnd = jax.tree_util.tree_map(
-                lambda r, n: jnp.where(nominal.reshape((-1,) + (1,) * (r.ndim - 1)), n[None], r), fresh.randomized, nom)
-            obs_keys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
-            fresh = jax.vmap(lambda s, r, c, k: _restart_one(env, s, r, c, k))(fresh, rnd, command, obs_keys)
+        def begin_one(key, nominal, floor, command):
+            k_rnd, k_start = jax.random.split(key)
+            drawn = env.randomize(k_rnd)
+            rnd = jax.tree_util.tree_map(lambda n, r: jnp.where(nominal, n, r), env.nominal_randomization(), drawn)
+            custom = env.with_floor(rnd, floor[:3], floor[3:5], floor[5:])
+            rnd = jax.tree_util.tree_map(lambda c, r: jnp.where(floor_is_custom(floor), c, r), custom, rnd)
+            return env.start(k_start, rnd, command)
+
+        def restart(state, mask, keys, nominal, floors, command):
+            fresh = jax.vmap(begin_one)(keys, nominal, floors, command)
             return jax.tree_util.tree_map(
                 lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
 
         self._step, self._restart = jax.jit(step), jax.jit(restart)
         self._reset = jax.jit(jax.vmap(env.reset))
-        self.touch0 = np.asarray(env.sensordata0)[touch] > metrics.CONTACT_N
+        self.touch0 = np.asarray(touch(env.sensordata0[None]))[0] > metrics.CONTACT_N
 
     def run(self, jobs: list[Job], progress: Callable[[str], None] | None = None) -> list[Trajectory]:
         env, n, dt = self.env, self.n, self.dt
         progress = progress or say
-        surface_engine = isinstance(env.engine, SurfaceEngine)
-        for j in jobs:
-            if j.surface.name != "training" and not surface_engine:
-                raise UserError(f"job {j.label}: surfaces other than the training floor need the MuJoCo C engine")
         # Longest job first onto the least loaded slot (LPT): the suite lasts about its longest job.
         queues: list[list[int]] = [[] for _ in range(n)]
         load = np.zeros(n)
@@ -175,6 +149,7 @@ class Runner:
         bufs: dict[int, dict] = {}
         state = self._reset(jax.random.split(jax.random.PRNGKey(0), n))
         command = np.zeros((n, 3), np.float32)
+        floors = np.zeros((n, FLOOR_SIZE), np.float32)
 
         def begin(slots, g):
             nonlocal state
@@ -191,14 +166,13 @@ class Runner:
                 keys[s] = np.asarray(jax.random.PRNGKey(j.seed))
                 nominal[s] = not j.randomized
                 command[s] = j.command
-                if surface_engine:
-                    env.engine.set_surface(n, s, j.surface)
+                floors[s] = floor_row(j.surface)
                 T = j.steps(dt) + 1
                 bufs[i] = {"qpos": np.zeros((T, env.model.nq), np.float32), "vel": np.zeros((T, 6), np.float32),
                            "contact": np.zeros((T, 2), bool), "sensor_vel": np.zeros((T, 3), np.float32), "k": 1, "fell": None, "push": j.push_steps(dt)}
             if mask.any():
                 state = self._restart(state, jnp.asarray(mask), jnp.asarray(keys), jnp.asarray(nominal),
-                                      jnp.asarray(command))
+                                      jnp.asarray(floors), jnp.asarray(command))
                 q = np.asarray(state.physics.qpos)
                 for s in np.flatnonzero(mask):
                     b = bufs[current[s]]
@@ -260,11 +234,7 @@ def run_policy(env: LocomotionEnv, policy: Callable | None, jobs: list[Job], max
 
 
 def make_env(bm, cfg: EnvConfig, engine: str) -> LocomotionEnv:
-    env = LocomotionEnv(bm, cfg, engine=engine)
-    if engine == "mujoco":
-        # the same MuJoCo C engine with per-slot floors (replaced before anything is traced)
-        env.engine = SurfaceEngine(env.model, cfg.substeps)
-    return env
+    return LocomotionEnv(bm, cfg, engine=engine)
 
 
 # ---------------------------------------------------------------------- model-based baseline
@@ -272,7 +242,7 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
     """The model-based baseline (``bruce_rl.control``) through the same jobs, one at a time, each
     capped at ``max_s``. Randomised jobs are skipped (the controller has no randomisation path)."""
     from bruce_rl.control.controller import Controller, ControllerConfig
-    from bruce_rl.control.sim import make_sim
+    from bruce_rl.control.closed_loop import make_sim
 
     progress = progress or say
     nominal, _ = make_sim()

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bruce_rl.evaluation import metrics, plots, scenarios
+from bruce_rl.evaluation import figures, metrics, scenarios
 from bruce_rl.evaluation import surfaces as surf
 from bruce_rl.files import UserError, atomic_write
 
@@ -35,8 +35,7 @@ PAPER = {
 
 def load(policy: str):
     """``(batched policy fn or None, EnvConfig, meta)`` of ``zero`` or a policy folder."""
-    from bruce_rl.env.config import EnvConfig, stage
-    from bruce_rl.training.config import from_dict
+    from bruce_rl.env.config import stage
 
     if policy == "zero":
         return None, stage("stand"), {"stage": "stand", "policy": "zero"}
@@ -44,11 +43,10 @@ def load(policy: str):
     if not (path / "policy.json").is_file():
         raise UserError(f"--policy {policy}: no policy.json there. Give a policy folder (e.g. runs/NAME/stand/policy, "
                         f"written at the end of a training stage) or 'zero'")
-    from bruce_rl.training.checkpoint import load_policy
-    from bruce_rl.training.ppo import deterministic_policy
+    from bruce_rl.policy import load as load_trained
 
-    network, params, meta = load_policy(path)
-    return deterministic_policy(network, params), from_dict(EnvConfig, meta["env"]), meta
+    trained = load_trained(path)
+    return trained.act, trained.env_config, trained.meta
 
 
 # ---------------------------------------------------------------------- summaries
@@ -280,24 +278,24 @@ def _figures(trajs, s, out: Path, results: dict) -> list[str]:
     files = []
     for p in s.pushes:
         if f"push/{p.name}" in lab:
-            files.append(plots.push_velocity(lab[f"push/{p.name}"], f"Push {p.name}: {p.velocity_mps} m/s at "
+            files.append(figures.push_velocity(lab[f"push/{p.name}"], f"Push {p.name}: {p.velocity_mps} m/s at "
                                              f"{p.time_s} s ({trajs[0].engine})", out / f"push_{p.name}.png").name)
     by_surface = {n: lab[f"surfaces/{n}"] for n in s.surfaces.surfaces if f"surfaces/{n}" in lab}
     if by_surface:
-        files.append(plots.surfaces(by_surface, out / "surfaces.png").name)
+        files.append(figures.surfaces(by_surface, out / "surfaces.png").name)
     if "one_leg" in lab:
-        files.append(plots.contacts(lab["one_leg"][0], "One-leg balance after a sideways push: foot contacts",
+        files.append(figures.contacts(lab["one_leg"][0], "One-leg balance after a sideways push: foot contacts",
                                     out / "one_leg.png").name)
     if "walking" in lab:
-        files.append(plots.walking(lab["walking"][0], out / "walking.png").name)
+        files.append(figures.walking(lab["walking"][0], out / "walking.png").name)
     if "sweep" in results["scenarios"]:
-        files.append(plots.sweep(results["scenarios"]["sweep"]["commands"], out / "sweep.png").name)
+        files.append(figures.sweep(results["scenarios"]["sweep"]["commands"], out / "sweep.png").name)
     return files
 
 
 def _videos(trajs, model, out: Path, progress, max_s: float = 10.0) -> list[str]:
     """MP4 of the runs marked ``video``, their first ``max_s`` (software rendering: ~25 frames/s here)."""
-    from bruce_rl.env.play import write_video
+    from bruce_rl.render import write_video
 
     files = []
     for tr in trajs:
@@ -312,12 +310,14 @@ def _videos(trajs, model, out: Path, progress, max_s: float = 10.0) -> list[str]
     return files
 
 
-def evaluate(policy: str = "zero", engine: str = "mujoco", suite_name: str = "quick", episodes: int | None = None,
+def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | scenarios.Suite = "quick",
+             episodes: int | None = None,
              out: str | Path = "eval", controller: str = "rl", engine_gap_engine: str | None = None,
              only: tuple[str, ...] = scenarios.SCENARIOS, videos: bool = True,
              progress: Callable[[str], None] | None = None, trajectories: list | None = None) -> dict:
-    """Run suite ``suite_name`` and write everything into ``out``; return the results dict
-    (``trajectories``: a list that receives every run's ``rollout.Trajectory``)."""
+    """Run suite ``suite_name`` (a name, or a ``scenarios.Suite`` as it stands: ``episodes`` is then
+    ignored) and write everything into ``out``; return the results dict (``trajectories``: a list
+    that receives every run's ``rollout.Trajectory``)."""
     import platform
 
     from bruce_rl.evaluation import rollout
@@ -327,7 +327,7 @@ def evaluate(policy: str = "zero", engine: str = "mujoco", suite_name: str = "qu
     t0 = time.time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    s = scenarios.suite(suite_name, episodes)
+    s = suite_name if isinstance(suite_name, scenarios.Suite) else scenarios.suite(suite_name, episodes)
     if not videos:
         s = dataclasses.replace(s, videos=False)
     if controller not in ("rl", "mpc"):
@@ -340,15 +340,8 @@ def evaluate(policy: str = "zero", engine: str = "mujoco", suite_name: str = "qu
     dt = cfg.control_dt_s
     notes = []
     job_list = scenarios.jobs(s, cfg.commands.vx_mps[1], cfg.disturbances, dt, only)
-    if engine != "mujoco" and controller == "rl":
-        skipped = [j for j in job_list if j.surface.name != "training"]
-        if skipped:
-            notes.append(f"{len(skipped)} runs on other surfaces skipped on {engine}: per-run floor contact parameters "
-                         f"are set in the MuJoCo C batch only")
-        job_list = [j for j in job_list if j.surface.name == "training"]
     if not job_list:
-        raise UserError(f"nothing to run: --only {','.join(only)} on engine {engine} leaves no runs (surfaces run on "
-                        f"mujoco only)")
+        raise UserError(f"nothing to run: --only {','.join(only)} leaves no runs in suite {s.name}")
     longest = max(j.steps(dt) for j in job_list)
     bm = build()
     progress(f"[eval] {controller} {policy} (stage {meta.get('stage')}), suite {s.name}, {s.episodes} episode(s), "

@@ -5,17 +5,19 @@ The paper gives no contact parameters, so every value here is ASSUMED, chosen fr
 surface does to a small rubber-soled foot, in MuJoCo's terms:
 
 * ``friction`` = (sliding, torsional, rolling). MuJoCo combines two geoms' frictions with max()
-  unless one geom has a higher ``priority``; BRUCE's soles have sliding friction 1.0, so a floor
-  of 0.4 would change nothing. A surface therefore sets ``priority = 1`` on the floor, and its
-  friction, solref and solimp alone define the foot-floor contact.
+  and mixes their solref and solimp; BRUCE's soles have sliding friction 1.0, so a floor of 0.4
+  alone would change nothing. A surface therefore sets its friction, solref and solimp on the
+  floor *and* the feet, so the foot-floor contact has exactly them, on every engine (MJX's geom
+  priority is static, the same for all simulations of a batch).
 * ``solref`` = (time constant s, damping ratio): the contact's spring-damper. A larger time
   constant is a softer floor; a damping ratio above 1 absorbs the impact (no rebound), below 1
   lets the foot bounce. MuJoCo needs the time constant >= 2 physics steps (4 ms at 2 ms).
 * ``solimp`` = (d0, dwidth, width m, midpoint, power): impedance rising from d0 to dwidth over
   ``width`` of penetration. A wide width with a low d0 lets the foot sink (foam, grass pile).
 
-The model's own floor (what training saw) is ``training``: friction 1 (the foot's wins), solref
-(0.02, 1), solimp (0.9, 0.95, 0.001, 0.5, 2), priority 0.
+The model's own floor (what training saw) is ``training``: the floor's friction (1, 0.005, 0.0001)
+with the soles' (1, 0.02, 0.01) winning by max, solref (0.02, 1), solimp (0.9, 0.95, 0.001, 0.5, 2);
+the model is left as built.
 """
 
 from __future__ import annotations
@@ -31,7 +33,6 @@ class Surface:
     friction: tuple[float, float, float]
     solref: tuple[float, float]
     solimp: tuple[float, float, float, float, float]
-    priority: int = 1
     rationale: str = ""
 
     def __post_init__(self) -> None:
@@ -61,34 +62,30 @@ CONCRETE = Surface(
               "concrete ~0.45, a hard contact (6 ms time constant, 0.5 mm width) that is underdamped (ratio 0.6) "
               "so the foot bounces, the failure mode the paper names for hard concrete; standing sink < 0.1 mm")
 TRAINING = Surface("training", friction=(1.0, 0.005, 0.0001), solref=(0.02, 1.0), solimp=(0.9, 0.95, 0.001, 0.5, 2),
-                   priority=0, rationale="the model's own floor, as in training (the sole's friction 1.0 wins by max)")
+                   rationale="the model's own floor, as in training (the sole's friction 1.0 wins by max)")
 
 SURFACES = {s.name: s for s in (GRASS, FOAM, CONCRETE, TRAINING)}
 
 
 def with_friction(base: Surface, mu: float) -> Surface:
     """``base`` with a different sliding friction (robustness: frictions outside what training saw)."""
-    return dataclasses.replace(base, name=f"{base.name}_mu{mu:g}", friction=(mu, *base.friction[1:]), priority=1)
+    return dataclasses.replace(base, name=f"{base.name}_mu{mu:g}", friction=(mu, *base.friction[1:]))
 
 
-def floor_id(model: mujoco.MjModel) -> int:
-    return model.geom("floor").id
+def contact_geoms(model: mujoco.MjModel) -> list[int]:
+    """The floor and the feet: the geoms a surface sets."""
+    return [model.geom("floor").id, *(model.geom(f"foot_{s}").id for s in "rl")]
 
 
 def apply(model: mujoco.MjModel, surface: Surface) -> None:
-    """Set ``surface`` on the floor geom of ``model`` (in place): the MPC's plain MuJoCo loop."""
-    g = floor_id(model)
-    model.geom_friction[g] = surface.friction
-    model.geom_solref[g] = surface.solref
-    model.geom_solimp[g] = surface.solimp
-    model.geom_priority[g] = surface.priority
-
-
-def nominal_of(model: mujoco.MjModel) -> Surface:
-    """The floor of ``model`` as a Surface (the ``training`` row of a batch)."""
-    g = floor_id(model)
-    return Surface("training", tuple(map(float, model.geom_friction[g])), tuple(map(float, model.geom_solref[g])),
-                   tuple(map(float, model.geom_solimp[g])), int(model.geom_priority[g]), TRAINING.rationale)
+    """Set ``surface`` on the floor and feet of ``model`` (in place): the MPC's plain MuJoCo loop.
+    The RL evaluation sets the same through the environment (``LocomotionEnv.with_floor``)."""
+    if surface.name == TRAINING.name:
+        return
+    for g in contact_geoms(model):
+        model.geom_friction[g] = surface.friction
+        model.geom_solref[g] = surface.solref
+        model.geom_solimp[g] = surface.solimp
 
 
 def as_dict(surface: Surface) -> dict:
