@@ -110,12 +110,17 @@ def passes_check(f: Formulation) -> dict:
 
 
 def run(envs: int = 256, steps: int = 400, repeats: int = 5, callgrind: bool = False, check: bool = False,
-        progress: Callable[[str], None] = print) -> list[dict]:
-    """Interleave the formulations ``repeats`` times (so drift in machine load hits all alike)."""
-    models = {f.name: f.model() for f in FORMULATIONS}
+        only: tuple[str, ...] | None = None, progress: Callable[[str], None] = print) -> list[dict]:
+    """Interleave the formulations ``repeats`` times (so drift in machine load hits all alike);
+    ``only``: these formulations (by name) and the serial baseline they are compared with."""
+    names = [f.name for f in FORMULATIONS]
+    if only is not None and any(n not in names for n in only):
+        raise UserError(f"--only takes a comma list of {', '.join(names)}; got {', '.join(only)}")
+    chosen = [f for f in FORMULATIONS if only is None or f.name in only or f.name == "serial"]
+    models = {f.name: f.model() for f in chosen}
     prepared = {name: sim.prepare_mujoco(m, sim.protocol_actions(m, steps, 10, envs, 0), 10)
                 for name, m in models.items()}
-    walls: dict[str, list[float]] = {f.name: [] for f in FORMULATIONS}
+    walls: dict[str, list[float]] = {f.name: [] for f in chosen}
     unstable = dict.fromkeys(walls, 0)
     for rep in range(repeats):
         progress(f"round {rep + 1}/{repeats} ...")
@@ -126,7 +131,7 @@ def run(envs: int = 256, steps: int = 400, repeats: int = 5, callgrind: bool = F
     rows = []
     base = statistics.median(walls["serial"])
     base_ir = None
-    for f in FORMULATIONS:
+    for f in chosen:
         m = models[f.name]
         med = statistics.median(walls[f.name])
         row = {"formulation": f.name, "note": f.note, "nv": m.nv, "neq": m.neq, "us_per_step": med,

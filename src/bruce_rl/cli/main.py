@@ -110,7 +110,7 @@ def cmd_model_check(args: argparse.Namespace) -> int:
 
 def cmd_model_plot(args: argparse.Namespace) -> int:
     from bruce_rl.model import build
-    from bruce_rl.model.plots import write_plots
+    from bruce_rl.model.mechanism_plots import write_plots
 
     out = Path(args.output)
     if out.exists() and not out.is_dir():
@@ -140,8 +140,9 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 def cmd_bench_formulations(args: argparse.Namespace) -> int:
     from bruce_rl.benchmarks import formulations
 
+    only = tuple(n.strip() for n in args.only.split(",")) if args.only else None
     rows = formulations.run(envs=args.envs, steps=args.steps, repeats=args.repeats, callgrind=args.callgrind,
-                            check=args.check, progress=lambda msg: print(msg, flush=True))
+                            check=args.check, only=only, progress=lambda msg: print(msg, flush=True))
     table = formulations.markdown(rows)
     print(table)
     if args.json:
@@ -183,13 +184,14 @@ def cmd_play(args: argparse.Namespace) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must be set before mujoco is imported
     import numpy as np
 
-    from bruce_rl.env import play
+    from bruce_rl import render
+    from bruce_rl.policy import play
 
     if args.controller == "mpc":
         refuse_flags({"--policy": args.policy, "--stage": args.stage, "--engine": args.engine, "--seed": args.seed},
                      "--controller mpc films the model-based baseline on the nominal robot in its own MuJoCo C loop")
         from bruce_rl.control.controller import ControllerConfig
-        from bruce_rl.control.sim import make_sim, run
+        from bruce_rl.control.closed_loop import make_sim, run
 
         vx = 0.1 if args.vx is None else args.vx
         print(f"running the model-based controller for {args.seconds} s at vx={vx} m/s ...", flush=True)
@@ -197,7 +199,7 @@ def cmd_play(args: argparse.Namespace) -> int:
         frames: list = []
         res = run(args.seconds, (vx, 0.0, 0.0), ControllerConfig(), model=model, data=data, frames=frames)
         print(f"{res.steps} steps, fell at {res.fell_at} s, {res.compute_ms_mean:.2f} ms per 2 ms step")
-        out = play.write_video(model, np.asarray(frames), args.output or "play.mp4")
+        out = render.write_video(model, np.asarray(frames), args.output or "play.mp4")
         print(f"wrote {out}")
         return 0
     refuse_flags({"--vx": args.vx}, "--vx is the forward command of --controller mpc; a policy plays its own "
@@ -209,21 +211,9 @@ def cmd_play(args: argparse.Namespace) -> int:
                                       progress=lambda msg: print(msg, flush=True))
     print(f"{summary['steps']} control steps, {summary['falls']} falls, return {summary['return']:.3f}")
     if args.output is None and os.environ.get("DISPLAY"):
-        import time
-
-        import mujoco
-        import mujoco.viewer
-
-        model = summary["model"]
-        data = mujoco.MjData(model)
-        with mujoco.viewer.launch_passive(model, data) as viewer:
-            for q in qpos:
-                data.qpos[:] = q
-                mujoco.mj_forward(model, data)
-                viewer.sync()
-                time.sleep(0.02)
+        render.view(summary["model"], qpos)
         return 0
-    out = play.write_video(summary["model"], qpos, args.output or "play.mp4")
+    out = render.write_video(summary["model"], qpos, args.output or "play.mp4")
     print(f"wrote {out}")
     return 0
 
@@ -378,6 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--callgrind", action="store_true", help="also count mj_step instructions with valgrind")
     p.add_argument("--check", action="store_true", help="also run the model check's accuracy criteria")
+    p.add_argument("--only", help="comma list of formulation names (default all), e.g. 'serial,all: both poly'")
     p.add_argument("--json")
     p.add_argument("--markdown")
     p.set_defaults(func=cmd_bench_formulations)
@@ -415,7 +406,9 @@ def main(argv: list[str] | None = None) -> int:
     if not os.environ.get("DISPLAY"):
         # Offscreen rendering (videos) on a headless machine; must be set before mujoco is imported.
         os.environ.setdefault("MUJOCO_GL", "egl")
-    args = build_parser().parse_args(argv)
+    from bruce_rl import smoke
+
+    args = smoke.shrink(build_parser().parse_args(argv))  # BRUCE_RL_SMOKE=1: the smallest run of each command
     try:
         return args.func(args)
     except UserError as exc:  # a crash is a crash: only input errors are printed without a traceback

@@ -1,0 +1,364 @@
+"""CI proves the README: every command in the command blocks of README.md and docs/*.md runs.
+
+The commands are read from the Markdown files themselves, so a command added to the docs is run
+here with nothing to add, and one that does not run (or is not known) fails this test.
+
+Which lines are commands:
+
+* Fenced blocks whose language is ``bash``, ``sh``, ``shell`` or none. Blocks of any other language
+  (```` ```python ````) are code to read, not commands.
+* In a ``bash`` block every non-blank line that is not a ``#`` comment is a command. In a block
+  without a language only a line whose first word is a program (``bruce-rl``, ``python``,
+  ``python3``, ``pip``, ``tensorboard`` or one in ``.venv/bin/``) is; its other lines are diagrams
+  or prose.
+* A trailing ``\\`` joins the next line; ``# ...`` ends a command; ``a && b`` is two commands.
+
+How they run: in the order of the file, in one temporary folder per file (a copy of the repo's
+``policies/`` in it), so a command may use what an earlier one of the same file wrote (train
+writes ``runs/main``, ``play`` films ``runs/main/kicks/policy``). ``bruce-rl`` commands run in this
+process (no JAX import per command) with ``BRUCE_RL_SMOKE=1``, which shrinks every size to the
+smallest run of the same code path (``bruce_rl/smoke.py``). Each must return 0, and every file it
+says it writes (its parser's ``-o/--output``, ``--out``, ``--json FILE``, ``--markdown``,
+``--run-dir``, ``--export``, ``--record-reference``; ``play``'s and ``report``'s defaults) must
+exist and not be empty. A command identical to one already run in the same file runs once (the
+README repeats its main job), and a file whose first bruce-rl commands are those an earlier file
+ran first starts from a copy of that file's folder after them (docs/training.md starts with the
+README's main job and its --resume). Commands that cannot run here are in ``NOT_RUN``, each with
+its reason and what is checked instead; any other command that is not ``bruce-rl`` fails.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import importlib.util
+import re
+import shlex
+import shutil
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from bruce_rl.cli.main import build_parser, main
+
+REPO = Path(__file__).resolve().parents[1]
+DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+SHELL = {"bash", "sh", "shell"}
+PROGRAMS = re.compile(r"^(bruce-rl|python3?|pip|tensorboard|\.venv/bin/\S+)(\s|$)")
+OUTPUT_DESTS = ("output", "out", "json", "markdown", "run_dir", "export", "record_reference")
+
+
+# ----------------------------------------------------------------------------- reading the docs
+@dataclass(frozen=True)
+class Command:
+    file: str
+    line: int
+    text: str                      # one command: no comment, no continuation, no '&&'
+
+    @property
+    def argv(self) -> list[str]:
+        return shlex.split(self.text)
+
+
+def commands(path: Path) -> list[Command]:
+    """The commands of ``path``'s command blocks, in order (the rules are the module docstring's)."""
+    out: list[Command] = []
+    lang = None                    # None: outside a block
+    pending, start = "", 0
+    for n, raw in enumerate(path.read_text().splitlines(), 1):
+        fence = re.match(r"^\s*```\s*(\S*)", raw)
+        if fence:
+            if lang is not None and pending:
+                raise AssertionError(f"{path.name}:{start}: a '\\' continuation runs into the end of the block")
+            lang = None if lang is not None else fence.group(1).lower()
+            continue
+        if lang is None or (lang and lang not in SHELL):
+            continue
+        line = raw.strip()
+        if not pending:
+            start = n
+            if not line or line.startswith("#") or (not lang and not PROGRAMS.match(line)):
+                continue
+        joined = pending + " " + line if pending else line
+        if joined.endswith("\\"):
+            pending = joined[:-1].rstrip()
+            continue
+        pending = ""
+        # shlex drops the comment and keeps quoting; '&&' separates commands
+        words = shlex.split(joined, comments=True)
+        part: list[str] = []
+        for w in [*words, "&&"]:
+            if w == "&&":
+                if part:
+                    out.append(Command(path.name, start, shlex.join(part)))
+                part = []
+            else:
+                part.append(w)
+    return out
+
+
+# ----------------------------------------------------------------------------- what is not run
+def _is_bruce_rl(argv: list[str]) -> bool:
+    return Path(argv[0]).name == "bruce-rl"
+
+
+def _python_m(argv: list[str], module: str) -> bool:
+    return Path(argv[0]).name.startswith("python") and argv[1:3] == ["-m", module]
+
+
+def _check_extras_exist(argv: list[str], cwd: Path) -> None:
+    # what it would install is installed: this package, with the extras the docs name
+    extras = importlib.metadata.metadata("bruce-rl").get_all("Provides-Extra") or []
+    for spec in argv[2:]:
+        for name in re.findall(r"\[([^\]]+)\]", spec):
+            for extra in name.split(","):
+                assert extra.strip() in extras, f"pip install {spec}: bruce-rl has no extra {extra!r}"
+
+
+def _check_mjcf_loads(argv: list[str], cwd: Path) -> None:
+    import mujoco
+
+    (path,) = [a.split("=", 1)[1] for a in argv if a.startswith("--mjcf=")]
+    mujoco.MjModel.from_xml_path(str(cwd / path))   # the file an earlier command wrote
+
+
+def _check_tensorboard_logs(argv: list[str], cwd: Path) -> None:
+    logdir = cwd / argv[argv.index("--logdir") + 1]
+    assert any(p.stat().st_size > 0 for p in logdir.rglob("events.out.tfevents.*")), f"no event file in {logdir}"
+
+
+def _check_train_parses(argv: list[str], cwd: Path) -> None:
+    from bruce_rl.training import config as tconfig
+    from bruce_rl.training.config import env_config
+
+    args = build_parser().parse_args(argv[1:])
+    cfg = tconfig.load(args.config, [*(args.set or []), f"engine={args.engine}"])
+    for stage in cfg.stages:       # what train checks before it starts
+        env_config(cfg, stage)
+    assert importlib.util.find_spec("mujoco.mjx") is not None
+
+
+@dataclass(frozen=True)
+class NotRun:
+    matches: Callable[[list[str]], bool]
+    reason: str
+    check: Callable[[list[str], Path], None] | None = None   # what is checked instead
+
+
+NOT_RUN = {
+    "venv": NotRun(lambda a: _python_m(a, "venv"), "creates the virtual environment this test runs in"),
+    "pip install": NotRun(lambda a: Path(a[0]).name == "pip" and a[1:2] == ["install"],
+                          "installs the project this test imports", _check_extras_exist),
+    "pytest": NotRun(lambda a: _python_m(a, "pytest"), "the test suite this test is part of"),
+    "viewer": NotRun(lambda a: _python_m(a, "mujoco.viewer"), "an interactive window; its MJCF must load",
+                     _check_mjcf_loads),
+    "tensorboard": NotRun(lambda a: a[0] == "tensorboard",
+                          "a server that runs until stopped (and not a dependency); its log folder must hold events",
+                          _check_tensorboard_logs),
+    "train on mjx": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["train"] and "mjx" in a,
+                           "on a 2-core CPU Brax's training step over MJX compiles for > 11 min (tests/"
+                           "test_training.py skips it), and even as this test compiles (XLA optimisations off) a "
+                           "smoke run takes ~100 s a stage, ~6 min for all four; its arguments and configuration "
+                           "must load",
+                           _check_train_parses),
+}
+
+
+def not_run(argv: list[str]) -> str | None:
+    names = [name for name, nr in NOT_RUN.items() if nr.matches(argv)]
+    assert len(names) <= 1, f"{shlex.join(argv)} matches several entries of NOT_RUN: {names}"
+    return names[0] if names else None
+
+
+# ----------------------------------------------------------------------------- running them
+def outputs(argv: list[str]) -> list[str]:
+    """The files and folders a bruce-rl command says it writes."""
+    args = build_parser().parse_args(argv[1:])
+    paths = [v for d in OUTPUT_DESTS if isinstance(v := getattr(args, d, None), str)]
+    if args.group == "play" and args.output is None:
+        paths.append("play.mp4")               # headless (DISPLAY is unset here)
+    if args.group == "report" and args.output is None:
+        paths.append(str(Path(args.dir) / "report.html"))
+    return paths
+
+
+def _nonempty(path: Path) -> bool:
+    if path.is_dir():
+        return any(p.is_file() and p.stat().st_size > 0 for p in path.rglob("*"))
+    return path.is_file() and path.stat().st_size > 0
+
+
+def plan(doc: Path) -> list[tuple[Command, list[str], str | None]]:
+    """Every command of ``doc`` with its argv and what happens to it: None (run), "again" (a
+    repeat) or its ``NOT_RUN`` entry. Raises on a command that is neither bruce-rl nor listed."""
+    out, seen = [], set()
+    for c in commands(doc):
+        argv = c.argv
+        if argv[0].startswith(".venv/bin/"):
+            argv = [argv[0].removeprefix(".venv/bin/"), *argv[1:]]   # this test runs in that venv
+        kind = not_run(argv)
+        if kind is None:
+            if not _is_bruce_rl(argv):
+                raise AssertionError(f"{c.file}:{c.line}: {c.text}: not a bruce-rl command and not in NOT_RUN "
+                                     "(add a reason there)")
+            key = shlex.join(argv)
+            kind = "again" if key in seen else None
+            seen.add(key)
+        out.append((c, argv, kind))
+    return out
+
+
+def run_keys(doc: Path) -> list[str]:
+    return [shlex.join(argv) for _, argv, kind in plan(doc) if kind is None]
+
+
+def run_file(doc: Path, cwd: Path, capfd, folders: dict | None = None,
+             store: Path | None = None) -> list[tuple[str, float]]:
+    """Run every command of ``doc`` in ``cwd`` (the current folder); returns (command, seconds).
+
+    ``folders``: the bruce-rl commands a file ran first -> a copy of its folder after them (kept
+    in ``store``). A file that starts with the same commands starts from that copy instead of
+    running them again (training.md starts with the README's main job)."""
+    steps = plan(doc)
+    assert steps, f"{doc.name} has command blocks without a command"
+    shutil.copytree(REPO / "policies", cwd / "policies")
+    keys = run_keys(doc)
+    others = [run_keys(d) for d in DOCS if d != doc] if folders is not None else []
+    reused = max((n for n in range(1, len(keys) + 1) if tuple(keys[:n]) in (folders or {})), default=0)
+    if reused:
+        shutil.copytree(folders[tuple(keys[:reused])], cwd, dirs_exist_ok=True)
+    times, history = [], []
+    for c, argv, kind in steps:
+        where = f"{c.file}:{c.line}: {c.text}"
+        if kind == "again":
+            continue
+        if kind is not None:
+            if NOT_RUN[kind].check:
+                NOT_RUN[kind].check(argv, cwd)
+            times.append((f"[not run: {kind}] {c.text}", 0.0))
+            continue
+        history.append(shlex.join(argv))
+        if len(history) <= reused:
+            times.append((f"[folder of an earlier file] {c.text}", 0.0))
+            continue
+        t0 = time.perf_counter()
+        try:
+            rc = main(argv[1:])
+        except SystemExit as e:             # argparse refuses it
+            rc = e.code
+        except Exception:  # noqa: BLE001 - a crash: its traceback is the message
+            rc = traceback.format_exc()
+        log = capfd.readouterr()
+        times.append((c.text, time.perf_counter() - t0))
+        if rc != 0:
+            raise AssertionError(f"{where}\nexit {rc}\n--- stdout\n{log.out[-3000:]}\n--- stderr\n{log.err[-3000:]}")
+        for p in outputs(argv):
+            if not _nonempty(cwd / p):
+                raise AssertionError(f"{where}: wrote no {p} (or an empty one)\n{log.out[-2000:]}")
+        if any(o[:len(history)] == history for o in others):     # another file starts so: keep this folder
+            dest = store / f"{doc.stem}-{len(history)}"
+            shutil.copytree(cwd, dest)
+            folders[tuple(history)] = dest
+    return times
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    return {}, tmp_path_factory.mktemp("doc-folders")
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=[p.name for p in DOCS])
+def test_every_command_of_the_doc_runs(doc, tmp_path, monkeypatch, capfd, folders):
+    if not commands(doc):
+        pytest.skip(f"{doc.name}: no command blocks")
+    import jax
+
+    monkeypatch.setenv("BRUCE_RL_SMOKE", "1")
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    monkeypatch.delenv("DISPLAY", raising=False)     # play writes MP4s instead of opening a viewer
+    monkeypatch.chdir(tmp_path)
+    # smoke runs execute each compiled step a few times: XLA's optimisations cost more than they save
+    before = jax.config.values["jax_disable_most_optimizations"]
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        times = run_file(doc, tmp_path, capfd, *folders)
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)
+    print("\n".join(f"{s:7.1f} s  {t}" for t, s in times))   # the cost of each command: `pytest -rP`
+
+
+# ----------------------------------------------------------------------------- the reader itself
+def test_reader_follows_the_rules(tmp_path):
+    md = tmp_path / "x.md"
+    md.write_text("```bash\n"
+                  "# a comment\n"
+                  "bruce-rl eval --policy policies/stand \\\n"
+                  "    --out eval/a   # why\n"
+                  "python3 -m venv .venv && .venv/bin/pip install -e \".[test]\"\n"
+                  "```\n"
+                  "```python\nimport bruce_rl\n```\n"
+                  "```\npolicy folder  --bruce-rl export-->  policy.onnx\nbruce-rl report eval/a\n```\n")
+    assert [c.text for c in commands(md)] == [
+        "bruce-rl eval --policy policies/stand --out eval/a", "python3 -m venv .venv",
+        ".venv/bin/pip install -e '.[test]'", "bruce-rl report eval/a"]
+    assert [c.line for c in commands(md)] == [3, 5, 5, 12]
+
+
+def test_an_unknown_command_fails(tmp_path, monkeypatch, capfd):
+    doc = tmp_path / "x.md"
+    doc.write_text("```bash\nmjpython -m mujoco.viewer\n```\n")
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    with pytest.raises(AssertionError, match="not a bruce-rl command and not in NOT_RUN"):
+        run_file(doc, work, capfd)
+
+
+def test_a_failing_command_fails(tmp_path, monkeypatch, capfd):
+    doc = tmp_path / "x.md"
+    doc.write_text("```bash\nbruce-rl model info --json\nbruce-rl report nowhere\n```\n")
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    with pytest.raises(AssertionError, match=r"x.md:3: bruce-rl report nowhere\nexit 2"):
+        run_file(doc, work, capfd)
+
+
+def test_the_outputs_a_command_names():
+    assert outputs(["bruce-rl", "model", "info", "--json"]) == []             # a flag, not a file
+    assert outputs(["bruce-rl", "model", "check", "--json", "c.json"]) == ["c.json"]
+    assert outputs(["bruce-rl", "train", "--run-dir", "runs/x", "--export", "p"]) == ["runs/x", "p"]
+    assert outputs(["bruce-rl", "eval", "--policy", "zero"]) == ["eval"]      # the default folder
+    assert outputs(["bruce-rl", "play", "--seconds", "1"]) == ["play.mp4"]
+    assert outputs(["bruce-rl", "report", "eval/a"]) == ["eval/a/report.html"]
+    assert outputs(["bruce-rl", "mpc", "--record-reference", "g.json"]) == ["g.json"]
+
+
+def test_every_not_run_entry_is_used():
+    # the list stays short: an entry no doc needs any more goes
+    used = {kind for doc in DOCS for _, _, kind in plan(doc)}
+    assert set(NOT_RUN) <= used, f"NOT_RUN entries no doc uses: {sorted(set(NOT_RUN) - used)}"
+
+
+def test_smoke_mode_shrinks_only_when_asked(monkeypatch):
+    from bruce_rl import smoke
+    from bruce_rl.evaluation.scenarios import Suite
+
+    parse = build_parser().parse_args
+    monkeypatch.delenv("BRUCE_RL_SMOKE", raising=False)
+    args = smoke.shrink(parse(["train", "--minutes", "15"]))
+    assert args.minutes == 15 and args.set is None                  # a real run is left alone
+    monkeypatch.setenv("BRUCE_RL_SMOKE", "0")
+    assert smoke.shrink(parse(["bench", "env"])).envs == 256
+    monkeypatch.setenv("BRUCE_RL_SMOKE", "1")
+    args = smoke.shrink(parse(["train", "--minutes", "15", "--set", "ppo.num_envs=512"]))
+    assert args.minutes is None and args.set[0] == "ppo.num_envs=512" and "ppo.num_envs=8" in args.set[1:]
+    assert smoke.shrink(parse(["train", "--resume"])).set is None    # --resume refuses --set
+    suite = smoke.shrink(parse(["eval", "--suite", "paper"])).suite
+    assert isinstance(suite, Suite) and suite.name == "paper" and suite.episodes == 1
+    assert len(suite.pushes) == 3 and max(p.duration_s for p in suite.pushes) == 1.0
+    args = smoke.shrink(parse(["bench", "formulations", "--callgrind"]))
+    assert (args.envs, args.steps, args.repeats, args.only, args.callgrind) == (2, 10, 1, "serial", True)
