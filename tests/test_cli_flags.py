@@ -43,9 +43,9 @@ def test_only_user_errors_exit_2_a_crash_keeps_its_traceback(monkeypatch):
 
 
 def test_play_stage_keeps_the_policys_observation_and_commands():
+    from bruce_rl.config_io import from_dict
     from bruce_rl.env.config import EnvConfig, stage
-    from bruce_rl.env.play import with_stage_disturbances
-    from bruce_rl.training.config import from_dict
+    from bruce_rl.policy.play import with_stage_disturbances
 
     own = from_dict(EnvConfig, json.loads((WALK / "policy.json").read_text())["env"])
     assert own.gyro == "xyz" and own.gait_clock and own.gait_reference     # what the walking policy observes

@@ -30,7 +30,8 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
     from bruce_rl.env.locomotion import PRIVILEGED_SIZE
     from bruce_rl.model import ACTUATORS
     from bruce_rl.training.checkpoint import save_policy
-    from bruce_rl.training.config import PPOConfig, to_dict
+    from bruce_rl.config_io import to_dict
+    from bruce_rl.training.config import PPOConfig
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(policy_hidden=hidden, distribution=distribution)
@@ -130,7 +131,7 @@ def test_an_all_rates_gyro_policy_exports_and_the_runtime_observes_the_three_rat
     from bruce_rl.deploy.export import export
     from bruce_rl.deploy.policy import OnnxPolicy
     from bruce_rl.deploy.robot import SensorReading
-    from bruce_rl.deploy.runtime import Controller
+    from bruce_rl.deploy.runtime import PolicyRuntime
     from bruce_rl.model import build
 
     out = export(make_policy(tmp_path / "p", gyro="xyz"), tmp_path / "p.onnx")
@@ -138,7 +139,7 @@ def test_an_all_rates_gyro_policy_exports_and_the_runtime_observes_the_three_rat
     cfg = policy.config
     assert cfg.layout[0] == ("gyro", 3) and cfg.frame_size == 41 and cfg.observation_size == 5 * 41
     q = build().q_nom
-    ctl = Controller(policy, cfg)
+    ctl = PolicyRuntime(policy, cfg)
     ctl.reset(SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), q))
     obs = ctl.observe(SensorReading(0.02, np.array([0.1, -0.2, 0.3]), np.array([0.0, 0.0, 9.81]), q + 0.01))
     assert obs.shape == (205,)
@@ -155,7 +156,7 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
     from bruce_rl.deploy.export import export
     from bruce_rl.deploy.policy import OnnxPolicy
     from bruce_rl.deploy.robot import SensorReading
-    from bruce_rl.deploy.runtime import Controller
+    from bruce_rl.deploy.runtime import PolicyRuntime
     from bruce_rl.model import build
 
     policy = OnnxPolicy(export(make_policy(tmp_path / "p", gyro="xyz", gait_clock=True), tmp_path / "p.onnx")["output"])
@@ -163,7 +164,7 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
     assert cfg.gait_clock_hz == pytest.approx(1.9) and cfg.gait_clock_cmd_epsilon == pytest.approx(0.05)
     assert ("gait_clock", 2) in cfg.layout and cfg.frame_size == 43
     q = build().q_nom
-    ctl = Controller(policy, cfg, command=(0.15, 0.0, 0.0))
+    ctl = PolicyRuntime(policy, cfg, command=(0.15, 0.0, 0.0))
     reading = SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), q)
     ctl.reset(reading)
     for k in range(1, 6):
@@ -186,7 +187,7 @@ def test_a_gait_reference_policy_exports_it_and_the_runtime_adds_it_ramped(tmp_p
     from bruce_rl.deploy.export import export
     from bruce_rl.deploy.policy import LowPass, OnnxPolicy
     from bruce_rl.deploy.robot import SensorReading
-    from bruce_rl.deploy.runtime import Controller
+    from bruce_rl.deploy.runtime import PolicyRuntime
     from bruce_rl.env import gait_reference
 
     folder = make_policy(tmp_path / "p", gyro="xyz", gait_clock=True, gait_reference=True)
@@ -195,7 +196,7 @@ def test_a_gait_reference_policy_exports_it_and_the_runtime_adds_it_ramped(tmp_p
     np.testing.assert_allclose(policy.config.gait_reference, shipped, atol=1e-7)
     assert policy.config.gait_reference_ramp_s == pytest.approx(0.5)
     cfg = dataclasses.replace(policy.config, action_filter=LowPass(None, (1.0, 0.0, 0.0), (1.0, 0.0, 0.0), 0.0))
-    ctl = Controller(policy, cfg, command=(0.15, 0.0, 0.0))
+    ctl = PolicyRuntime(policy, cfg, command=(0.15, 0.0, 0.0))
     reading = SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), cfg.q_nom)
     ctl.reset(reading)
     c = np.asarray(shipped)
@@ -351,7 +352,7 @@ def test_runtime_stands_the_simulated_robot(tmp_path):
 
     A fresh policy's actions are ~0 (a small last layer): it holds the nominal pose, which stands;
     a policy that bends the knees falls within the same time, or the test could not fail."""
-    from bruce_rl.deploy.evaluate import sim_survival
+    from bruce_rl.deploy.sim_eval import sim_survival
     from bruce_rl.deploy.export import export
 
     for backend in ("onnx", "numpy"):
@@ -368,7 +369,7 @@ def test_committed_walking_policy_walks_through_the_runtime(tmp_path):
     reference) on the randomised simulated robot: forward at a forward command, in place at zero."""
     from pathlib import Path
 
-    from bruce_rl.deploy.evaluate import sim_survival
+    from bruce_rl.deploy.sim_eval import sim_survival
     from bruce_rl.deploy.export import export
 
     onnx_path = export(Path(__file__).parents[1] / "policies" / "walk", tmp_path / "walk.onnx")["output"]
@@ -383,7 +384,7 @@ def test_runtime_and_training_env_agree_on_a_fall(tmp_path):
     simulated robot and in the training environment's evaluation: the knee-bending policy falls in
     both, at about the same time (the env adds its action and observation delays of up to 40 ms).
     (That the fresh policy stands in both is measured by `deploy-sim --compare-env`, see the docs.)"""
-    from bruce_rl.deploy.evaluate import env_survival, sim_survival
+    from bruce_rl.deploy.sim_eval import env_survival, sim_survival
     from bruce_rl.deploy.export import export
 
     bent = _knees_bent(tmp_path / "bent")
@@ -441,7 +442,7 @@ def test_runtime_waits_for_gravity_where_the_first_reading_is_free_fall(stand_on
     fall (~0 m/s^2), not gravity. A filter started from one points gravity anywhere and the
     standing policy falls within a second; the runtime waits until the robot has landed and is at
     rest, starts within ~2 deg of the true tilt, and the same policy stands."""
-    from bruce_rl.deploy.evaluate import sim_survival
+    from bruce_rl.deploy.sim_eval import sim_survival
     from bruce_rl.deploy.madgwick import quat_from_accelerometer
     from bruce_rl.deploy.robot import SimRobot
     from bruce_rl.deploy.runtime import GravityWait, wait_for_gravity
@@ -486,7 +487,7 @@ def test_runtime_refuses_to_start_without_gravity(case, tmp_path):
 
     from bruce_rl.deploy.policy import OnnxPolicy
     from bruce_rl.deploy.robot import SimRobot
-    from bruce_rl.deploy.runtime import Controller, GravityWait, run
+    from bruce_rl.deploy.runtime import GravityWait, PolicyRuntime, run
 
     sent = []
     if case == "imu_not_ready":
@@ -500,7 +501,7 @@ def test_runtime_refuses_to_start_without_gravity(case, tmp_path):
     policy = OnnxPolicy(_linear_onnx(tmp_path / "zero.onnx", np.zeros((5 * 41, ACT))))
     with pytest.raises(UserError, match=r"no gravity reading .* \|a\| = 0\.\d\d to 0\.\d\d m/s\^2 .* "
                                         r"stand the robot still on its feet") as e:
-        run(robot, Controller(policy, policy.config), 1.0, wait=GravityWait(timeout_s=0.5))
+        run(robot, PolicyRuntime(policy, policy.config), 1.0, wait=GravityWait(timeout_s=0.5))
     assert "0 consecutive samples at rest, 50 needed" in str(e.value)
     assert sent == [] and np.array_equal(robot.data.ctrl, ctrl0)
     assert robot.time() == pytest.approx(0.5, abs=0.01)                 # it gave up at the timeout
@@ -573,7 +574,7 @@ def test_deploy_sim_compare_env_runs_the_env_at_the_command_and_seed(tmp_path):
 def test_fixed_command_makes_every_draw_the_command():
     """The environment's own command sampler (``LocomotionEnv._sample_command``, at reset and every
     resample) on ``fixed_command``'s config draws the command, from the walk stage's random ones."""
-    from bruce_rl.deploy.evaluate import fixed_command
+    from bruce_rl.deploy.sim_eval import fixed_command
     from bruce_rl.env.config import stage
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.model import build
@@ -608,7 +609,7 @@ def _linear_onnx(path, kernel, action_space="residual_previous"):
     from bruce_rl.env import observation
     from bruce_rl.env.config import stage
     from bruce_rl.model import ACTUATORS, build
-    from bruce_rl.training.config import to_dict
+    from bruce_rl.config_io import to_dict
 
     env_cfg = dataclasses.replace(stage("stand"), gyro="xyz", action_space=action_space)
     n = env_cfg.history * observation.Layout("xyz", False).size
@@ -718,7 +719,7 @@ def test_closed_loop_feedback_stands_on_a_tilting_board_only_with_the_right_sign
     zero action at 2.3-2.6 s, a flipped sign at 1.2-2.9 s."""
     from bruce_rl.deploy.policy import OnnxPolicy
     from bruce_rl.deploy.robot import SensorNoise
-    from bruce_rl.deploy.runtime import Controller, run
+    from bruce_rl.deploy.runtime import PolicyRuntime, run
     from bruce_rl.env.observation import projected_gravity
 
     bm, centre = _platform_model()
@@ -735,7 +736,7 @@ def test_closed_loop_feedback_stands_on_a_tilting_board_only_with_the_right_sign
         np.testing.assert_allclose(policy(obs), obs @ k, atol=1e-5)      # the file is the linear map
         for seed in (0, 1):
             robot.reset(seed)
-            log = run(robot, Controller(policy, policy.config), 4.0, stop=robot.fell)
+            log = run(robot, PolicyRuntime(policy, policy.config), 4.0, stop=robot.fell)
             fell_at[name, seed] = log.seconds if log.stopped_early else None
             if name == "right":
                 assert robot.board_angle() == pytest.approx(angle)

@@ -15,7 +15,7 @@ import pytest
 
 from bruce_rl.control.controller import Controller, ControllerConfig, torque_actuated
 from bruce_rl.control.planner import FootstepPlanner, PlannerConfig
-from bruce_rl.control.robot import SIDES, RobotIndex, reduced_state
+from bruce_rl.control.robot_state import SIDES, RobotIndex, reduced_state
 from bruce_rl.control.torque_map import leg_torque_matrix, torque_matrix
 from bruce_rl.control.wbc import POINTS, WbcConfig, WholeBodyQP, force_slice
 from bruce_rl.model import BuildOptions, build

@@ -16,9 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from bruce_rl.config_io import from_dict
 from bruce_rl.files import UserError
 from bruce_rl.training import checkpoint
-from bruce_rl.training.config import TrainConfig, apply_overrides, env_config, from_dict
+from bruce_rl.training.config import TrainConfig, apply_overrides, env_config
 from bruce_rl.training.run import _build_env, train
 
 TINY = ["ppo.num_envs=8", "ppo.unroll_length=10", "ppo.batch_size=8", "ppo.num_minibatches=2",

@@ -69,16 +69,15 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
     for k in gains:
         controllers[f"capture-point({k:g})"] = capture_point(k)
     if policy_dir is not None:
-        from bruce_rl.training.checkpoint import load_policy
-        from bruce_rl.training.ppo import deterministic_policy
+        from bruce_rl.policy import load
 
-        network, params, meta = load_policy(policy_dir)
+        trained = load(policy_dir)
+        meta = trained.meta
         if meta["observation_size"] != env.observation_size:
             raise UserError(f"{policy_dir} takes observations of size {meta['observation_size']}, this stage's "
                              f"environment gives {env.observation_size}: evaluate it on the configuration it was trained on "
                              f"(its gyro setting: --set env.gyro={meta['env'].get('gyro', 'yaw')})")
-        pol = deterministic_policy(network, params)
-        controllers["policy"] = lambda state, key: pol(state.obs)
+        controllers["policy"] = lambda state, key: trained.act(state.obs)
 
     progress(f"stage {stage}: {episodes} episodes x {seconds:g} s per controller, MuJoCo C")
     r2_of = {}

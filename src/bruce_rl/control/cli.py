@@ -28,7 +28,7 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
 
 def run_cli(args) -> int:
     from bruce_rl.control.controller import ControllerConfig
-    from bruce_rl.control.sim import run
+    from bruce_rl.control.closed_loop import run
 
     if args.record_reference:
         from bruce_rl.control.reference import record

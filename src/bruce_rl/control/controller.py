@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.control.planner import FootstepPlanner, PlannerConfig, nominal_step, rot2
-from bruce_rl.control.robot import SIDES, RobotIndex, motor_jacobian_mujoco, reduced_state
+from bruce_rl.control.robot_state import SIDES, RobotIndex, motor_jacobian_mujoco, reduced_state
 from bruce_rl.control.swing import SwingConfig, quintic_step, swing_reference
 from bruce_rl.control.torque_map import torque_matrix
 from bruce_rl.control.wbc import POINTS, Tasks, WbcConfig, WholeBodyQP

@@ -17,7 +17,7 @@ import numpy as np
 
 from bruce_rl.files import UserError
 from bruce_rl.control.controller import Controller, ControllerConfig
-from bruce_rl.control.sim import make_sim
+from bruce_rl.control.closed_loop import make_sim
 from bruce_rl.env import gait_reference
 from bruce_rl.model.builder import ACTUATORS
 

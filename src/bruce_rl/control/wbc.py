@@ -26,7 +26,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from bruce_rl.control.robot import SIDES, ReducedState
+from bruce_rl.control.robot_state import SIDES, ReducedState
 
 POINTS = ("toe", "heel")
 

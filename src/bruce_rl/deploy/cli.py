@@ -51,7 +51,7 @@ def cmd_bench_inference(args) -> int:
 
 
 def cmd_sim(args) -> int:
-    from bruce_rl.deploy.evaluate import env_survival, sim_survival
+    from bruce_rl.deploy.sim_eval import env_survival, sim_survival
 
     keep: list = []
     onnx_path = _onnx_of(args.policy, keep)

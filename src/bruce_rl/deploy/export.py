@@ -6,7 +6,7 @@ tracing): ``(obs - mean) / std`` (Brax's ``running_statistics.normalize`` withou
 has no Swish op), and the output layer. For the "normal" distribution the deterministic action is
 the mean ``loc`` (``PolicyModuleWithStd``: the std is a separate parameter and is dropped); for
 "tanh_normal" it is ``tanh`` of the first half of the MLP's output. Before anything is written the
-exported graph is run with onnxruntime against ``ppo.deterministic_policy`` on random
+exported graph is run with onnxruntime against the JAX policy (``TrainedPolicy.act``) on random
 observations; a difference above ``TOLERANCE`` refuses the export.
 """
 
@@ -42,7 +42,7 @@ def _dense_layers(policy_params: dict, distribution: str) -> list[tuple[np.ndarr
 
 def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, source: dict,
                 imu_rate_hz: float = DEFAULT_IMU_HZ, madgwick_beta: float = DEFAULT_BETA):
-    """The ONNX ModelProto of a loaded policy (``checkpoint.load_policy``'s parameters and meta)."""
+    """The ONNX ModelProto of a loaded policy (``bruce_rl.policy.load``'s parameters and meta)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -144,13 +144,13 @@ def export(policy_path: str | Path, output: str | Path, imu_rate_hz: float = DEF
 
     import hashlib
 
-    import jax
     import onnxruntime as ort
 
     from bruce_rl.model import ACTUATORS, BuildOptions, build
-    from bruce_rl.training import checkpoint, ppo
+    from bruce_rl.policy import load
 
-    network, (normalizer, params), meta = checkpoint.load_policy(policy_path)
+    trained = load(policy_path)
+    normalizer, params, meta = trained.normalizer, trained.policy_params, trained.meta
     if list(meta["actuators"]) != list(ACTUATORS):
         raise UserError(f"policy {policy_path} drives {meta['actuators']}, this model's actuators are "
                         f"{list(ACTUATORS)}: export it with the bruce-rl version it was trained with")
@@ -170,7 +170,7 @@ def export(policy_path: str | Path, output: str | Path, imu_rate_hz: float = DEF
     std = np.asarray(normalizer.std["state"], np.float32)
     obs = (np.asarray(normalizer.mean["state"], np.float32) + 3.0 * std * rng.standard_normal((check_samples, n))
            ).astype(np.float32)
-    want = np.asarray(jax.jit(ppo.deterministic_policy(network, (normalizer, params)))(obs))
+    want = np.asarray(trained.act(obs))
     got = ort.InferenceSession(blob_out, providers=["CPUExecutionProvider"]).run(None, {"obs": obs})[0]
     err = float(np.max(np.abs(got - want)))
     if not err <= TOLERANCE:

@@ -65,7 +65,7 @@ class GravityWait:
                     and float(np.linalg.norm(r.gyro)) <= self.gyro_max_rps)
 
 
-class Controller:
+class PolicyRuntime:
     """The state the runtime carries between ticks, as ``EnvState`` carries it in training."""
 
     def __init__(self, policy: Callable[[np.ndarray], np.ndarray], config: DeployConfig, command=(0.0, 0.0, 0.0)):
@@ -189,7 +189,7 @@ def wait_for_gravity(robot: RobotInterface, imu_hz: float, wait: GravityWait,
         f"+{STANDARD_GRAVITY} m/s^2 along the IMU's up axis at rest, and start again")
 
 
-def run(robot: RobotInterface, controller: Controller, seconds: float,
+def run(robot: RobotInterface, runtime: PolicyRuntime, seconds: float,
         stop: Callable[[], bool] | None = None, on_tick: Callable[[SensorReading, np.ndarray], None] | None = None,
         wait: GravityWait = GravityWait()) -> RunLog:
     """Drive ``robot`` for ``seconds`` of control once it reads gravity at rest (``wait``): the IMU
@@ -198,7 +198,7 @@ def run(robot: RobotInterface, controller: Controller, seconds: float,
     ``stop`` is polled after every sample, the wait's included (a fall detector, an e-stop);
     ``on_tick`` sees each control step's reading and targets.
     """
-    cfg = controller.cfg
+    cfg = runtime.cfg
     if tuple(robot.actuators) != tuple(cfg.actuators):
         raise UserError(f"the robot's motors {list(robot.actuators)} are not the policy's {list(cfg.actuators)} "
                         f"(same names, same order): fix the driver's actuator order")
@@ -210,16 +210,16 @@ def run(robot: RobotInterface, controller: Controller, seconds: float,
         log.stopped_early = True
         return log
     r, gravity, log.wait_s = started
-    controller.reset(r, gravity)
+    runtime.reset(r, gravity)
     t0 = t_prev = r.time_s
     next_control = t0
     while r.time_s - t0 < seconds - eps:
         if r.time_s > t_prev:
-            controller.imu_update(r, r.time_s - t_prev)
+            runtime.imu_update(r, r.time_s - t_prev)
             log.imu_samples += 1
         t_prev = r.time_s
         if r.time_s >= next_control - eps:
-            targets = controller.control_step(r)
+            targets = runtime.control_step(r)
             robot.send(targets)
             log.ticks += 1
             if on_tick is not None:

@@ -1,5 +1,5 @@
 """Standing survival of an exported policy: on the simulated robot through the runtime, and in the
-training environment's evaluation (``training.evaluate.survival``), for the two figures side by side.
+training environment's evaluation (``training.survival.survival``), for the two figures side by side.
 
 Survival is the share of ``episodes`` that last ``seconds`` without the training's fall criterion
 (base below ``min_base_height_m`` or tilted past ``max_tilt_rad``). Both sides run at the same
@@ -18,7 +18,7 @@ import numpy as np
 
 from bruce_rl.deploy import policy as deploy_policy
 from bruce_rl.deploy.robot import SensorNoise, SimRobot
-from bruce_rl.deploy.runtime import Controller, GravityWait, run
+from bruce_rl.deploy.runtime import GravityWait, PolicyRuntime, run
 from bruce_rl.env.config import Randomization
 from bruce_rl.files import UserError
 
@@ -39,7 +39,7 @@ def sim_survival(onnx_path: str | Path, episodes: int, seconds: float, seed: int
     for i in range(episodes):
         robot.reset(seed + i)
         base = robot.data.joint("floating_base").qpos
-        ctl = Controller(pol, pol.config, command=command)
+        ctl = PolicyRuntime(pol, pol.config, command=command)
         start = []
 
         def on_tick(r, targets, base=base, start=start):   # the base's position when control starts
@@ -79,19 +79,17 @@ def env_survival(policy_folder: str | Path, episodes: int, seconds: float, seed:
     """The training environment's evaluation of the JAX policy (its stage's config, ``seconds`` long;
     episodes from ``PRNGKey(seed)``), at the constant ``command`` (vx, vy, yaw rate) where given,
     else at the stage's own random commands."""
-    from bruce_rl.env.config import EnvConfig
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.model import BuildOptions, build
-    from bruce_rl.training import checkpoint, ppo
-    from bruce_rl.training.config import from_dict
-    from bruce_rl.training.evaluate import survival
+    from bruce_rl.policy import load
+    from bruce_rl.training.survival import survival
 
-    network, params, meta = checkpoint.load_policy(policy_folder)
-    cfg = from_dict(EnvConfig, meta["env"])
+    trained = load(policy_folder)
+    meta, cfg = trained.meta, trained.env_config
     cfg = dataclasses.replace(cfg, episode_steps=max(1, int(round(seconds / cfg.control_dt_s))))
     if command is not None:
         cfg = dataclasses.replace(cfg, commands=fixed_command(cfg.commands, command))
     env = LocomotionEnv(build(BuildOptions(terrain=cfg.terrain)), cfg)
-    out = survival(env, ppo.deterministic_policy(network, params), episodes, seed=seed)
+    out = survival(env, trained.act, episodes, seed=seed)
     return {"where": f"training env ({meta.get('stage')} stage config, MuJoCo C)", "seed": seed,
             "command": None if command is None else [float(c) for c in command], **out}

@@ -4,6 +4,6 @@ experiments run in simulation, their numbers, plots, videos and an HTML report.
 Modules: ``surfaces`` (contact parameter sets), ``scenarios`` (typed scenario configs and the
 jobs they expand to), ``metrics`` (fall, steps, gait frequency, recovery time... on plain arrays),
 ``rollout`` (batched runs through ``LocomotionEnv`` in MuJoCo C or MJX; the MPC loop),
-``suite`` (runs a suite, writes results.json / results.md / CSV / PNG / MP4), ``plots``,
+``suite`` (``run_suite``: writes results.json / results.md / CSV / PNG / MP4), ``figures``,
 ``report`` (one self-contained HTML page), ``cli`` (``bruce-rl eval`` / ``bruce-rl report``).
 """

@@ -9,7 +9,7 @@ import os
 def cmd_eval(args: argparse.Namespace) -> int:
     if not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")   # videos render offscreen (before mujoco renders)
-    from bruce_rl.evaluation.suite import evaluate
+    from bruce_rl.evaluation.suite import run_suite
 
     only = tuple(args.only.split(",")) if args.only else None
     from bruce_rl.evaluation.scenarios import SCENARIOS
@@ -22,9 +22,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
                       "--engine": args.engine if args.engine != "mujoco" else None},
                      "--controller mpc runs the model-based baseline in its own MuJoCo C loop",
                      "or use --controller rl")
-    evaluate(policy=args.policy or "zero", engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
-             controller=args.controller, engine_gap_engine=args.engine_gap, only=only or SCENARIOS,
-             videos=not args.no_video)
+    run_suite(policy=args.policy or "zero", engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
+              controller=args.controller, engine_gap_engine=args.engine_gap, only=only or SCENARIOS,
+              videos=not args.no_video)
     return 0
 
 

@@ -122,7 +122,7 @@ def longest_air_time(contact: np.ndarray, dt: float, t_from: float = 0.0, min_sa
 
 def peak_speed(x: np.ndarray, dt: float, window_s: float = 1.0) -> float:
     """Best forward speed over ``window_s`` (displacement of ``x [T]`` / window), the MPC's definition
-    (``control.sim``): a 1-s window ignores the sway within a step."""
+    (``control.closed_loop``): a 1-s window ignores the sway within a step."""
     n = int(round(window_s / dt))
     if len(x) <= n:
         return 0.0

@@ -1,13 +1,8 @@
-"""``bruce-rl play``: run a policy in the environment and watch it (viewer) or film it (MP4).
-
-Headless machines render offscreen through EGL or OSMesa (``MUJOCO_GL=egl``, which the CLI sets
-when there is no display, before MuJoCo is imported); the video is written with imageio's bundled
-ffmpeg, atomically.
-"""
+"""``bruce-rl play``: run a policy (zero, random or a trained one) in the environment and return its
+trajectory, for the viewer or an MP4 (bruce_rl/render.py)."""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -29,7 +24,6 @@ def rollout_qpos(policy: str | Path, seconds: float, stage: str | None = None, e
     import jax
     import jax.numpy as jnp
 
-    from bruce_rl.env.config import EnvConfig
     from bruce_rl.env.config import stage as stage_config
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.model import BuildOptions, build
@@ -40,16 +34,13 @@ def rollout_qpos(policy: str | Path, seconds: float, stage: str | None = None, e
         if not (path / "policy.json").is_file() and not path.with_suffix(".json").is_file():
             raise UserError(f"--policy must be one of {', '.join(POLICIES)} or a trained policy folder "
                             f"(with policy.json), got {policy!r}")
-        from bruce_rl.training.checkpoint import load_policy
-        from bruce_rl.training.config import from_dict
-        from bruce_rl.training.ppo import deterministic_policy
+        from bruce_rl.policy import load
 
-        network, params, meta = load_policy(path)
-        act = jax.jit(deterministic_policy(network, params))
-        cfg = from_dict(EnvConfig, meta["env"])
+        trained = load(path)
+        act, cfg = trained.act, trained.env_config
         if stage is not None:
             cfg = with_stage_disturbances(cfg, stage)
-        stage = stage or meta["stage"]
+        stage = stage or trained.meta["stage"]
     else:
         stage = stage or "stand"
         cfg = stage_config(stage)
@@ -91,29 +82,3 @@ def with_stage_disturbances(cfg, stage: str):
     kicks = dataclasses.replace(cfg.disturbances, kicks=other.disturbances.kicks,
                                 small_kicks=other.disturbances.small_kicks)
     return dataclasses.replace(cfg, disturbances=kicks, terrain=other.terrain)
-
-
-def write_video(model, qpos: np.ndarray, path: str | Path, fps: int = 50, width: int = 640, height: int = 480) -> Path:
-    """Render ``qpos[t]`` from the tracking camera into an MP4, written atomically."""
-    import imageio.v2 as imageio
-    import mujoco
-
-    path = Path(path)
-    if path.suffix.lower() != ".mp4":
-        raise UserError(f"the video must be an .mp4 file, got {path}")
-    if not path.parent.exists():
-        raise UserError(f"folder {path.parent} does not exist")
-    data = mujoco.MjData(model)
-    tmp = path.with_name(f".{path.name}.tmp.mp4")
-    try:
-        with mujoco.Renderer(model, height, width) as renderer, imageio.get_writer(
-                tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
-            for q in qpos:
-                data.qpos[:] = q
-                mujoco.mj_forward(model, data)
-                renderer.update_scene(data, camera="track")
-                writer.append_data(renderer.render())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path

@@ -128,8 +128,9 @@ def save_policy(directory: str | Path, normalizer, policy_params, meta: dict) ->
 
 def load_policy(path: str | Path):
     """``(network, (normalizer, policy_params), meta)`` of a policy folder (or its policy.msgpack)."""
+    from bruce_rl.config_io import from_dict
     from bruce_rl.training import ppo
-    from bruce_rl.training.config import PPOConfig, from_dict
+    from bruce_rl.training.config import PPOConfig
 
     path = Path(path)
     if path.is_dir():

@@ -30,9 +30,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from bruce_rl.config_io import from_dict, to_dict
 from bruce_rl.files import UserError, atomic_write
 from bruce_rl.training import checkpoint
-from bruce_rl.training.config import TrainConfig, env_config, from_dict, to_dict
+from bruce_rl.training.config import TrainConfig, env_config
 
 
 @dataclasses.dataclass
@@ -394,9 +395,9 @@ def _actuators():
 
 def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env) -> None:
     """Evaluation in MuJoCo C (policy and zero action under the stage's disturbances) and a video."""
-    from bruce_rl.training import evaluate
     from bruce_rl.training.checkpoint import load_policy
     from bruce_rl.training.ppo import deterministic_policy
+    from bruce_rl.training.survival import survival
 
     network, params, _ = load_policy(stage_dir / "policy")
     policy = deterministic_policy(network, params)
@@ -405,16 +406,16 @@ def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env) -> None:
         return
     n = max(cfg.eval_episodes, 1)
     say(f"[{stage}] evaluating {n} episodes of {env.cfg.episode_steps * env.cfg.control_dt_s:.0f} s in MuJoCo C ...")
-    result = evaluate.survival(env, policy, n, progress=say, record_steps=video_steps)
+    result = survival(env, policy, n, progress=say, record_steps=video_steps)
     frames = result.pop("frames", None)
     if cfg.eval_episodes > 0:
-        rec["eval"] = {"policy": result, "zero_action": evaluate.survival(env, None, n, progress=say)}
+        rec["eval"] = {"policy": result, "zero_action": survival(env, None, n, progress=say)}
         say(f"[{stage}] survival: policy {rec['eval']['policy']['survival']:.0%}, "
             f"zero action {rec['eval']['zero_action']['survival']:.0%}")
         progress.save()
     if frames is not None:
         try:
-            from bruce_rl.env.play import write_video
+            from bruce_rl.render import write_video
 
             write_video(env.model, frames, stage_dir / "video.mp4")  # the first evaluation episode
             say(f"[{stage}] video: {stage_dir / 'video.mp4'}")

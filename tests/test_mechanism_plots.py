@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from bruce_rl.model.builder import build
-from bruce_rl.model.plots import write_plots
+from bruce_rl.model.mechanism_plots import write_plots
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 NAMES = ("four_bar.png", "five_bar.png", "differential.png")
