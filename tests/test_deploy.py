@@ -119,6 +119,9 @@ def test_metadata_describes_the_training_setup(exported):
     np.testing.assert_allclose(meta["action"]["q_nom"], build().q_nom, atol=1e-7)
     assert meta["actuators"] == list(ACTUATORS) and meta["actuators"][0] == "hip_yaw_r"
     assert meta["rates"]["control_hz"] == pytest.approx(50.0)
+    # the robot it was trained on, and the filter gain it was trained with
+    assert meta["model"] == {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop", "terrain": "flat"}
+    assert meta["madgwick"]["beta"] == cfg.madgwick_beta
     assert meta["filters"]["action"]["cutoff_hz"] == cfg.filters.action_cutoff_hz
     # 10 Hz 2nd-order Butterworth at 50 Hz: unit gain at DC, as a low-pass must have
     b, a = meta["filters"]["action"]["b"], meta["filters"]["action"]["a"]

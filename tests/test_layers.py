@@ -114,10 +114,7 @@ def test_every_unit_has_a_layer():
 
 #: Known violations whose fix lies in a file being changed elsewhere right now; strict xfail, so
 #: the entry must go once the module is clean.
-PENDING = {
-    "bruce_rl.env.filters": "uses observation._xp: observation.py should make it public (or both move to a "
-                            "shared helper)",
-}
+PENDING: dict[str, str] = {}   # module -> why it still breaks a rule (a strict xfail until fixed)
 
 
 @pytest.mark.parametrize("module", [pytest.param(m, marks=pytest.mark.xfail(reason=PENDING[m], strict=True))

@@ -16,11 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bruce_rl.config_io import from_dict
+from bruce_rl.config_io import from_dict, to_dict
 from bruce_rl.files import UserError
 from bruce_rl.training import checkpoint
 from bruce_rl.training.config import TrainConfig, apply_overrides, env_config
-from bruce_rl.training.run import _build_env, train
+from bruce_rl.training.run import stage_env, train
 
 TINY = ["ppo.num_envs=8", "ppo.unroll_length=10", "ppo.batch_size=8", "ppo.num_minibatches=2",
         "ppo.num_updates_per_batch=2", "ppo.policy_hidden=[16, 16]", "ppo.value_hidden=[16, 16]",
@@ -62,7 +62,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
     last = checkpoint.latest(ckpts)
     cfg = from_dict(TrainConfig, json.loads((run / "config.json").read_text()))  # what the run trains with
     assert cfg.ppo.num_envs == 8 and cfg.stages == ("stand",)
-    env = _build_env(cfg, "stand")
+    env = stage_env(cfg, "stand")
     from bruce_rl.training.ppo import Learner
 
     learner = Learner(env, cfg.ppo)
@@ -150,7 +150,7 @@ def test_short_run_on_mjx_writes_a_valid_checkpoint(tmp_path):
 def _template(cfg):
     from bruce_rl.training.ppo import Learner
 
-    return Learner(_build_env(cfg, "stand"), cfg.ppo).init(0)
+    return Learner(stage_env(cfg, "stand"), cfg.ppo).init(0)
 
 
 def test_corrupt_or_mismatched_checkpoints_are_refused_clearly(tmp_path):
@@ -252,6 +252,24 @@ def test_settings_are_checked():
         env_config(apply_overrides(TrainConfig(), ["env.action_scal=0.3"]), "stand")
     cfg = apply_overrides(TrainConfig(), ["env.randomization.com_offset_m=0.01", "kicks.max_steps=2e6"])
     assert env_config(cfg, "kicks").randomization.com_offset_m == 0.01 and cfg.kicks.max_steps == 2e6
+
+
+def test_the_robot_model_is_one_setting_away_and_recorded_with_the_environment():
+    """``--set env.model.mechanisms=none`` trains on the serial robot: the stage's environment
+    simulates it (no equality constraint, motors on tendons), and its config (the policy's
+    metadata) says so; a bad name is refused by name."""
+    import mujoco
+
+    serial = stage_env(apply_overrides(TrainConfig(), ["env.model.mechanisms=none"]), "stand")
+    closed = stage_env(TrainConfig(), "stand")
+    assert serial.model.neq == 0 and closed.model.neq > 0
+    assert serial.model.actuator_trntype[serial.model.actuator("hip_motor1_r").id] == mujoco.mjtTrn.mjTRN_TENDON
+    assert to_dict(serial.cfg)["model"] == {"mechanisms": "none", "four_bar": "loop", "five_bar": "loop"}
+    poly = stage_env(apply_overrides(TrainConfig(), ["env.model.four_bar=poly"]), "stand")
+    connects = lambda m: int(np.sum(m.eq_type == mujoco.mjtEq.mjEQ_CONNECT))  # noqa: E731
+    assert connects(poly.model) == connects(closed.model) - 2   # each four-bar: a coupling, not a point
+    with pytest.raises(UserError, match="unknown mechanism 'hip'"):
+        env_config(apply_overrides(TrainConfig(), ["env.model.mechanisms=hip"]), "stand")
 
 
 @pytest.mark.parametrize("argv,needle", [

@@ -37,7 +37,7 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
     from bruce_rl.env import rewards
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.files import UserError
-    from bruce_rl.model import ACTUATORS, BuildOptions, build
+    from bruce_rl.model import ACTUATORS
     from bruce_rl.training.config import TrainConfig, apply_overrides, env_config
 
     if episodes < 1 or seconds <= 0:
@@ -51,7 +51,7 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
                         f"{base.history} frames")
     steps = int(round(seconds / base.control_dt_s))
     cfg = dataclasses.replace(base, episode_steps=steps + 1)  # no timeout inside the window
-    env = LocomotionEnv(build(BuildOptions(terrain=cfg.terrain)), cfg, engine="mujoco")
+    env = LocomotionEnv.from_config(cfg, engine="mujoco")
     reset, step = env.batched
     ankles = jnp.asarray([ACTUATORS.index(f"ankle_motor_{s}") for s in "rl"])
     zeros = jnp.zeros((episodes, env.action_size))

@@ -23,10 +23,9 @@ def run(engine: str = "mujoco", envs: int = 256, steps: int = 100, repeats: int 
     from bruce_rl.benchmarks import sim
     from bruce_rl.env.config import EnvConfig
     from bruce_rl.env.locomotion import LocomotionEnv
-    from bruce_rl.model import build
 
     cfg = EnvConfig()
-    env = LocomotionEnv(build(), cfg, engine=engine)
+    env = LocomotionEnv.from_config(cfg, engine=engine)
     reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
 
     def rollout(s):

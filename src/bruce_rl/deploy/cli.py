@@ -79,7 +79,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--policy", required=True, help="policy folder (policy.msgpack + policy.json)")
     p.add_argument("-o", "--output", required=True, help="ONNX file to write, e.g. policy.onnx")
     p.add_argument("--imu-rate-hz", type=float, default=500.0, help="rate the runtime feeds the Madgwick filter at")
-    p.add_argument("--madgwick-beta", type=float, default=0.05, help="Madgwick filter gain (rad/s)")
+    p.add_argument("--madgwick-beta", type=float, default=None,
+                   help="Madgwick filter gain (rad/s; default: the policy's env.madgwick_beta, else 0.05)")
     p.set_defaults(func=cmd_export)
     s = subparsers.add_parser("deploy-sim", help="run the deployment runtime against the simulated robot "
                                                  "(MuJoCo C at 500 Hz) and report standing survival")

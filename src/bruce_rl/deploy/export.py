@@ -115,6 +115,9 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
                    "targets": "q_nom + scale * clip(a, -1, 1), clipped to [ctrl_lo, ctrl_hi], then low-pass",
                    **reference},
         "actuators": list(meta["actuators"]),
+        # the robot it was trained on (env.model, env.terrain): mechanisms closed and representation
+        "model": {**env.get("model", {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop"}),
+                  "terrain": env.get("terrain", "flat")},
         "rates": {"control_dt_s": dt, "control_hz": 1.0 / dt, "imu_hz": float(imu_rate_hz),
                   "physics_substeps": int(env["substeps"])},
         "filters": {"action": lowpass(f["action_cutoff_hz"], f["action_deadband_rad"]),
@@ -131,8 +134,10 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
 
 
 def export(policy_path: str | Path, output: str | Path, imu_rate_hz: float = DEFAULT_IMU_HZ,
-           madgwick_beta: float = DEFAULT_BETA, check_samples: int = 256, seed: int = 0) -> dict:
-    """Write ``output`` (whole or not at all); returns a summary incl. the measured ONNX-vs-JAX error."""
+           madgwick_beta: float | None = None, check_samples: int = 256, seed: int = 0) -> dict:
+    """Write ``output`` (whole or not at all); returns a summary incl. the measured ONNX-vs-JAX error.
+    ``madgwick_beta``: the runtime filter's gain (default: the one the policy was trained with,
+    ``env.madgwick_beta``, else ``DEFAULT_BETA``)."""
     output = Path(output)
     if output.is_dir():
         raise UserError(f"{output} is a directory: give a file name such as {output / 'policy.onnx'}")
@@ -146,7 +151,8 @@ def export(policy_path: str | Path, output: str | Path, imu_rate_hz: float = DEF
 
     import onnxruntime as ort
 
-    from bruce_rl.model import ACTUATORS, BuildOptions, build
+    from bruce_rl.env.locomotion import robot
+    from bruce_rl.model import ACTUATORS
     from bruce_rl.policy import load
 
     trained = load(policy_path)
@@ -154,8 +160,10 @@ def export(policy_path: str | Path, output: str | Path, imu_rate_hz: float = DEF
     if list(meta["actuators"]) != list(ACTUATORS):
         raise UserError(f"policy {policy_path} drives {meta['actuators']}, this model's actuators are "
                         f"{list(ACTUATORS)}: export it with the bruce-rl version it was trained with")
-    bm = build(BuildOptions(terrain=meta["env"].get("terrain", "flat")))
+    bm = robot(trained.env_config)         # the model it was trained on (its q_nom and ranges)
     m = bm.model
+    if madgwick_beta is None:
+        madgwick_beta = float(meta["env"].get("madgwick_beta", DEFAULT_BETA))
     blob = (Path(policy_path) / "policy.msgpack" if Path(policy_path).is_dir() else Path(policy_path)).read_bytes()
     source = {"policy": str(policy_path), "sha256": hashlib.sha256(blob).hexdigest(), "stage": meta.get("stage"),
               "provenance": meta.get("provenance", {})}

@@ -80,7 +80,6 @@ def env_survival(policy_folder: str | Path, episodes: int, seconds: float, seed:
     episodes from ``PRNGKey(seed)``), at the constant ``command`` (vx, vy, yaw rate) where given,
     else at the stage's own random commands."""
     from bruce_rl.env.locomotion import LocomotionEnv
-    from bruce_rl.model import BuildOptions, build
     from bruce_rl.policy import load
     from bruce_rl.training.survival import survival
 
@@ -89,7 +88,7 @@ def env_survival(policy_folder: str | Path, episodes: int, seconds: float, seed:
     cfg = dataclasses.replace(cfg, episode_steps=max(1, int(round(seconds / cfg.control_dt_s))))
     if command is not None:
         cfg = dataclasses.replace(cfg, commands=fixed_command(cfg.commands, command))
-    env = LocomotionEnv(build(BuildOptions(terrain=cfg.terrain)), cfg)
+    env = LocomotionEnv.from_config(cfg)
     out = survival(env, trained.act, episodes, seed=seed)
     return {"where": f"training env ({meta.get('stage')} stage config, MuJoCo C)", "seed": seed,
             "command": None if command is None else [float(c) for c in command], **out}

@@ -7,6 +7,7 @@ Formulations for Final-Stage Locomotion". Values the paper does not give are mar
 from __future__ import annotations
 
 import dataclasses
+import typing
 
 from bruce_rl.env.observation import GYRO
 
@@ -128,7 +129,33 @@ class Commands:
 
 
 @dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The robot the environment simulates (``model.BuildOptions``; its floor is ``EnvConfig.terrain``,
+    which the stages switch). Every policy's metadata and ONNX file record it. The play of each
+    episode's mechanisms is ``Randomization.backlash_deg``; the built model has none."""
+
+    # closed chains: all (the paper's robot), none (the serial "simplified" robot, ideal mappings),
+    # or a comma list of differential, five_bar, four_bar
+    mechanisms: str = "all"
+    four_bar: str = "loop"                        # loop (point constraint) | poly (polynomial coupling, eq. 6)
+    five_bar: str = "loop"                        # loop (eq. 4) | poly (polynomial tendon coupling)
+
+    def __post_init__(self) -> None:
+        self.build_options("flat")                # the model layer checks the names
+
+    def build_options(self, terrain: str):
+        from bruce_rl.model import BuildOptions
+
+        return BuildOptions(mechanisms=self.mechanisms, four_bar=self.four_bar, five_bar=self.five_bar,
+                            terrain=terrain)
+
+
+@dataclasses.dataclass(frozen=True)
 class EnvConfig:
+    #: Stored configurations (policy files, run folders) written before these fields existed were
+    #: trained with these values (``config_io.from_dict``).
+    LEGACY_DEFAULTS: typing.ClassVar[dict] = {"gravity_estimate": "exact"}
+
     control_dt_s: float = 0.02                    # policy at 50 Hz (§V-B)
     substeps: int = 10                            # 10 x 2 ms physics steps
     episode_steps: int = 1000                     # 20 s
@@ -156,6 +183,7 @@ class EnvConfig:
     min_base_height_m: float = 0.2                # a fall ends the episode (ASSUMED)
     max_tilt_rad: float = 1.0
     terrain: str = "flat"                         # flat | rough: the model's floor this stage needs
+    model: ModelConfig = ModelConfig()
     randomization: Randomization = Randomization()
     disturbances: Disturbances = Disturbances()
     latency: Latency = Latency()

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 
-from bruce_rl.env.observation import _xp
+from bruce_rl.env.observation import array_module
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +40,7 @@ class Butterworth:
         """Filter state ``[2, ...]`` at rest on the constant input ``x0`` (no start-up transient).
 
         ``xp``: the array module (default ``jax.numpy``; ``numpy`` in the deployment runtime)."""
-        xp = _xp(xp)
+        xp = array_module(xp)
         # The recursion at rest on x = 1 with unit DC gain (y = 1): z2 = b2 - a2, z1 = b1 - a1 + z2
         # (scipy.signal.lfilter_zi's values, by hand so the runtime needs no scipy).
         _, b1, b2 = self.b
@@ -53,7 +53,7 @@ class Butterworth:
 
     def step(self, state, x, xp=None):
         """One sample: ``(state, x) -> (state', y)`` (scipy.signal.lfilter's recursion, a[0] = 1)."""
-        xp = _xp(xp)
+        xp = array_module(xp)
         b0, b1, b2 = self.b
         _, a1, a2 = self.a
         y = b0 * x + state[0]
@@ -68,6 +68,6 @@ def deadband(previous, x, width: float, xp=None):
     ``y_t = y_{t-1}`` while ``|x_t - y_{t-1}| <= width``, else ``x_t - sign(x_t - y_{t-1}) width``:
     small jitter is suppressed without the jumps of a plain threshold. ``width = 0`` is identity.
     """
-    xp = _xp(xp)
+    xp = array_module(xp)
     d = x - previous
     return xp.where(xp.abs(d) <= width, previous, x - xp.sign(d) * width)

@@ -102,6 +102,12 @@ class EnvState:
 
 
 class LocomotionEnv:
+    @classmethod
+    def from_config(cls, config: EnvConfig = EnvConfig(), engine: str = "mujoco") -> "LocomotionEnv":
+        """The environment of ``config`` on ``engine``, with the robot its ``model`` section and
+        ``terrain`` describe: the one way every command builds an environment."""
+        return cls(robot(config), config, engine=engine)
+
     def __init__(self, bm: BruceModel, config: EnvConfig = EnvConfig(), engine: str = "mujoco"):
         self.bm, self.cfg = bm, config
         self.layout = observation.Layout(config.gyro, config.gait_clock)
@@ -111,9 +117,13 @@ class LocomotionEnv:
             raise ValueError(f"control_dt_s {config.control_dt_s} must equal substeps x timestep "
                              f"({config.substeps} x {m.opt.timestep})")
         self.engine = make_engine(engine, m, config.substeps)
-        if bm.options.terrain != config.terrain:
-            raise ValueError(f"this stage needs terrain={config.terrain!r} but the model was built with "
-                             f"terrain={bm.options.terrain!r}: build it with BuildOptions(terrain={config.terrain!r})")
+        built = (bm.options.mechanisms, bm.options.four_bar, bm.options.five_bar, bm.options.terrain)
+        wanted = config.model.build_options(config.terrain)
+        if built != (wanted.mechanisms, wanted.four_bar, wanted.five_bar, wanted.terrain):
+            raise ValueError(f"the model was built as {bm.options.variant} (four-bar {bm.options.four_bar}, five-bar "
+                             f"{bm.options.five_bar}, terrain {bm.options.terrain}) but the configuration asks for "
+                             f"{wanted.variant} (four-bar {wanted.four_bar}, five-bar {wanted.five_bar}, terrain "
+                             f"{wanted.terrain}): build the environment with LocomotionEnv.from_config")
         key = m.key("home").id
         self.q_nom = jnp.asarray(bm.q_nom, jnp.float32)
         self.qpos0 = jnp.asarray(m.key_qpos[key], jnp.float32)
@@ -552,6 +562,21 @@ class LocomotionEnv:
 
 #: Size of the critic's observation (``LocomotionEnv._privileged``).
 PRIVILEGED_SIZE = 3 + 3 + 3 + 1 + 16 * 3 + 2 + 2 + 2 + 2 + 3 + 16 + 1 + 16 + 3 + 1 + 1 + 1 + 1
+
+
+_ROBOTS: dict[str, BruceModel] = {}
+
+
+def robot(config: EnvConfig) -> BruceModel:
+    """The model ``config`` simulates (built once per process and options: every stage and
+    evaluation of a run uses the same few)."""
+    from bruce_rl.model import build
+
+    options = config.model.build_options(config.terrain)
+    key = repr(options)
+    if key not in _ROBOTS:
+        _ROBOTS[key] = build(options)
+    return _ROBOTS[key]
 
 
 _SOLIMP_TABLES: dict[str, np.ndarray] = {}

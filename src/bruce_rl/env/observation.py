@@ -69,7 +69,7 @@ class Layout:
 
     def frame(self, gyro, quat_wxyz, command, q_motor, q_nom, last_action, xp=None, phase=None):
         """One observation frame ``o_t`` (``[size]``); ``phase`` (rad, the first foot's) where ``clock``."""
-        xp = _xp(xp)
+        xp = array_module(xp)
         axes = GYRO[self.gyro][1]
         if self.clock and phase is None:
             raise ValueError("this observation layout has the gait clock: pass the gait phase")
@@ -82,11 +82,11 @@ def clock_phase(phase, command, epsilon, xp=None):
     """The phase the clock shows: ``phase`` while ``|command| > epsilon`` (the feet-phase reward's
     gate), else π (both feet in stance). Standing, the clock is then a constant the policy learns
     nothing from; a running clock there measurably hurt the balancing stages (docs/training.md)."""
-    xp = _xp(xp)
+    xp = array_module(xp)
     return xp.where(xp.linalg.norm(command, axis=-1) > epsilon, phase, xp.pi)
 
 
-def _xp(xp):
+def array_module(xp):
     """``xp`` or, by default, ``jax.numpy`` (imported only then: the deployment runtime has no JAX)."""
     if xp is not None:
         return xp
@@ -97,7 +97,7 @@ def _xp(xp):
 
 def projected_gravity(quat_wxyz, xp=None):
     """Gravity direction in the IMU frame, ``R^T (0, 0, -1) = -(third row of R)``, from a unit quaternion."""
-    xp = _xp(xp)
+    xp = array_module(xp)
     w, x, y, z = quat_wxyz[..., 0], quat_wxyz[..., 1], quat_wxyz[..., 2], quat_wxyz[..., 3]
     return -xp.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
 
@@ -105,7 +105,7 @@ def projected_gravity(quat_wxyz, xp=None):
 def quat_from_gravity(up, xp=None):
     """The zero-yaw orientation (wxyz, IMU -> world) whose up axis in the IMU frame is ``up``: the
     Madgwick filter's start from an accelerometer at rest (``deploy.madgwick.quat_from_accelerometer``)."""
-    xp = _xp(xp)
+    xp = array_module(xp)
     ax, ay, az = up[..., 0], up[..., 1], up[..., 2]
     roll = xp.arctan2(ay, az)
     pitch = xp.arctan2(-ax, xp.sqrt(ay * ay + az * az))
@@ -119,7 +119,7 @@ def madgwick_correct(quat, acc, beta, dt, xp=None):
     gradient of ``|R^T (0,0,1) - acc / |acc||^2``, then is renormalised. ``deploy.madgwick.Madgwick.update``
     adds the gyro's rate before the same step; a zero reading (free fall) or a zero gradient
     leaves ``quat`` as it is."""
-    xp = _xp(xp)
+    xp = array_module(xp)
     w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
     norm_a = xp.sqrt(xp.sum(acc * acc, axis=-1))
     a = acc / xp.maximum(norm_a, 1e-9)[..., None]
@@ -136,5 +136,5 @@ def madgwick_correct(quat, acc, beta, dt, xp=None):
 
 def push_history(history, new_frame, xp=None):
     """``[H, size]`` history with ``new_frame`` first: the stacked ``O_t``, newest first."""
-    xp = _xp(xp)
+    xp = array_module(xp)
     return xp.concatenate([new_frame[None], history[:-1]], axis=0)

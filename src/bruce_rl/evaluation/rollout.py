@@ -233,10 +233,6 @@ def run_policy(env: LocomotionEnv, policy: Callable | None, jobs: list[Job], max
     return Runner(env, policy, nslots).run(jobs, progress)
 
 
-def make_env(bm, cfg: EnvConfig, engine: str) -> LocomotionEnv:
-    return LocomotionEnv(bm, cfg, engine=engine)
-
-
 # ---------------------------------------------------------------------- model-based baseline
 def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[str], None] | None = None) -> list[Trajectory]:
     """The model-based baseline (``bruce_rl.control``) through the same jobs, one at a time, each

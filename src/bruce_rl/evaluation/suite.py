@@ -320,8 +320,8 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
     that receives every run's ``rollout.Trajectory``)."""
     import platform
 
+    from bruce_rl.env.locomotion import LocomotionEnv, robot
     from bruce_rl.evaluation import rollout
-    from bruce_rl.model import build
 
     progress = progress or rollout.say
     t0 = time.time()
@@ -343,16 +343,16 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
     if not job_list:
         raise UserError(f"nothing to run: --only {','.join(only)} leaves no runs in suite {s.name}")
     longest = max(j.steps(dt) for j in job_list)
-    bm = build()
     progress(f"[eval] {controller} {policy} (stage {meta.get('stage')}), suite {s.name}, {s.episodes} episode(s), "
              f"engine {engine if controller == 'rl' else 'mujoco (500 Hz loop)'}")
     gap = None
     if controller == "rl":
-        env = rollout.make_env(bm, rollout.eval_config(cfg, longest), engine)
+        env = LocomotionEnv.from_config(rollout.eval_config(cfg, longest), engine)
         trajs = rollout.run_policy(env, act, job_list, progress=progress)
         if engine_gap_engine:
             other = [dataclasses.replace(j, video=False) for j in job_list if j.surface.name == "training"]
-            env2 = rollout.make_env(bm, rollout.eval_config(cfg, max(j.steps(dt) for j in other)), engine_gap_engine)
+            env2 = LocomotionEnv.from_config(rollout.eval_config(cfg, max(j.steps(dt) for j in other)),
+                                             engine_gap_engine)
             progress(f"[eval] engine gap: the {len(other)} runs on the training floor again on {engine_gap_engine}")
             trajs2 = rollout.run_policy(env2, act, other, progress=progress)
             gap = engine_gap([t for t in trajs if t.job.surface.name == "training"], trajs2)
@@ -365,7 +365,7 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
                              f"{tr.failure}")
         notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each (its Python QPs run slower than real time); "
                      f"randomised runs are skipped (no randomisation path in the controller)")
-        model = bm.model
+        model = robot(rollout.eval_config(cfg, longest)).model
     if trajectories is not None:
         trajectories.extend(trajs)
     if act is None and controller == "rl":

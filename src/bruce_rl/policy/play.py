@@ -26,7 +26,6 @@ def rollout_qpos(policy: str | Path, seconds: float, stage: str | None = None, e
 
     from bruce_rl.env.config import stage as stage_config
     from bruce_rl.env.locomotion import LocomotionEnv
-    from bruce_rl.model import BuildOptions, build
 
     act = None
     if str(policy) not in POLICIES:
@@ -45,7 +44,7 @@ def rollout_qpos(policy: str | Path, seconds: float, stage: str | None = None, e
         stage = stage or "stand"
         cfg = stage_config(stage)
     if env is None:
-        env = LocomotionEnv(build(BuildOptions(terrain=cfg.terrain)), cfg, engine=engine)
+        env = LocomotionEnv.from_config(cfg, engine=engine)
     cfg = env.cfg
     reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
     key = jax.random.PRNGKey(seed)

@@ -104,12 +104,11 @@ def init_source(init_from: str) -> Path:
     return src
 
 
-def _build_env(cfg: TrainConfig, stage: str, engine: str | None = None, run_dir: Path | None = None):
+def stage_env(cfg: TrainConfig, stage: str, engine: str | None = None, run_dir: Path | None = None):
     """The stage's environment. In a run folder its EnvConfig is frozen at the stage's start
     (``<stage>/env.json``), so a resumed run trains on the same task even if the defaults change."""
     from bruce_rl.env.config import EnvConfig
     from bruce_rl.env.locomotion import LocomotionEnv
-    from bruce_rl.model import BuildOptions, build
 
     snapshot = run_dir / stage / "env.json" if run_dir is not None else None
     if snapshot is not None and snapshot.is_file():
@@ -119,8 +118,7 @@ def _build_env(cfg: TrainConfig, stage: str, engine: str | None = None, run_dir:
         if snapshot is not None:
             snapshot.parent.mkdir(parents=True, exist_ok=True)
             atomic_write(snapshot, json.dumps(to_dict(ecfg), indent=1))
-    bm = build(BuildOptions(terrain=ecfg.terrain))
-    return LocomotionEnv(bm, ecfg, engine=engine or cfg.engine)
+    return LocomotionEnv.from_config(ecfg, engine=engine or cfg.engine)
 
 
 class Logger:
@@ -235,7 +233,7 @@ def _evaluate_pending(cfg, run_dir: Path, progress, say) -> None:
     for stage in cfg.stages:
         rec = progress.stage(stage)
         if rec.pop("eval_pending", False):
-            _end_of_stage(cfg, stage, run_dir / stage, rec, progress, say, _build_env(cfg, stage, "mujoco", run_dir))
+            _end_of_stage(cfg, stage, run_dir / stage, rec, progress, say, stage_env(cfg, stage, "mujoco", run_dir))
             progress.save()
 
 
@@ -261,7 +259,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     stage_dir = run_dir / stage
     ckpt_dir = stage_dir / "checkpoints"
     stage_dir.mkdir(parents=True, exist_ok=True)
-    env = _build_env(cfg, stage, run_dir=run_dir)
+    env = stage_env(cfg, stage, run_dir=run_dir)
     learner = Learner(env, cfg.ppo)
     ts = learner.init(cfg.ppo.seed)
     own = checkpoint.latest(ckpt_dir)
