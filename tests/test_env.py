@@ -55,7 +55,7 @@ def test_same_seed_same_trajectory_and_new_seed_differs(fns):
 
 def test_randomization_in_range_and_resampled_per_episode(env):
     cfg = env.cfg.randomization
-    draws = [env._randomize(jax.random.PRNGKey(i)) for i in range(20)]
+    draws = [env.randomize(jax.random.PRNGKey(i)) for i in range(20)]
     scale = np.array([np.asarray(d.body_mass) / np.asarray(env.body_mass0).clip(1e-12) for d in draws])
     real = np.asarray(env.body_mass0) > 0
     assert scale[:, real].min() >= cfg.mass_scale[0] - 1e-6 and scale[:, real].max() <= cfg.mass_scale[1] + 1e-6
@@ -107,7 +107,7 @@ def test_curriculum_stages():
 
 
 def test_backlash_and_constraint_stiffness_are_randomized(env):
-    draws = [env._randomize(jax.random.PRNGKey(i)) for i in range(12)]
+    draws = [env.randomize(jax.random.PRNGKey(i)) for i in range(12)]
     widths = {round(float(d.eq_solimp[0, 2]), 6) for d in draws}
     assert len(widths) > 2  # different deadbands across episodes
     assert env.solimp_table.shape == (11, env.model.neq, 5)

@@ -28,7 +28,7 @@ def rough():
 def test_terrain_is_redrawn_per_episode_within_range(rough):
     lo, hi = rough.cfg.randomization.terrain_height_m
     top = rough.hfield_size[2]
-    pos = np.array([np.asarray(rough._randomize(jax.random.PRNGKey(i)).terrain_pos) for i in range(30)])
+    pos = np.array([np.asarray(rough.randomize(jax.random.PRNGKey(i)).terrain_pos) for i in range(30)])
     height = pos[:, 2] + top                      # bumps rise this far above the floor
     assert np.all((height >= lo - 1e-7) & (height <= hi + 1e-7))
     assert np.all(np.abs(pos[:, :2]) <= rough.cfg.randomization.terrain_shift_m)
@@ -41,7 +41,7 @@ def test_terrain_height_matches_mujoco_ray_casts(rough):
     body_pos = m.body_pos.copy()
     try:
         for seed in (7, 8):
-            rnd = rough._randomize(jax.random.PRNGKey(seed))
+            rnd = rough.randomize(jax.random.PRNGKey(seed))
             m.body_pos[rough.terrain_body] = np.asarray(rnd.terrain_pos)
             mujoco.mj_forward(m, d)
             xy = np.random.default_rng(seed).uniform(0.3, 1.5, (40, 2))  # clear of the robot
@@ -92,7 +92,7 @@ def test_displaced_imu_reads_what_a_mujoco_accelerometer_there_reads():
     d.qvel[3:6] = [1.5, -2.0, 3.0]            # a fast spin of the base makes the lever arm matter
     d.qvel[6:] = np.random.default_rng(1).normal(0, 0.5, m.nv - 6)
     mujoco.mj_forward(m, d)
-    rnd = dataclasses.replace(env._randomize(jax.random.PRNGKey(0)), imu_offset=jnp.asarray(r, jnp.float32),
+    rnd = dataclasses.replace(env.randomize(jax.random.PRNGKey(0)), imu_offset=jnp.asarray(r, jnp.float32),
                               imu_tilt=jnp.zeros(3))
     _, acc, _ = env.imu(jnp.asarray(d.sensordata[:env.model.nsensordata], jnp.float32), rnd)
     expected = d.sensor("acc_moved").data
@@ -235,7 +235,7 @@ def test_once_per_control_step_filter_follows_the_runtimes_500_hz_filter():
     mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
     for _ in range(500):                                       # settle: both filters start at rest
         mujoco.mj_step(m, d)
-    rnd = dataclasses.replace(env._randomize(jax.random.PRNGKey(0)), imu_offset=jnp.asarray(r, jnp.float32),
+    rnd = dataclasses.replace(env.randomize(jax.random.PRNGKey(0)), imu_offset=jnp.asarray(r, jnp.float32),
                               imu_tilt=jnp.zeros(3))
     n = env.model.nsensordata
     estimate = jax.jit(env.imu_estimate)
@@ -279,7 +279,7 @@ def test_all_rates_gyro_frame_holds_the_tilted_imus_three_rates():
     d.joint("floating_base").qvel[3:6] = [0.4, -0.7, 0.2]   # the base turning about all three axes
     mujoco.mj_forward(bm.model, d)
     tilt = np.array([0.05, -0.03, 0.02])
-    rnd = dataclasses.replace(env._randomize(jax.random.PRNGKey(0)), imu_tilt=jnp.asarray(tilt, jnp.float32))
+    rnd = dataclasses.replace(env.randomize(jax.random.PRNGKey(0)), imu_tilt=jnp.asarray(tilt, jnp.float32))
     sd = jnp.asarray(d.sensordata, jnp.float32)
     expected = Rotation.from_rotvec(tilt).inv().apply(d.sensor("imu_gyro").data)
     assert np.abs(d.sensor("imu_gyro").data).min() > 0.1

@@ -320,8 +320,9 @@ class LocomotionEnv:
         if self.cfg.gravity_estimate == "exact":
             return quat, attitude_error
         q = _quat_mul(attitude_error, quat)
-        for _ in range(self.cfg.substeps):
-            q = observation.madgwick_correct(q, acc, self.cfg.madgwick_beta, self.model.opt.timestep)
+        beta, dt = self.cfg.madgwick_beta, self.model.opt.timestep
+        # a loop, not unrolled: ten copies of the correction made the step compile 1.9 s longer
+        q = jax.lax.fori_loop(0, self.cfg.substeps, lambda _, q: observation.madgwick_correct(q, acc, beta, dt), q)
         return q, _quat_mul(q, _quat_conj(quat))
 
     def imu_estimate_reset(self, sensordata, rnd: Randomized):
