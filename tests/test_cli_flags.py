@@ -30,6 +30,21 @@ def test_flags_that_do_not_apply_are_refused_by_name(tmp_path, monkeypatch, caps
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("argv,needles", [
+    (["mpc", "--hz", "2.0"], ["--hz"]),
+    (["mpc", "--record-reference", "g.json", "--json", "r.json", "--stand", "--max-vx", "0.2", "--ramp", "0.1"],
+     ["--json", "--stand", "--max-vx", "--ramp"]),
+    (["mpc", "--stand", "--vx", "0.1", "--yaw-rate", "0.2"], ["--vx", "--yaw-rate"]),
+    (["bench", "sim", "--engine", "mjx", "--threads", "2"], ["--threads"]),
+])
+def test_flags_of_another_mode_are_refused_by_name(tmp_path, monkeypatch, capsys, argv, needles):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert all(n in err for n in needles) and "not apply" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_only_user_errors_exit_2_a_crash_keeps_its_traceback(monkeypatch):
     """A bug (any exception but UserError) is not dressed up as an input error."""
     import bruce_rl.model as model

@@ -122,6 +122,8 @@ def test_metadata_describes_the_training_setup(exported):
     # the robot it was trained on, and the filter gain it was trained with
     assert meta["model"] == {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop", "terrain": "flat"}
     assert meta["madgwick"]["beta"] == cfg.madgwick_beta
+    assert (meta["termination"]["min_base_height_m"], meta["termination"]["max_tilt_rad"]) == (
+        cfg.min_base_height_m, cfg.max_tilt_rad)
     assert meta["filters"]["action"]["cutoff_hz"] == cfg.filters.action_cutoff_hz
     # 10 Hz 2nd-order Butterworth at 50 Hz: unit gain at DC, as a low-pass must have
     b, a = meta["filters"]["action"]["b"], meta["filters"]["action"]["a"]

@@ -180,6 +180,7 @@ def test_importing_the_engines_prints_no_warp_noise_and_warp_fails_cleanly():
     code = """
 import logging
 logging.basicConfig(level=logging.DEBUG)
+import bruce_rl.engines.base  # the import that silences mjx (before Brax)
 import bruce_rl.engines as engines
 import brax.training.acting
 from bruce_rl.files import UserError

@@ -173,6 +173,34 @@ def test_bad_policy_path_is_a_user_error(tmp_path):
         load(str(tmp_path / "nothing"))
 
 
+def test_figures_and_videos_are_written_whole_or_not_at_all(tmp_path):
+    """``files.atomic_path``, which the figures, videos and training curves write through: the
+    writer gets a name with the file's suffix (its format), the file appears only when the block
+    ends, and a failing writer leaves the old file and no temporary one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bruce_rl.files import UserError, atomic_path
+
+    path = tmp_path / "plot.png"
+    path.write_bytes(b"old")
+    with atomic_path(path) as tmp:
+        assert tmp.parent == tmp_path and tmp.suffix == ".png" and path.read_bytes() == b"old"
+        fig = plt.figure()
+        fig.savefig(tmp)
+        plt.close(fig)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    new = path.read_bytes()
+    with pytest.raises(RuntimeError, match="writer failed"), atomic_path(path) as tmp:
+        tmp.write_bytes(b"partial")
+        raise RuntimeError("writer failed")
+    assert path.read_bytes() == new and sorted(p.name for p in tmp_path.iterdir()) == ["plot.png"]
+    with pytest.raises(UserError, match="does not exist"), atomic_path(tmp_path / "no" / "plot.png"):
+        pass
+
+
 # ---------------------------------------------------------------------- end to end (one compile)
 def _make_policy(path):
     """A fresh stand policy folder as training writes it (near-zero actions)."""

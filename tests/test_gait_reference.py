@@ -127,4 +127,5 @@ def test_record_reference_command_writes_a_loadable_fit_and_refuses_a_frequency_
     assert amplitude[ACTUATORS.index("knee_motor_r")] > 0.05 > amplitude[ACTUATORS.index("shoulder_roll_r")]
     bad = tmp_path / "bad.json"
     assert main(["mpc", "--record-reference", str(bad), "--hz", "5.0"]) == 2
-    assert "planner" in capsys.readouterr().err and not bad.exists()
+    err = capsys.readouterr().err
+    assert "5.0 Hz" in err and "planner" in err and not bad.exists()   # names the value and the limit

@@ -131,6 +131,11 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
     meta = json.loads((run / "kicks" / "policy" / "policy.json").read_text())
     assert meta["provenance"]["stage_steps"] == 2 * ITER and meta["actuators"][0] == "hip_yaw_r"
+    # the report of the run draws each stage's curves as the run did (training/curves.py)
+    from bruce_rl.evaluation.report import build_html
+
+    page = build_html(run)
+    assert page.count('alt="stand training curves"') == 1 and page.count('alt="kicks training curves"') == 1
 
 
 @pytest.mark.skipif(os.environ.get("BRUCE_RL_MJX_TRAINING_TEST") != "1",
@@ -252,6 +257,33 @@ def test_settings_are_checked():
         env_config(apply_overrides(TrainConfig(), ["env.action_scal=0.3"]), "stand")
     cfg = apply_overrides(TrainConfig(), ["env.randomization.com_offset_m=0.01", "kicks.max_steps=2e6"])
     assert env_config(cfg, "kicks").randomization.com_offset_m == 0.01 and cfg.kicks.max_steps == 2e6
+
+
+def test_each_stage_is_defined_once_in_the_curriculum(tmp_path):
+    """A stage's environment and goal come from one registry (training/curriculum.py); a run's
+    settings override them by the stage's name, and a bad environment setting in a config file
+    fails when the file is read, naming the stage and the key."""
+    from bruce_rl.env.config import STAGES, stage
+    from bruce_rl.training import config as tconfig
+    from bruce_rl.training.curriculum import CURRICULUM
+
+    assert tuple(CURRICULUM) == STAGES == TrainConfig().stages
+    for name, s in CURRICULUM.items():
+        assert s.env == stage(name) and TrainConfig().goal(name) == s.goal == getattr(TrainConfig(), name)
+        assert env_config(TrainConfig(), name) == s.env
+    assert CURRICULUM["walk"].goal.tracking > 0 and CURRICULUM["stand"].goal.tracking == 0
+    cfg = apply_overrides(TrainConfig(), ["walk.max_steps=1e6", "env.terrain=flat"])
+    assert cfg.goal("walk").max_steps == 1e6 and cfg.goal("stand") == CURRICULUM["stand"].goal
+    assert env_config(cfg, "walk").terrain == "flat" and env_config(cfg, "walk").reward_shape.tracking_sigma == 0.1
+    with pytest.raises(UserError, match="unknown stage 'jump'"):
+        TrainConfig().goal("jump")
+    # a run's config.json round-trips, and one with a typo is refused as it is read
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(to_dict(cfg)))
+    assert tconfig.load(path, []) == cfg
+    path.write_text(json.dumps({**to_dict(cfg), "env": {"reward_scales.feet_phse": 3}}))
+    with pytest.raises(UserError, match="stage stand: unknown environment setting env.reward_scales.feet_phse"):
+        tconfig.load(path, [])
 
 
 def test_the_robot_model_is_one_setting_away_and_recorded_with_the_environment():

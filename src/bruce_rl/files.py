@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 
@@ -25,24 +27,36 @@ def refuse_flags(flags: dict[str, object], why: str, alternative: str = "") -> N
         raise UserError(f"{why}: {', '.join(given)} {'does' if one else 'do'} not apply; {fix}")
 
 
-def atomic_write(path: str | Path, text: str | bytes) -> None:
-    """Write ``text`` (or bytes) to ``path`` via a temporary file in the same folder, flushed to disk
-    before the rename: never a partial file, even when the process is killed."""
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary file name beside ``path`` (same suffix, for writers that pick the format by it:
+    matplotlib, ffmpeg) to write to: renamed onto ``path`` once the block ends, flushed to disk
+    first, and removed if it raises. Never a partial file at ``path``, even when the process is
+    killed."""
     path = Path(path)
     if path.exists() and path.is_dir():
         raise UserError(f"{path} is a directory: give a file name inside it")
     if not path.parent.exists():
         raise UserError(f"folder {path.parent} does not exist: create it first or choose another path")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
+    os.close(fd)
+    tmp = Path(name)
     try:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; a result file is an ordinary file
-        with os.fdopen(fd, "wb" if isinstance(text, bytes) else "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    finally:
+        tmp.unlink(missing_ok=True)   # only left where the block or the rename failed
+
+
+def atomic_write(path: str | Path, text: str | bytes) -> None:
+    """Write ``text`` (or bytes) to ``path`` whole or not at all (``atomic_path``)."""
+    with atomic_path(path) as tmp, open(tmp, "wb" if isinstance(text, bytes) else "w") as f:
+        f.write(text)

@@ -9,12 +9,11 @@ written with imageio's bundled ffmpeg, atomically.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
-from bruce_rl.files import UserError
+from bruce_rl.files import UserError, atomic_path
 
 
 def write_video(model, qpos: np.ndarray, path: str | Path, fps: int = 50, width: int = 640, height: int = 480) -> Path:
@@ -25,21 +24,14 @@ def write_video(model, qpos: np.ndarray, path: str | Path, fps: int = 50, width:
     path = Path(path)
     if path.suffix.lower() != ".mp4":
         raise UserError(f"the video must be an .mp4 file, got {path}")
-    if not path.parent.exists():
-        raise UserError(f"folder {path.parent} does not exist")
     data = mujoco.MjData(model)
-    tmp = path.with_name(f".{path.name}.tmp.mp4")
-    try:
-        with mujoco.Renderer(model, height, width) as renderer, imageio.get_writer(
-                tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
-            for q in qpos:
-                data.qpos[:] = q
-                mujoco.mj_forward(model, data)
-                renderer.update_scene(data, camera="track")
-                writer.append_data(renderer.render())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(path) as tmp, mujoco.Renderer(model, height, width) as renderer, imageio.get_writer(
+            tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
+        for q in qpos:
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera="track")
+            writer.append_data(renderer.render())
     return path
 
 

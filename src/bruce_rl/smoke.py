@@ -15,16 +15,19 @@ import argparse
 import dataclasses
 import os
 
+from bruce_rl.env.config import STAGES
+
 ENV = "BRUCE_RL_SMOKE"
 
 # One PPO iteration per stage on a tiny batch (8 envs x 10 steps x 2 minibatches = 160 env steps)
-# and tiny networks; every stage ends on its step budget; its evaluation is one short episode and
-# its video a few frames, so each stage still exports, evaluates and films its policy.
+# and tiny networks; every stage ends on its step budget and exports its policy. The end-of-stage
+# evaluation and video are off (each compiles another batched step: ~8 s a stage);
+# tests/test_training.py runs them.
 TRAIN_SETTINGS = (
     "ppo.num_envs=8", "ppo.unroll_length=10", "ppo.batch_size=8", "ppo.num_minibatches=2",
     "ppo.num_updates_per_batch=1", "ppo.policy_hidden=[16, 16]", "ppo.value_hidden=[16, 16]",
-    "env.episode_steps=20", "eval_episodes=1", "video_seconds=0.1",
-    *(f"{stage}.{key}" for stage in ("stand", "kicks", "terrain", "walk")
+    "env.episode_steps=20", "eval_episodes=0", "video_seconds=0",
+    *(f"{stage}.{key}" for stage in STAGES
       for key in ("max_steps=160", "min_steps=0")),
 )
 SECONDS = 0.2              # simulated time of play, mpc, deploy-sim, bench balance, model parity

@@ -36,8 +36,45 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
 
     from bruce_rl.env import rewards
     from bruce_rl.env.locomotion import LocomotionEnv
-    from bruce_rl.files import UserError
     from bruce_rl.model import ACTUATORS
+
+    cfg, steps = _config(stage, episodes, seconds, fit_frames, settings)
+    env = LocomotionEnv.from_config(cfg, engine="mujoco")
+    ankles = jnp.asarray([ACTUATORS.index(f"ankle_motor_{s}") for s in "rl"])
+    zeros = jnp.zeros((episodes, env.action_size))
+
+    def capture_point_error(state):
+        com, vel, height, support = jax.vmap(env.balance_state)(state.physics.sensordata)
+        return jax.vmap(rewards.capture_point_xy)(com, vel, height)[:, 0] - support[:, 0]
+
+    controllers = _controllers(env, zeros, ankles, capture_point_error, noise, gains, policy_dir)
+    progress(f"stage {stage}: {episodes} episodes x {seconds:g} s per controller, MuJoCo C")
+    r2_of = {}
+    if fit_frames:
+        fits = _linear_fits(env, cfg, fit_frames, fit_gain, fit_seconds, capture_point_error, ankles, episodes,
+                            seed, progress)
+        for h, (w, keep, r2) in fits.items():
+            controllers[f"linear fit({h})"] = (
+                lambda state, key, w=w, keep=keep: zeros.at[:, ankles].set((state.obs[:, keep] @ w[:-1] + w[-1])[:, None]))
+            r2_of[f"linear fit({h})"] = r2
+    rows = []
+    for name, ctl in controllers.items():
+        row = _survival(env, cfg, ctl, name, episodes, steps, seed)
+        if name in r2_of:
+            row["r2"] = r2_of[name]
+        rows.append(row)
+        ttf = "-" if row["mean_time_to_fall_s"] is None else f"{row['mean_time_to_fall_s']:.1f} s"
+        r2 = f"   R^2 {row['r2']:.2f}" if "r2" in row else ""
+        progress(f"  {name:<22} survival {row['survival']:6.1%}   mean time to fall {ttf:>7}   "
+                 f"({row['wall_s']:.0f} s wall){r2}")
+    return {"stage": stage, "settings": list(settings), "episodes": episodes, "seconds": seconds, "seed": seed,
+            "rows": rows}
+
+
+def _config(stage: str, episodes: int, seconds: float, fit_frames: tuple[int, ...], settings: tuple[str, ...]):
+    """The stage's environment configuration with ``settings``, episodes as long as the window, and
+    the window's control steps; bad arguments refused."""
+    from bruce_rl.files import UserError
     from bruce_rl.training.config import TrainConfig, apply_overrides, env_config
 
     if episodes < 1 or seconds <= 0:
@@ -50,15 +87,14 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
         raise UserError(f"--fit-frames {list(fit_frames)}: each must be from 1 to the observation's history, "
                         f"{base.history} frames")
     steps = int(round(seconds / base.control_dt_s))
-    cfg = dataclasses.replace(base, episode_steps=steps + 1)  # no timeout inside the window
-    env = LocomotionEnv.from_config(cfg, engine="mujoco")
-    reset, step = env.batched
-    ankles = jnp.asarray([ACTUATORS.index(f"ankle_motor_{s}") for s in "rl"])
-    zeros = jnp.zeros((episodes, env.action_size))
+    return dataclasses.replace(base, episode_steps=steps + 1), steps  # no timeout inside the window
 
-    def capture_point_error(state):
-        com, vel, height, support = jax.vmap(env.balance_state)(state.physics.sensordata)
-        return jax.vmap(rewards.capture_point_xy)(com, vel, height)[:, 0] - support[:, 0]
+
+def _controllers(env, zeros, ankles, capture_point_error, noise, gains, policy_dir) -> dict[str, Callable]:
+    """``{name: (state, key) -> actions}``: zero, noisy zero, capture-point feedback and, given one, the policy."""
+    import jax
+
+    from bruce_rl.files import UserError
 
     def capture_point(k):
         return lambda state, key: zeros.at[:, ankles].set((k * capture_point_error(state))[:, None])
@@ -78,41 +114,28 @@ def run(stage: str = "kicks", episodes: int = 64, seconds: float = 10.0, noise: 
                              f"environment gives {env.observation_size}: evaluate it on the configuration it was trained on "
                              f"(its gyro setting: --set env.gyro={meta['env'].get('gyro', 'yaw')})")
         controllers["policy"] = lambda state, key: trained.act(state.obs)
+    return controllers
 
-    progress(f"stage {stage}: {episodes} episodes x {seconds:g} s per controller, MuJoCo C")
-    r2_of = {}
-    if fit_frames:
-        fits = _linear_fits(env, cfg, fit_frames, fit_gain, fit_seconds, capture_point_error, ankles, episodes,
-                            seed, progress)
-        for h, (w, keep, r2) in fits.items():
-            controllers[f"linear fit({h})"] = (
-                lambda state, key, w=w, keep=keep: zeros.at[:, ankles].set((state.obs[:, keep] @ w[:-1] + w[-1])[:, None]))
-            r2_of[f"linear fit({h})"] = r2
-    rows = []
-    for name, ctl in controllers.items():
-        act = jax.jit(ctl)
-        state = reset(jax.random.split(jax.random.PRNGKey(seed), episodes))
-        key = jax.random.PRNGKey(seed + 1)
-        fell_at = np.full(episodes, -1)
-        t0 = time.time()
-        for i in range(steps):
-            key, k = jax.random.split(key)
-            state = step(state, act(state, k))
-            fell = np.asarray(state.metrics["fell"]) > 0
-            fell_at[(fell_at < 0) & fell] = i + 1
-        ok = fell_at < 0
-        row = {"controller": name, "survival": float(ok.mean()), "falls": int((~ok).sum()),
-               "mean_time_to_fall_s": float(fell_at[~ok].mean() * cfg.control_dt_s) if (~ok).any() else None,
-               "wall_s": time.time() - t0}
-        if name in r2_of:
-            row["r2"] = r2_of[name]
-        rows.append(row)
-        ttf = "-" if row["mean_time_to_fall_s"] is None else f"{row['mean_time_to_fall_s']:.1f} s"
-        r2 = f"   R^2 {row['r2']:.2f}" if "r2" in row else ""
-        progress(f"  {name:<22} survival {row['survival']:6.1%}   mean time to fall {ttf:>7}   "
-                 f"({row['wall_s']:.0f} s wall){r2}")
-    return {"stage": stage, "settings": list(settings), "episodes": episodes, "seconds": seconds, "seed": seed,
-            "rows": rows}
+
+def _survival(env, cfg, ctl: Callable, name: str, episodes: int, steps: int, seed: int) -> dict:
+    """One controller's row: survival over ``steps`` control steps of the same seeded episodes."""
+    import jax
+
+    reset, step = env.batched
+    act = jax.jit(ctl)
+    state = reset(jax.random.split(jax.random.PRNGKey(seed), episodes))
+    key = jax.random.PRNGKey(seed + 1)
+    fell_at = np.full(episodes, -1)
+    t0 = time.time()
+    for i in range(steps):
+        key, k = jax.random.split(key)
+        state = step(state, act(state, k))
+        fell = np.asarray(state.metrics["fell"]) > 0
+        fell_at[(fell_at < 0) & fell] = i + 1
+    ok = fell_at < 0
+    return {"controller": name, "survival": float(ok.mean()), "falls": int((~ok).sum()),
+            "mean_time_to_fall_s": float(fell_at[~ok].mean() * cfg.control_dt_s) if (~ok).any() else None,
+            "wall_s": time.time() - t0}
 
 
 def _linear_fits(env, cfg, frames, gain, seconds, error, ankles, episodes, seed, progress):

@@ -28,9 +28,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from bruce_rl.engines import ENGINES
 from bruce_rl.files import UserError
 
-ENGINES = ("mujoco", "mjx", "warp")
 PAPER_VARIANTS = ("serial", "four_bar", "five_bar", "differential", "all")
 #: The paper's row (MJX, 8,192 envs x 400 steps, RTX 4090): serial 0.52 us/step and 1,907,040
 #: steps/s, JIT 16.07 s; relative to it four-bar 0 %, five-bar +1.2 %, differential +2.3 %,
@@ -148,8 +148,8 @@ def prepare_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, impl: str
     import jax
     import jax.numpy as jnp
 
-    from bruce_rl.engines import warp_sizes
-    from mujoco import mjx   # after bruce_rl.engines, which imports it without the warp notes
+    from bruce_rl.engines.base import warp_sizes
+    from mujoco import mjx   # after bruce_rl.engines.base, which imports it without the warp notes
 
     envs = actions.shape[1]
     key = _keyframe(model)

@@ -6,6 +6,11 @@ import argparse
 import dataclasses
 import json
 
+from bruce_rl.files import refuse_flags
+
+MAX_VX = 0.30         # --max-vx
+RECORD_HZ = 1.9       # --hz: the walk stage's gait clock
+
 
 def add_cli(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("mpc", help="model-based walking baseline: footstep QP + whole-body QP at 500 Hz")
@@ -15,15 +20,31 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--yaw-rate", type=float, default=0.0)
     p.add_argument("--ramp", type=float, default=0.0,
                    help="if > 0: ramp vx from --vx upwards by this many m/s per 4 s (peak-speed test)")
-    p.add_argument("--max-vx", type=float, default=0.30, help="clip of the forward command (m/s)")
+    # --max-vx and --hz default to None, so that a mode they do not apply to can refuse them
+    p.add_argument("--max-vx", type=float, default=None, help=f"clip of the forward command (m/s, default {MAX_VX})")
     p.add_argument("--stand", action="store_true", help="balance on both feet only (no stepping)")
     p.add_argument("--json", default=None, help="write the result to this file")
     p.add_argument("--record-reference", metavar="FILE", default=None,
                    help="record the walk stage's gait reference (env/gait_reference.py) from --seconds of stepping "
                         "at --vx/--vy/--yaw-rate and write its Fourier fit to FILE")
-    p.add_argument("--hz", type=float, default=1.9, help="gait frequency of --record-reference (the env's gait clock)")
+    p.add_argument("--hz", type=float, default=None,
+                   help=f"gait frequency of --record-reference (the env's gait clock, default {RECORD_HZ})")
     p.set_defaults(func=run_cli)
     return p
+
+
+def _record(args) -> int:
+    """``--record-reference FILE``: the gait reference's Fourier fit from stepping at a constant command."""
+    from bruce_rl.control.reference import record
+
+    refuse_flags({"--ramp": args.ramp or None, "--max-vx": args.max_vx, "--stand": args.stand, "--json": args.json},
+                 "--record-reference steps at the constant --vx/--vy/--yaw-rate command and writes only FILE")
+    hz = RECORD_HZ if args.hz is None else args.hz
+    print(f"mpc: recording a gait reference at {hz} Hz for {args.seconds:.0f} s", flush=True)
+    ref = record(hz, (args.vx, args.vy, args.yaw_rate), seconds=args.seconds)
+    ref.save(args.record_reference)
+    print(json.dumps({"file": args.record_reference, "harmonics": ref.harmonics, **ref.source}, indent=2))
+    return 0
 
 
 def run_cli(args) -> int:
@@ -31,12 +52,12 @@ def run_cli(args) -> int:
     from bruce_rl.control.closed_loop import run
 
     if args.record_reference:
-        from bruce_rl.control.reference import record
-        print(f"mpc: recording a gait reference at {args.hz} Hz for {args.seconds:.0f} s", flush=True)
-        ref = record(args.hz, (args.vx, args.vy, args.yaw_rate), seconds=args.seconds)
-        ref.save(args.record_reference)
-        print(json.dumps({"file": args.record_reference, "harmonics": ref.harmonics, **ref.source}, indent=2))
-        return 0
+        return _record(args)
+    refuse_flags({"--hz": args.hz}, "--hz is the gait frequency of --record-reference", "or add --record-reference FILE")
+    if args.stand:
+        refuse_flags({"--vx": args.vx or None, "--vy": args.vy or None, "--yaw-rate": args.yaw_rate or None,
+                      "--ramp": args.ramp or None, "--max-vx": args.max_vx},
+                     "--stand balances on both feet and never steps, so it follows no velocity command")
     if args.ramp > 0:
         def command(t, v0=args.vx, r=args.ramp):
             return (v0 + r * int(max(0.0, t - 2.0) // 4.0),
@@ -45,7 +66,8 @@ def run_cli(args) -> int:
         command = (args.vx, args.vy, args.yaw_rate)
     print(f"mpc: {args.seconds:.0f} s, command vx={args.vx} vy={args.vy} yaw={args.yaw_rate}"
           + (f", ramp +{args.ramp} m/s every 4 s" if args.ramp > 0 else ""), flush=True)
-    res = run(args.seconds, command, ControllerConfig(walk=not args.stand, max_command=(args.max_vx, 0.15, 0.6)))
+    max_vx = MAX_VX if args.max_vx is None else args.max_vx
+    res = run(args.seconds, command, ControllerConfig(walk=not args.stand, max_command=(max_vx, 0.15, 0.6)))
     out = dataclasses.asdict(res)
     print(json.dumps(out, indent=2))
     if args.json:

@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.control.controller import Controller, ControllerConfig, torque_actuated
+from bruce_rl.env import termination
 from bruce_rl.model import BuildOptions, build
 
 
@@ -34,10 +35,12 @@ def make_sim(options: BuildOptions | None = None, keyframe: str = "home") -> tup
 
 
 def run(seconds: float, command: Callable[[float], tuple[float, float, float]] | tuple = (0.0, 0.0, 0.0),
-        config: ControllerConfig = ControllerConfig(), progress: bool = True, fall_height_m: float = 0.22,
+        config: ControllerConfig = ControllerConfig(), progress: bool = True,
+        limits: termination.Limits = termination.DEFAULT,
         model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None,
         frames: list | None = None) -> RunResult:
-    """Run the controller for ``seconds``; ``frames``: a list that receives qpos at 50 Hz (videos)."""
+    """Run the controller for ``seconds`` or until it falls (the environment's test at ``limits``);
+    ``frames``: a list that receives qpos at 50 Hz (videos)."""
     if model is None:
         model, data = make_sim()
     cmd_fn = command if callable(command) else (lambda t, c=tuple(command): c)
@@ -60,7 +63,7 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
         mujoco.mj_step(model, data)
         if frames is not None and k % int(round(0.02 / dt)) == 0:
             frames.append(data.qpos.copy())
-        if base[2] < fall_height_m:
+        if termination.sim_fallen(data, limits):
             fell = float(data.time)
             break
         if progress and k % int(5.0 / dt) == 0 and k > 0:

@@ -159,79 +159,105 @@ class Controller:
         mujoco.mj_forward(model, data)
         rs = reduced_state(model, data, idx, self.G_prev)
         self.G_prev = rs.G
-        w = cfg.planner.omega
-        h = cfg.planner.com_height_m
         stance = {s: True for s in SIDES}
         swing_acc = {}
         com_acc = np.zeros(3)
         cop = None
-        mid = 0.5 * (rs.foot_pos["r"] + rs.foot_pos["l"])
         if self.phase in ("stand", "stand_only", "shift"):
-            if self.phase == "shift":
-                s_frac = min(self.t - cfg.stand_time_s, cfg.shift_time_s) / cfg.shift_time_s
-                blend = 0.5 - 0.5 * np.cos(np.pi * s_frac)
-                target = (1 - blend) * self.shift_from + blend * self.shift_to
-            else:
-                target = mid[:2]
-            com_acc[:2] = cfg.kp_com * (target - rs.com[:2]) - cfg.kd_com * rs.com_vel[:2]
-            if self.phase == "stand" and self.t >= cfg.stand_time_s:
-                self.phase = "shift"
-                self.shift_from = rs.com[:2].copy()
-                u0 = rs.foot_pos[self.stance][:2]
-                # DCM at rest over the periodic offset of the stance foot: the first step starts periodic
-                _, b0 = nominal_step(cfg.planner, cmd * 0.0, self.heading, left_lands=self.stance == "l")
-                self.shift_to = u0 + b0
-            elif self.phase == "shift" and self.t >= cfg.stand_time_s + cfg.shift_time_s:
-                self.phase = "walk"
-                self._start_swing(rs)
-        if self.phase == "walk":
-            sw = "l" if self.stance == "r" else "r"
-            u0 = rs.foot_pos[self.stance][:2]
-            xi = rs.com[:2] + rs.com_vel[:2] / w
-            cmd_plan = cmd.copy()
-            cmd_plan[:2] += self.v_bias
-            self.plan = self.planner.plan(u0, self.stance == "l", xi, self.step_t, cmd_plan, self.stance_yaw)
-            frac = self.step_t / max(self.plan.duration, 1e-3)
-            if frac < 1.0 - cfg.swing.freeze_fraction or self.swing_target is None:
-                self.swing_target = self.plan.steps[0].copy()
-                self.swing_yaw = float(self.plan.yaws[0])
-            ground = rs.foot_pos[self.stance][2]
-            # vertical profile from the step's phase; horizontal reference replanned as a quintic
-            # from its own state to the (moving) foothold over the time left (swing.quintic_step)
-            p, v, a = swing_reference(cfg.swing, self.swing_start, self.swing_target, ground, self.step_t,
-                                      self.plan.duration)
-            self.swing_ref = quintic_step(*self.swing_ref, self.swing_target, self.plan.duration - self.step_t,
-                                          self.dt)
-            p[:2], v[:2], a[:2] = (x.copy() for x in self.swing_ref)
-            lin = a + cfg.kp_swing * (p - rs.foot_pos[sw]) + cfg.kd_swing * (v - rs.J_foot[sw][:3] @ rs.qd)
-            R_des = _rotz(self.swing_yaw)
-            ang = cfg.kp_swing_rot * _rotvec(R_des @ rs.foot_R[sw].T) - cfg.kd_swing_rot * (rs.J_foot[sw][3:] @ rs.qd)
-            swing_acc[sw] = np.r_[lin, ang]
-            stance[sw] = False
-            com_acc[:2] = w**2 * (rs.com[:2] - u0)       # LIPM: the CMP sits on the stance foot
-            cop = u0
-            touched = rs.touch[sw] > cfg.touchdown_force_n and frac > cfg.touchdown_min_fraction
-            late = self.step_t >= cfg.planner.step_time_max_s + cfg.late_touchdown_s
-            if touched or late:  # late: the foot is pressed down (swing.py), count it as landed
-                v_step = rot2(self.stance_yaw).T @ (rs.com[:2] - self.step_com0) / max(self.step_t, 1e-3)
-                self.v_bias = np.clip(self.v_bias + cfg.velocity_ki * (cmd[:2] - v_step),
-                                      -cfg.velocity_bias_max, cfg.velocity_bias_max)
-                self._touchdown(rs, sw)
-            ground_z = ground
+            com_acc[:2] = self._standing_com_acc(rs, cmd)
+        if self.phase == "walk":    # also on the tick the shift ends
+            com_acc[:2], cop, ground_z = self._walking(rs, cmd, stance, swing_acc)
         else:
             ground_z = float(min(rs.foot_pos[s][2] for s in SIDES))
-        com_acc[2] = cfg.kp_height * (ground_z + h - rs.com[2]) - cfg.kd_height * rs.com_vel[2]
+        tasks = self._tasks(model, data, rs, com_acc, ground_z, stance, swing_acc, cop)
+        T = torque_matrix(self.kin, data.qpos, idx.qposadr)
+        sol = self.wbc.solve(rs, tasks, T)
+        ctrl = self._ctrl(data, np.clip(sol.u, -self.u_max, self.u_max))
+        self.last = dict(solution=sol, tasks=tasks, T=T, rs=rs)
+        self.t += self.dt
+        if self.phase == "walk":
+            self.step_t += self.dt
+        self.last_compute_s = time.perf_counter() - t0
+        return ctrl
+
+    def _standing_com_acc(self, rs, cmd: np.ndarray) -> np.ndarray:
+        """CoM (x, y) acceleration on both feet: over their midpoint, or shifting over the first
+        stance foot; moves on to the shift, then the walk, when their times are up."""
+        cfg = self.cfg
+        if self.phase == "shift":
+            s_frac = min(self.t - cfg.stand_time_s, cfg.shift_time_s) / cfg.shift_time_s
+            blend = 0.5 - 0.5 * np.cos(np.pi * s_frac)
+            target = (1 - blend) * self.shift_from + blend * self.shift_to
+        else:
+            target = (0.5 * (rs.foot_pos["r"] + rs.foot_pos["l"]))[:2]
+        acc = cfg.kp_com * (target - rs.com[:2]) - cfg.kd_com * rs.com_vel[:2]
+        if self.phase == "stand" and self.t >= cfg.stand_time_s:
+            self.phase = "shift"
+            self.shift_from = rs.com[:2].copy()
+            u0 = rs.foot_pos[self.stance][:2]
+            # DCM at rest over the periodic offset of the stance foot: the first step starts periodic
+            _, b0 = nominal_step(cfg.planner, cmd * 0.0, self.heading, left_lands=self.stance == "l")
+            self.shift_to = u0 + b0
+        elif self.phase == "shift" and self.t >= cfg.stand_time_s + cfg.shift_time_s:
+            self.phase = "walk"
+            self._start_swing(rs)
+        return acc
+
+    def _walking(self, rs, cmd: np.ndarray, stance: dict, swing_acc: dict) -> tuple[np.ndarray, np.ndarray, float]:
+        """One tick of a step: replan the footholds, track the swing foot (``swing_acc``, ``stance``
+        updated), land it. Returns the CoM (x, y) acceleration, the CoP and the stance foot's height."""
+        cfg = self.cfg
+        w = cfg.planner.omega
+        sw = "l" if self.stance == "r" else "r"
+        u0 = rs.foot_pos[self.stance][:2]
+        xi = rs.com[:2] + rs.com_vel[:2] / w
+        cmd_plan = cmd.copy()
+        cmd_plan[:2] += self.v_bias
+        self.plan = self.planner.plan(u0, self.stance == "l", xi, self.step_t, cmd_plan, self.stance_yaw)
+        frac = self.step_t / max(self.plan.duration, 1e-3)
+        if frac < 1.0 - cfg.swing.freeze_fraction or self.swing_target is None:
+            self.swing_target = self.plan.steps[0].copy()
+            self.swing_yaw = float(self.plan.yaws[0])
+        ground = rs.foot_pos[self.stance][2]
+        # vertical profile from the step's phase; horizontal reference replanned as a quintic
+        # from its own state to the (moving) foothold over the time left (swing.quintic_step)
+        p, v, a = swing_reference(cfg.swing, self.swing_start, self.swing_target, ground, self.step_t,
+                                  self.plan.duration)
+        self.swing_ref = quintic_step(*self.swing_ref, self.swing_target, self.plan.duration - self.step_t,
+                                      self.dt)
+        p[:2], v[:2], a[:2] = (x.copy() for x in self.swing_ref)
+        lin = a + cfg.kp_swing * (p - rs.foot_pos[sw]) + cfg.kd_swing * (v - rs.J_foot[sw][:3] @ rs.qd)
+        R_des = _rotz(self.swing_yaw)
+        ang = cfg.kp_swing_rot * _rotvec(R_des @ rs.foot_R[sw].T) - cfg.kd_swing_rot * (rs.J_foot[sw][3:] @ rs.qd)
+        swing_acc[sw] = np.r_[lin, ang]
+        stance[sw] = False
+        com_acc = w**2 * (rs.com[:2] - u0)       # LIPM: the CMP sits on the stance foot
+        touched = rs.touch[sw] > cfg.touchdown_force_n and frac > cfg.touchdown_min_fraction
+        late = self.step_t >= cfg.planner.step_time_max_s + cfg.late_touchdown_s
+        if touched or late:  # late: the foot is pressed down (swing.py), count it as landed
+            v_step = rot2(self.stance_yaw).T @ (rs.com[:2] - self.step_com0) / max(self.step_t, 1e-3)
+            self.v_bias = np.clip(self.v_bias + cfg.velocity_ki * (cmd[:2] - v_step),
+                                  -cfg.velocity_bias_max, cfg.velocity_bias_max)
+            self._touchdown(rs, sw)
+        return com_acc, u0, ground
+
+    def _tasks(self, model, data, rs, com_acc: np.ndarray, ground_z: float, stance: dict, swing_acc: dict,
+               cop) -> Tasks:
+        """The whole-body QP's tasks: CoM height over the ground, base orientation, stance feet held, posture."""
+        cfg, idx = self.cfg, self.idx
+        com_acc[2] = cfg.kp_height * (ground_z + cfg.planner.com_height_m - rs.com[2]) - cfg.kd_height * rs.com_vel[2]
         base_yaw = self.stance_yaw if self.phase != "walk" else 0.5 * (self.stance_yaw + getattr(self, "swing_yaw", self.stance_yaw))
         base_acc = cfg.kp_base * _rotvec(_rotz(base_yaw) @ rs.R_base.T) - cfg.kd_base * rs.w_base
         stance_acc = {s: {p: -cfg.kd_stance * (rs.J_point[s][p] @ rs.qd) for p in POINTS} for s in SIDES}
         q_act = np.array([data.qpos[idx.qposadr[model.joint(int(model.dof_jntid[idx.red_dofs[k]])).name]]
                           for k in idx.act_red])
         posture = cfg.kp_posture * (self.q_nom - q_act) - cfg.kd_posture * rs.qd[idx.act_red]
-        tasks = Tasks(com_acc=com_acc, base_ang_acc=base_acc, stance=stance, stance_acc=stance_acc,
-                      swing_acc=swing_acc, posture_acc=posture, cop=cop)
-        T = torque_matrix(self.kin, data.qpos, idx.qposadr)
-        sol = self.wbc.solve(rs, tasks, T)
-        u = np.clip(sol.u, -self.u_max, self.u_max)
+        return Tasks(com_acc=com_acc, base_ang_acc=base_acc, stance=stance, stance_acc=stance_acc,
+                     swing_acc=swing_acc, posture_acc=posture, cop=cop)
+
+    def _ctrl(self, data: mujoco.MjData, u: np.ndarray) -> np.ndarray:
+        """``data.ctrl`` with the motors' torques ``u``: as they are, or as position targets of the servos."""
+        idx = self.idx
         ctrl = np.array(data.ctrl, copy=True)
         if self.torque_mode:
             ctrl[idx.actuators] = u
@@ -239,11 +265,6 @@ class Controller:
             L = data.actuator_length[idx.actuators]
             V = data.actuator_velocity[idx.actuators]
             ctrl[idx.actuators] = L + (u + self.kv * V) / self.kp
-        self.last = dict(solution=sol, tasks=tasks, T=T, rs=rs)
-        self.t += self.dt
-        if self.phase == "walk":
-            self.step_t += self.dt
-        self.last_compute_s = time.perf_counter() - t0
         return ctrl
 
     # ------------------------------------------------------------------ gait events

@@ -106,15 +106,37 @@ class FootstepPlanner:
 
         ``command = (vx, vy, yaw_rate)`` in the heading frame; ``heading`` is the stance foot's yaw.
         """
-        cfg, N, n = self.cfg, self.cfg.horizon, self.n
+        cfg, N = self.cfg, self.cfg.horizon
         w = cfg.omega
-        E = np.exp(w * cfg.step_time_s)
         u0 = np.asarray(stance_pos, float)[:2]
         xi = np.asarray(xi, float)[:2]
         yaws = heading + float(command[2]) * cfg.step_time_s * np.arange(1, N + 1)
+        # rows of A with their bounds lo <= A x <= hi, appended block by block
+        rows_A, lo, hi = [], [], []
+        P, q = self._step_costs_and_reach(u0, stance_is_left, command, heading, yaws, rows_A, lo, hi)
+        self._dynamics_rows(u0, xi, t_in_step, rows_A, lo, hi)
+        # step duration: T in [T_min, T_max] and not in the past (a late step is at least "now + dt"):
+        # tau >= e^{omega max(T_min, t + dt)}; the controller puts a late foot down (controller.py)
+        a = np.zeros((1, self.n))
+        a[0, self._tau_col] = 1.0
+        rows_A.append(a)
+        lo.append(np.exp(w * max(cfg.step_time_min_s, t_in_step + 0.002)))
+        hi.append(max(np.exp(w * cfg.step_time_max_s), lo[-1]))
+        A = np.vstack(rows_A)
+        l, u = np.array(lo), np.array(hi)
+        x, status = self._solve(P, q, A, l, u)
+        steps = np.array([x[self._u(i)] for i in range(N)])
+        offsets = np.array([x[self._b(i)] for i in range(N)])
+        duration = float(np.log(max(x[self._tau_col], 1.0)) / w)
+        return Plan(steps, offsets, yaws, duration, status)
+
+    def _step_costs_and_reach(self, u0, stance_is_left, command, heading, yaws, rows_A, lo, hi):
+        """The QP's cost ``(P, q)``: nominal steps and offsets, and the step time's; the reach box of
+        every step appended to ``rows_A``, ``lo``, ``hi``."""
+        cfg, N, n = self.cfg, self.cfg.horizon, self.n
+        E = np.exp(cfg.omega * cfg.step_time_s)
         P = np.zeros((n, n))
         q = np.zeros(n)
-        rows_A, lo, hi = [], [], []
         left = not stance_is_left
         prev_yaw = heading
         for i in range(N):
@@ -143,11 +165,16 @@ class FootstepPlanner:
             left, prev_yaw = not left, yaws[i]
         P[self._tau_col, self._tau_col] += cfg.w_tau
         q[self._tau_col] += -cfg.w_tau * E
-        # dynamics equalities
+        return P, q
+
+    def _dynamics_rows(self, u0, xi, t_in_step, rows_A, lo, hi) -> None:
+        """The DCM dynamics as equalities: the first step from the measured DCM, then step to step."""
+        cfg, N, n = self.cfg, self.cfg.horizon, self.n
+        E = np.exp(cfg.omega * cfg.step_time_s)
         a = np.zeros((2, n))
         a[:, self._u(0)] = np.eye(2)
         a[:, self._b(0)] = np.eye(2)
-        a[:, self._tau_col] = -(xi - u0) * np.exp(-w * t_in_step)
+        a[:, self._tau_col] = -(xi - u0) * np.exp(-cfg.omega * t_in_step)
         rows_A.append(a)
         lo += list(u0)
         hi += list(u0)
@@ -160,20 +187,6 @@ class FootstepPlanner:
             rows_A.append(a)
             lo += [0.0, 0.0]
             hi += [0.0, 0.0]
-        # step duration: T in [T_min, T_max] and not in the past (a late step is at least "now + dt"):
-        # tau >= e^{omega max(T_min, t + dt)}; the controller puts a late foot down (controller.py)
-        a = np.zeros((1, n))
-        a[0, self._tau_col] = 1.0
-        rows_A.append(a)
-        lo.append(np.exp(w * max(cfg.step_time_min_s, t_in_step + 0.002)))
-        hi.append(max(np.exp(w * cfg.step_time_max_s), lo[-1]))
-        A = np.vstack(rows_A)
-        l, u = np.array(lo), np.array(hi)
-        x, status = self._solve(P, q, A, l, u)
-        steps = np.array([x[self._u(i)] for i in range(N)])
-        offsets = np.array([x[self._b(i)] for i in range(N)])
-        duration = float(np.log(max(x[self._tau_col], 1.0)) / w)
-        return Plan(steps, offsets, yaws, duration, status)
 
     def _solve(self, P, q, A, l, u):
         # Fixed structural pattern (dense blocks where a coefficient can be non-zero), so that OSQP is

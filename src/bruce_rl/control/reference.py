@@ -18,7 +18,7 @@ import numpy as np
 from bruce_rl.files import UserError
 from bruce_rl.control.controller import Controller, ControllerConfig
 from bruce_rl.control.closed_loop import make_sim
-from bruce_rl.env import gait_reference
+from bruce_rl.env import gait_reference, termination
 from bruce_rl.model.builder import ACTUATORS
 
 
@@ -43,7 +43,7 @@ def record(frequency_hz: float = 1.9, command=(0.0, 0.0, 0.0), seconds: float = 
     for k in range(int(round(seconds / model.opt.timestep))):
         data.ctrl[:] = ctl.control(model, data, command)
         mujoco.mj_step(model, data)
-        if data.joint("floating_base").qpos[2] < 0.22:
+        if termination.sim_fallen(data, termination.DEFAULT):
             raise RuntimeError(f"the controller fell at t = {data.time:.2f} s while recording at {frequency_hz} Hz: "
                                "try a frequency nearer its stock 2.08 Hz (0.24 s steps)")
         if (k + 1) % every == 0 and ctl.phase == "walk" and data.time >= start:

@@ -91,6 +91,17 @@ class WholeBodyQP:
         self._prob: osqp.OSQP | None = None
 
     def solve(self, rs: ReducedState, tasks: Tasks, T: np.ndarray) -> WbcSolution:
+        nr = self.nr
+        P, q = self._cost(rs, tasks)
+        A, lo, hi = self._constraints(rs, tasks, T)
+        x, status = self._solve(P, q, A, lo, hi)
+        qdd, f = x[:nr], x[nr:]
+        Ma, ha, Jca = rs.M[self.act], rs.h[self.act], self._contact_jacobian(rs)[:, self.act]
+        tau_out = Ma @ qdd + ha - Jca.T @ f
+        return WbcSolution(qdd=qdd, forces=f, tau_out=tau_out, u=T @ tau_out, status=status)
+
+    def _cost(self, rs: ReducedState, tasks: Tasks) -> tuple[np.ndarray, np.ndarray]:
+        """The QP's cost ``(P, q)``: the weighted tasks, the CoP at the stance foothold, regularisation."""
         cfg, nr, n = self.cfg, self.nr, self.n
         P = np.zeros((n, n))
         q = np.zeros(n)
@@ -131,9 +142,18 @@ class WholeBodyQP:
             P[nr:, nr:] += cfg.w_cop * row.T @ row
         P[:nr, :nr] += cfg.w_qdd * np.eye(nr)
         P[nr:, nr:] += cfg.w_force * np.eye(self.nf)
+        return P, q
 
-        # contact Jacobian (12 x nr) in the order of the force vector
-        Jc = np.vstack([rs.J_point[s][p] for s in SIDES for p in POINTS])
+    @staticmethod
+    def _contact_jacobian(rs: ReducedState) -> np.ndarray:
+        """The contact Jacobian (12 x nr) in the order of the force vector."""
+        return np.vstack([rs.J_point[s][p] for s in SIDES for p in POINTS])
+
+    def _constraints(self, rs: ReducedState, tasks: Tasks, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``lo <= A x <= hi``: the base's equations of motion, friction cones, normal forces of the
+        stance points only, and the motor torque limits through ``T``."""
+        cfg, nr = self.cfg, self.nr
+        Jc = self._contact_jacobian(rs)
         base = np.arange(6)
         Ma, ha, Jca = rs.M[self.act], rs.h[self.act], Jc[:, self.act]
         A_dyn = np.hstack([rs.M[base], -Jc[:, base].T])
@@ -152,10 +172,7 @@ class WholeBodyQP:
         Th = T @ ha
         lo = np.r_[-rs.h[base], np.full(16, -np.inf), flo, -self.u_max - Th]
         hi = np.r_[-rs.h[base], np.zeros(16), fmax, self.u_max - Th]
-        x, status = self._solve(P, q, A, lo, hi)
-        qdd, f = x[:nr], x[nr:]
-        tau_out = Ma @ qdd + ha - Jca.T @ f
-        return WbcSolution(qdd=qdd, forces=f, tau_out=tau_out, u=T @ tau_out, status=status)
+        return A, lo, hi
 
     def _solve(self, P, q, A, lo, hi):
         if self._prob is None:

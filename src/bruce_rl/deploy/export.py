@@ -44,18 +44,25 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
                 imu_rate_hz: float = DEFAULT_IMU_HZ, madgwick_beta: float = DEFAULT_BETA):
     """The ONNX ModelProto of a loaded policy (``bruce_rl.policy.load``'s parameters and meta)."""
     import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper
 
-    from bruce_rl.env import filters, observation
-
-    env, ppo = meta["env"], meta["ppo"]
-    distribution = ppo["distribution"]
-    n_obs, n_act = int(meta["observation_size"]), int(meta["action_size"])
+    ppo = meta["ppo"]
+    n_obs = int(meta["observation_size"])
     mean = np.asarray(normalizer.mean["state"], np.float32)
     std = np.asarray(normalizer.std["state"], np.float32)
     if not ppo.get("normalize_observations", True):
         mean, std = np.zeros(n_obs, np.float32), np.ones(n_obs, np.float32)
-    layers = _dense_layers(policy_params, distribution)
+    layers = _dense_layers(policy_params, ppo["distribution"])
+    model = _graph(mean, std, layers, ppo["distribution"], n_obs, int(meta["action_size"]))
+    sections = _metadata(meta, layers, q_nom, ctrl_lo, ctrl_hi, source, imu_rate_hz, madgwick_beta)
+    helper.set_model_props(model, {k: json.dumps(v) for k, v in sections.items()})
+    onnx.checker.check_model(model)
+    return model
+
+
+def _graph(mean: np.ndarray, std: np.ndarray, layers: list, distribution: str, n_obs: int, n_act: int):
+    """The network as an ONNX graph: normaliser, Dense layers with swish, the deterministic action."""
+    from onnx import TensorProto, helper, numpy_helper
 
     inits = [numpy_helper.from_array(mean, "obs_mean"), numpy_helper.from_array(std, "obs_std")]
     nodes = [helper.make_node("Sub", [deploy_policy.INPUT, "obs_mean"], ["centred"]),
@@ -83,7 +90,29 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
         [helper.make_tensor_value_info(deploy_policy.OUTPUT, TensorProto.FLOAT, ["batch", n_act])], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="bruce-rl")
     model.ir_version = IR_VERSION
+    return model
 
+
+def _gait_reference(meta: dict) -> dict:
+    """The walk stage's gait reference the policy adds to its targets, when it uses one."""
+    env = meta["env"]
+    if not env.get("gait_reference", False):
+        return {}
+    from bruce_rl.env import gait_reference
+
+    # the one the environment adds (env/data/gait_reference.json), with the same checks
+    ref = gait_reference.for_clock(float(env["reward_shape"]["gait_frequency_hz"]), meta["actuators"])
+    return {"gait_reference": {"harmonics": ref.harmonics, "coefficients": ref.coefficients.tolist(),
+                               "ramp_s": float(env["gait_reference_ramp_s"]),
+                               "targets": "+ stride * sum_k A_k cos(k phi) + B_k sin(k phi)"}}
+
+
+def _metadata(meta: dict, layers: list, q_nom, ctrl_lo, ctrl_hi, source: dict, imu_rate_hz: float,
+              madgwick_beta: float) -> dict:
+    """The model's metadata sections (each stored as JSON): what the runtime needs to run the policy."""
+    from bruce_rl.env import filters, observation
+
+    env, n_obs, n_act = meta["env"], int(meta["observation_size"]), int(meta["action_size"])
     dt = float(env["control_dt_s"])
     f = env["filters"]
 
@@ -96,15 +125,8 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
     shape = env["reward_shape"]
     clock = ({"gait_clock_hz": float(shape["gait_frequency_hz"]), "gait_clock_cmd_epsilon": float(shape["cmd_epsilon"])}
              if layout.clock else {})
-    reference = {}
-    if env.get("gait_reference", False):
-        from bruce_rl.env import gait_reference
-        # the one the environment adds (env/data/gait_reference.json), with the same checks
-        ref = gait_reference.for_clock(float(shape["gait_frequency_hz"]), meta["actuators"])
-        reference = {"gait_reference": {"harmonics": ref.harmonics, "coefficients": ref.coefficients.tolist(),
-                                        "ramp_s": float(env["gait_reference_ramp_s"]),
-                                        "targets": "+ stride * sum_k A_k cos(k phi) + B_k sin(k phi)"}}
-    sections = {
+    reference = _gait_reference(meta)
+    return {
         "format": deploy_policy.FORMAT,
         "observation": {"layout": [list(x) for x in layout.entries], "frame_size": layout.size,
                         "history": int(env["history"]), "size": n_obs, "order": "newest frame first",
@@ -115,6 +137,9 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
                    "targets": "q_nom + scale * clip(a, -1, 1), clipped to [ctrl_lo, ctrl_hi], then low-pass",
                    **reference},
         "actuators": list(meta["actuators"]),
+        # when training called it a fall (the simulated robot's test, a real robot's safety stop)
+        "termination": {"min_base_height_m": float(env["min_base_height_m"]), "max_tilt_rad": float(env["max_tilt_rad"]),
+                        "test": "base site below min_base_height_m, or tilted past max_tilt_rad"},
         # the robot it was trained on (env.model, env.terrain): mechanisms closed and representation
         "model": {**env.get("model", {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop"}),
                   "terrain": env.get("terrain", "flat")},
@@ -124,13 +149,10 @@ def build_model(normalizer, policy_params, meta: dict, q_nom, ctrl_lo, ctrl_hi, 
                     "observation": lowpass(f["obs_cutoff_hz"], f["obs_deadband"])},
         "madgwick": {"beta": float(madgwick_beta), "inputs": "gyro rad/s, accelerometer m/s^2, IMU frame"},
         "network": {"layers": len(layers), "hidden": [int(w.shape[1]) for w, _ in layers[:-1]],
-                    "activation": "swish", "distribution": distribution,
+                    "activation": "swish", "distribution": meta["ppo"]["distribution"],
                     "normalizer": "baked in: (obs - mean) / std, no clipping"},
         "source": source,
     }
-    helper.set_model_props(model, {k: json.dumps(v) for k, v in sections.items()})
-    onnx.checker.check_model(model)
-    return model
 
 
 def export(policy_path: str | Path, output: str | Path, imu_rate_hz: float = DEFAULT_IMU_HZ,

@@ -60,6 +60,7 @@ class DeployConfig:
     gait_clock_cmd_epsilon: float = 0.0   # ... held at pi for commands of this norm or less
     gait_reference: np.ndarray | None = None   # [2K, A] Fourier coefficients added to the targets (env.gait_reference)
     gait_reference_ramp_s: float = 0.0    # its amplitude ramps over this time when the command starts or stops
+    fall_limits: tuple[float, float] | None = None   # (min base height m, max tilt rad) of training; older files: None
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], where: str) -> "DeployConfig":
@@ -85,9 +86,16 @@ class DeployConfig:
                   np.asarray(a["ctrl_hi"], np.float32), tuple(d["actuators"]), float(r["control_dt_s"]),
                   float(r["imu_hz"]), lowpass(f["action"]), lowpass(f["observation"]), float(d["madgwick"]["beta"]),
                   float(o.get("gait_clock_hz", 0.0)), float(o.get("gait_clock_cmd_epsilon", 0.0)),
-                  *cls._reference(a.get("gait_reference"), where))
+                  *cls._reference(a.get("gait_reference"), where), cls._fall_limits(meta.get("termination")))
         cfg.check(where)
         return cfg
+
+    @staticmethod
+    def _fall_limits(text: str | None) -> tuple[float, float] | None:
+        if text is None:
+            return None
+        t = json.loads(text)
+        return float(t["min_base_height_m"]), float(t["max_tilt_rad"])
 
     @staticmethod
     def _reference(ref, where: str) -> tuple:

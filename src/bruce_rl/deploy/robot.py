@@ -17,6 +17,8 @@ import dataclasses
 import mujoco
 import numpy as np
 
+from bruce_rl.env import randomization as draws
+from bruce_rl.env import termination
 from bruce_rl.env.config import Randomization
 
 
@@ -71,7 +73,7 @@ class SimRobot(RobotInterface):
     """MuJoCo C as the robot. ``reset(seed)`` starts an episode at rest in the "home" keyframe."""
 
     def __init__(self, bm=None, noise: SensorNoise = SensorNoise(), randomization: Randomization | None = Randomization(),
-                 min_base_height_m: float = 0.2, max_tilt_rad: float = 1.0):
+                 limits: termination.Limits = termination.DEFAULT):
         if bm is None:
             from bruce_rl.model import build
 
@@ -81,7 +83,7 @@ class SimRobot(RobotInterface):
         self.bm, self.noise, self.randomization = bm, noise, randomization
         self.model0 = bm.model
         self.actuators = tuple(ACTUATORS)
-        self.min_base_height_m, self.max_tilt_rad = min_base_height_m, max_tilt_rad
+        self.limits = limits
         m = self.model0
         names = {m.sensor(i).name: i for i in range(m.nsensor)}
 
@@ -89,7 +91,7 @@ class SimRobot(RobotInterface):
             i = names[name]
             return slice(int(m.sensor_adr[i]), int(m.sensor_adr[i] + m.sensor_dim[i]))
 
-        self._gyro, self._acc, self._quat, self._base = sl("imu_gyro"), sl("imu_acc"), sl("imu_quat"), sl("base_pos")
+        self._gyro, self._acc, self._quat = sl("imu_gyro"), sl("imu_acc"), sl("imu_quat")
         self._q = np.array([m.sensor_adr[names[f"{a}_pos"]] for a in self.actuators])
         self._act = np.array([m.actuator(a).id for a in self.actuators])  # targets by name, not index
         self.reset(0)
@@ -98,9 +100,9 @@ class SimRobot(RobotInterface):
         rng = self.rng = np.random.default_rng(seed)
         m = self.model = copy.copy(self.model0)
         r = self.randomization
-        if r is not None:
-            m.body_mass[:] = self.model0.body_mass * rng.uniform(*r.mass_scale, size=m.nbody)
-            kp = self.model0.actuator_gainprm[:, 0] * (1.0 + rng.uniform(*r.kp_offset, size=m.nu) / r.kp_reference)
+        if r is not None:   # the environment's draw (``LocomotionEnv.randomize``), on numpy
+            m.body_mass[:], kp = draws.masses_and_gains(r, self.model0.body_mass, self.model0.actuator_gainprm[:, 0],
+                                                        rng.uniform, np)
             m.actuator_gainprm[:, 0], m.actuator_biasprm[:, 1] = kp, -kp
         self.data = mujoco.MjData(m)
         mujoco.mj_resetDataKeyframe(m, self.data, m.key("home").id)
@@ -145,9 +147,6 @@ class SimRobot(RobotInterface):
         return q
 
     def fell(self) -> bool:
-        """The training environment's termination: base below ``min_base_height_m`` or tilted past
-        ``max_tilt_rad`` (gravity from the base site's true orientation)."""
-        w, x, y, z = self.data.sensordata[self._quat]
-        up_z = 1.0 - 2.0 * (x * x + y * y)      # -projected_gravity z
-        return bool(self.data.sensordata[self._base][2] < self.min_base_height_m or up_z < np.cos(self.max_tilt_rad)
-                    or not np.all(np.isfinite(self.data.qpos)))
+        """The training environment's fall test (``termination.fallen`` at ``limits``, gravity from
+        the base site's true orientation), or a diverged simulation."""
+        return termination.sim_fallen(self.data, self.limits)

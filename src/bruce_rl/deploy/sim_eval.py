@@ -2,7 +2,7 @@
 training environment's evaluation (``training.survival.survival``), for the two figures side by side.
 
 Survival is the share of ``episodes`` that last ``seconds`` without the training's fall criterion
-(base below ``min_base_height_m`` or tilted past ``max_tilt_rad``). Both sides run at the same
+(``env/termination.py``: base below ``min_base_height_m`` or tilted past ``max_tilt_rad``). Both sides run at the same
 constant velocity command and take the same seed, which picks each side's own random episodes
 (SimRobot's ``seed + i``, the environment's ``PRNGKey(seed)``): the figures compare the same
 distribution of episodes, not the same episodes.
@@ -19,21 +19,24 @@ import numpy as np
 from bruce_rl.deploy import policy as deploy_policy
 from bruce_rl.deploy.robot import SensorNoise, SimRobot
 from bruce_rl.deploy.runtime import GravityWait, PolicyRuntime, run
+from bruce_rl.env import termination
 from bruce_rl.env.config import Randomization
 from bruce_rl.files import UserError
 
 
 def sim_survival(onnx_path: str | Path, episodes: int, seconds: float, seed: int = 0, backend: str = "onnx",
                  noise: SensorNoise = SensorNoise(), randomization: Randomization | None = Randomization(),
-                 limits: tuple[float, float] = (0.2, 1.0), command=(0.0, 0.0, 0.0), bm=None,
+                 limits: termination.Limits | None = None, command=(0.0, 0.0, 0.0), bm=None,
                  wait: GravityWait = GravityWait()) -> dict:
     """The runtime driving ``SimRobot`` (MuJoCo C at 500 Hz, model ``bm``, default ``build()``) for
     each episode (seeds ``seed + i``) at a constant velocity ``command``, each episode's ``seconds``
     counted from the start of control (after the wait for gravity, ``wait``); the base's mean
-    planar velocity is over the episodes that stay up."""
+    planar velocity is over the episodes that stay up. ``limits``: the fall test's (default: the
+    ones the policy was trained with, from the ONNX metadata; the training default for older files)."""
     pol = deploy_policy.load(onnx_path, backend)
-    robot = SimRobot(bm=bm, noise=noise, randomization=randomization, min_base_height_m=limits[0],
-                     max_tilt_rad=limits[1])
+    if limits is None:
+        limits = termination.Limits(*pol.config.fall_limits) if pol.config.fall_limits else termination.DEFAULT
+    robot = SimRobot(bm=bm, noise=noise, randomization=randomization, limits=limits)
     fell_at, ticks, infer, overruns, velocity, waits = [], 0, [], 0, [], []
     t0 = time.time()
     for i in range(episodes):

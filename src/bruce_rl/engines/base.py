@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from bruce_rl.engines import ENGINES
 from bruce_rl.files import UserError
 
-ENGINES = ("mujoco", "mjx", "warp")
 _CLOCK_OFFSET_S = 1.0e4
 #: What ``mujoco.mjx`` prints (to stdout) when the optional warp-lang is missing.
 _MJX_WARP_NOTES = ("Failed to import warp", "Failed to import mujoco_warp")

@@ -26,9 +26,9 @@ class Randomization:
     foot_contact_offset_m: tuple[float, float, float] = (0.006, 0.003, 0.003)  # [P] (±x, ±y, ±z)
     com_offset_m: float = 0.015                   # [P] COM translation ±0.015 m (xyz)
     backlash_deg: tuple[float, float] = (0.0, 1.0)  # ASSUMED: play of each mechanism per episode
-    # ASSUMED: constraint stiffness (solref time constant; 1 = 2 dt, MuJoCo's stiffest stable).
-    # The backlash play grows with its square (mechanisms/backlash.py), so the range is kept narrow:
-    # (1, 2) let 1 deg become 4 and was the main cause of falls of the zero action (corr. +0.47).
+    # ASSUMED: constraint stiffness (solref time constant; 1 = 2 dt, MuJoCo's stiffest stable), a
+    # narrow range because the backlash play grows with its square (mechanisms/backlash.py;
+    # measured: docs/training.md, "Settings")
     constraint_timeconst_scale: tuple[float, float] = (1.0, 1.25)
     terrain_height_m: tuple[float, float] = (0.0, 0.02)  # [P] height map Δh in [0, 0.02] m
     terrain_shift_m: float = 2.0                  # ASSUMED: patch of the 8 m x 8 m field, ±x, ±y
@@ -169,8 +169,8 @@ class EnvConfig:
     # a stepping reference added to the motor targets while the command moves (env/gait_reference.py;
     # not in the paper): the policy learns the residual. Needs gait_clock, to see the phase it follows.
     gait_reference: bool = False
-    # ASSUMED: the reference's amplitude ramps over this time when the command starts or stops moving
-    # (replayed open loop, it tipped the robot over within 1.6 s when switched on at once, not with 0.5 s)
+    # ASSUMED: the reference's amplitude ramps over this time when the command starts or stops moving,
+    # because switched on at once it tips the robot over (docs/training.md, "A gait reference")
     gait_reference_ramp_s: float = 0.5
     # the policy's projected gravity (eq. projected_g): "madgwick" from the Madgwick filter's
     # orientation, as on the robot (§IV-B; gyro and the tilted, displaced accelerometer); "exact"
@@ -222,33 +222,40 @@ class EnvConfig:
             raise ValueError(f"madgwick_beta must be >= 0, got {self.madgwick_beta}")
 
 
-def stage(name: str) -> EnvConfig:
-    """The curriculum's four stages (§IV-E), each a complete configuration.
+def _stage_configs() -> dict[str, EnvConfig]:
+    """The environment of each curriculum stage (§IV-E), in order, each a complete configuration.
 
     * ``stand``: keep upright, no commands, no kicks (all stages keep the randomisation);
     * ``kicks``: balance under the small kicks (every 10 steps, 0.05-0.1 m/s);
     * ``terrain``: all kicks, the full randomisation on uneven ground (a height field redrawn per
       episode; the model must be built with ``terrain="rough"``);
     * ``walk``: walking on random velocity commands with every disturbance.
+
+    training/curriculum.py pairs each with the goal that ends it.
     """
     base = EnvConfig()
     standing = dataclasses.replace(base.commands, zero_probability=1.0)
     # §IV-E: the balancing stages reward the CoM over the feet and little sway (ASSUMED weight).
     balance = dataclasses.replace(base.reward_scales, capture_point=2.0)
-    stages = {
+    return {
         "stand": dataclasses.replace(base, commands=standing, reward_scales=balance,
                                      disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=False)),
         "kicks": dataclasses.replace(base, commands=standing, reward_scales=balance,
                                      disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=True)),
         "terrain": dataclasses.replace(base, commands=standing, terrain="rough", reward_scales=balance),
-        # ASSUMED sigma: with the default 0.25, standing still at a 0.15 m/s command still earns 83 %
-        # of the tracking reward; with 0.1, 32 % (the balancing stages keep 0.25: docs/training.md)
+        # ASSUMED sigma: the default 0.25 pays standing still at a walking command nearly the whole
+        # tracking reward (docs/training.md, "Settings"); the balancing stages keep 0.25
         "walk": dataclasses.replace(base, terrain="rough",
                                     reward_shape=dataclasses.replace(base.reward_shape, tracking_sigma=0.1)),
     }
-    if name not in stages:
-        raise ValueError(f"unknown stage {name!r}: choose from {', '.join(stages)}")
-    return stages[name]
 
 
-STAGES = ("stand", "kicks", "terrain", "walk")
+_STAGES = _stage_configs()   # frozen, so one instance each serves every caller
+STAGES = tuple(_STAGES)
+
+
+def stage(name: str) -> EnvConfig:
+    """The environment of the curriculum stage ``name`` (one of ``STAGES``)."""
+    if name not in _STAGES:
+        raise ValueError(f"unknown stage {name!r}: choose from {', '.join(STAGES)}")
+    return _STAGES[name]

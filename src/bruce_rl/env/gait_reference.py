@@ -23,13 +23,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from bruce_rl.files import UserError
+from bruce_rl.files import UserError, atomic_write
 
 DEFAULT_PATH = Path(__file__).with_name("data") / "gait_reference.json"
 FORMAT = "bruce-rl gait reference 1"
@@ -80,15 +78,7 @@ class GaitReference:
 
     def save(self, path: str | Path) -> None:
         """Write ``path`` whole or not at all (a temporary file, then a rename)."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_json(), f, indent=1)
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        atomic_write(path, json.dumps(self.to_json(), indent=1))
 
 
 def next_stride(stride, command, cmd_epsilon: float, control_dt_s: float, ramp_s: float, xp=np):

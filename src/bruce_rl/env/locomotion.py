@@ -10,11 +10,11 @@ between episodes comes from the randomisation, the delays and the kicks.
 Per control step (20 ms): action -> motor targets (``q_nom + scale * a``, or a residual; plus the
 gait reference of ``gait_reference.py`` where ``gait_reference``) -> action
 delay (ring buffer, Uniform{0,1,2} steps per episode) -> Butterworth low-pass -> deadband -> physics
-(``substeps`` steps) -> kicks -> observation (IMU yaw rate or all three rates, projected gravity
+(``substeps`` steps) -> kicks (``kicks.py``) -> observation (IMU yaw rate or all three rates, projected gravity
 of the Madgwick filter's orientation (``imu_estimate``), command, the gait clock where ``gait_clock``,
 ``q - q_nom``, last action; uniform noise,
 Butterworth, deadband and a delay interpolated between control steps on the sensor part; history
-H) -> reward terms (``rewards.py``, scaled by the config) -> termination (fall) -> reset of the
+H) -> reward terms (``rewards.py``, scaled by the config) -> termination (a fall, ``termination.py``) -> reset of the
 environments that ended or whose simulation diverged (counted in ``metrics["diverged"]``).
 
 Beside the policy's observation, ``privileged`` is the critic's: the true base velocity, gravity,
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +41,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.engines import ModelFields, PhysicsState, make_engine
-from bruce_rl.env import filters, gait_reference, latency, observation, rewards
+from bruce_rl.env import filters, gait_reference, kicks, latency, observation, randomization, rewards, termination
 from bruce_rl.env.config import EnvConfig
 from bruce_rl.model import ACTUATORS, BruceModel
 
@@ -228,11 +229,7 @@ class LocomotionEnv:
         """A robot drawn from the configured randomisation (``config.Randomization``)."""
         r, lat, dist = self.cfg.randomization, self.cfg.latency, self.cfg.disturbances
         k = jax.random.split(key, 11)
-        scale = jax.random.uniform(k[0], self.body_mass0.shape, minval=r.mass_scale[0], maxval=r.mass_scale[1])
-        # The table's offset is in the units of the legs' BEAR servos (kp 65): the arms' Dynamixels
-        # (kp 21) get the same relative change, not one that would leave them limp.
-        offset = jax.random.uniform(k[1], (self.nu,), minval=r.kp_offset[0], maxval=r.kp_offset[1])
-        kp = self.kp0 * (1.0 + offset / r.kp_reference)
+        mass, kp = randomization.masses_and_gains(r, self.body_mass0, self.kp0, _uniform(k[:2]), jnp)
         com = self.base_com0 + jax.random.uniform(k[2], (3,), minval=-r.com_offset_m, maxval=r.com_offset_m)
         span = jnp.asarray(r.foot_contact_offset_m)
         feet = self.foot_pos0 + jax.random.uniform(k[3], (2, 3), minval=-1.0, maxval=1.0) * span
@@ -248,7 +245,7 @@ class LocomotionEnv:
             height = jnp.minimum(jax.random.uniform(k[9], minval=r.terrain_height_m[0], maxval=r.terrain_height_m[1]), top)
             shift = jax.random.uniform(k[10], (2,), minval=-r.terrain_shift_m, maxval=r.terrain_shift_m)
             terrain = jnp.concatenate([shift, (height - top)[None]])
-        return Randomized(self.body_mass0 * scale, jnp.maximum(kp, 1.0), com, feet, delay, tilt, solref,
+        return Randomized(mass, kp, com, feet, delay, tilt, solref,
                           self.solimp_table[row], jnp.asarray(self.backlash_grid, jnp.float32)[row], tc, terrain,
                           imu_offset, *self._model_floor())
 
@@ -364,17 +361,25 @@ class LocomotionEnv:
         return com[:2], self.sensor(sensordata, "com_linvel")[:2], com[2] - jnp.mean(feet[:, 2]), jnp.mean(feet[:, :2], axis=0)
 
     def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action):
-        """The critic's observation: ground truth the policy cannot see (asymmetric actor-critic)."""
-        foot_z = jnp.stack([self.sensor(sd, f"foot_pos_{s}")[2] for s in "rl"])
-        return jnp.concatenate([
-            self.sensor(sd, "imu_linvel"), self.sensor(sd, "imu_gyro"),
-            observation.projected_gravity(self.sensor(sd, "imu_quat")), self.sensor(sd, "base_pos")[2:3],
-            self._motor_positions(sd) - self.q_nom, self._motor_velocities(sd), 0.1 * self._motor_forces(sd),
-            contact, foot_z, jnp.sin(phase), jnp.cos(phase), command, last_action,
-            rnd.body_mass[self.base_id][None] / self.body_mass0[self.base_id], rnd.kp / self.kp0 - 1.0,
-            (rnd.base_com - self.base_com0) / 0.015, rnd.action_delay[None].astype(jnp.float32),
-            rnd.backlash_deg[None], rnd.timeconst_scale[None], rnd.terrain_pos[2:3] * 50.0,
-        ])
+        """The critic's observation: ground truth the policy cannot see (asymmetric actor-critic),
+        its parts in the order and of the sizes of ``PRIVILEGED``."""
+        parts = {
+            "base_linvel": self.sensor(sd, "imu_linvel"), "base_angvel": self.sensor(sd, "imu_gyro"),
+            "gravity": observation.projected_gravity(self.sensor(sd, "imu_quat")),
+            "base_height": self.sensor(sd, "base_pos")[2:3],
+            "q_minus_q_nom": self._motor_positions(sd) - self.q_nom, "qvel": self._motor_velocities(sd),
+            "torque": 0.1 * self._motor_forces(sd), "contact": contact,
+            "foot_z": jnp.stack([self.sensor(sd, f"foot_pos_{s}")[2] for s in "rl"]),
+            "phase_sin": jnp.sin(phase), "phase_cos": jnp.cos(phase), "command": command, "last_action": last_action,
+            "base_mass_scale": rnd.body_mass[self.base_id][None] / self.body_mass0[self.base_id],
+            "kp_offset": rnd.kp / self.kp0 - 1.0, "base_com_offset": (rnd.base_com - self.base_com0) / 0.015,
+            "action_delay": rnd.action_delay[None].astype(jnp.float32), "backlash_deg": rnd.backlash_deg[None],
+            "timeconst_scale": rnd.timeconst_scale[None], "terrain_height": rnd.terrain_pos[2:3] * 50.0,
+        }
+        built = [(name, v.shape) for name, v in parts.items()]
+        if built != [(name, (n,)) for name, n in PRIVILEGED]:     # at trace time: the table is the layout
+            raise AssertionError(f"the privileged parts {built} are not PRIVILEGED's {list(PRIVILEGED)}")
+        return jnp.concatenate(list(parts.values()))
 
     # ------------------------------------------------------------------ reset
     def reset(self, key) -> EnvState:
@@ -452,19 +457,61 @@ class LocomotionEnv:
                            rnd.eq_solref, rnd.eq_solimp)
 
     def step(self, state: EnvState, action) -> EnvState:
+        """One control step, stage by stage: ``_act`` (action -> delayed, filtered targets), the
+        physics and ``_kick``, ``_observe`` (frame, filters, delay, history), ``_feet``,
+        ``_terminate``, the rewards (``rewards.compute``), and ``_reset_done``."""
         cfg = self.cfg
         action = jnp.clip(action, -1.0, 1.0)
         key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd = jax.random.split(state.key, 7)
+        step_count = state.step + 1
+        act = self._act(state, action)
+        physics = self.engine.step(state.physics, act.target, self._fields(state.randomized))
+        physics = self._kick(physics, step_count, k_kick, k_small)
+        sd = physics.sensordata
+        seen = self._observe(state, sd, action, k_obs, k_delay)
+        feet = self._feet(state, sd)
+        end = self._terminate(physics, step_count)
+        scaled = rewards.compute(self._reward_inputs(state, sd, action, seen.phase, feet, end.failed, step_count),
+                                 cfg.reward_scales, cfg.reward_shape, cfg.episode_steps)
+        reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
+        metrics = {f"reward/{k}": v for k, v in scaled.items()}
+        metrics["diverged"] = state.metrics["diverged"] + physics.diverged.astype(jnp.float32)
+        # set on the step an episode ends (zero otherwise), for episode statistics
+        metrics["episode_length"] = jnp.where(end.done, step_count, 0).astype(jnp.float32)
+        metrics["fell"] = (end.done & end.failed).astype(jnp.float32)
+
+        resample = jnp.mod(step_count, cfg.commands.resample_steps) == 0
+        command = jnp.where(resample, self._sample_command(k_cmd), state.command)
+        new = EnvState(physics, seen.history.reshape(-1),
+                       self._privileged(sd, state.randomized, command, seen.phase, feet.contact, action), seen.history,
+                       seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
+                       act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
+                       key, reward, end.done, end.truncated, metrics, seen.attitude_error)
+        return self._reset_done(new, k_reset)
+
+    def _act(self, state: EnvState, action) -> "_Act":
+        """The clipped action through the action delay (ring buffer) to motor targets (with the gait
+        reference), then the Butterworth low-pass and the deadband."""
         buffer, delayed = latency.action_buffer_push(state.action_buffer, action, state.randomized.action_delay)
         stride = self._stride(state)
         filt, target = self.action_lpf.step(state.action_filter, self._targets(state, delayed, stride))
-        target = filters.deadband(state.last_target, target, cfg.filters.action_deadband_rad)
-        physics = self.engine.step(state.physics, target, self._fields(state.randomized))
-        physics = self._kick(physics, state.step + 1, k_kick, k_small)
+        target = filters.deadband(state.last_target, target, self.cfg.filters.action_deadband_rad)
+        return _Act(buffer, filt, target, stride)
 
-        sd = physics.sensordata
-        shape, scales = cfg.reward_shape, cfg.reward_scales
-        phase = jnp.mod(state.phase + 2 * jnp.pi * shape.gait_frequency_hz * cfg.control_dt_s, 2 * jnp.pi)
+    def _kick(self, physics: PhysicsState, step, k_big, k_small) -> PhysicsState:
+        """The stage's kicks that follow control step ``step`` (``kicks.py``), each kind from its key."""
+        dv = jnp.zeros(2)
+        for kick, k in zip(kicks.kinds(self.cfg.disturbances), (k_big, k_small)):
+            if kick.enabled:
+                dv = dv + jnp.where(kicks.due(kick, step), kicks.velocity(kick, _uniform(jax.random.split(k)), jnp), 0.0)
+        qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame
+        return dataclasses.replace(physics, qvel=qvel)
+
+    def _observe(self, state: EnvState, sd, action, k_obs, k_delay) -> "_Seen":
+        """The policy's view after the physics: the gait phase advanced, the Madgwick estimate, a
+        noisy frame, Butterworth and deadband, the observation delay on the sensor part, the history."""
+        cfg = self.cfg
+        phase = jnp.mod(state.phase + 2 * jnp.pi * cfg.reward_shape.gait_frequency_hz * cfg.control_dt_s, 2 * jnp.pi)
         quat, attitude_error = self.imu_estimate(sd, state.randomized, state.attitude_error)
         raw = self._frame(sd, state.randomized, state.command, action, k_obs, phase, quat)
         obs_filter, frame_now = self._filter_frame(state.obs_filter, state.last_frame, raw)
@@ -472,75 +519,42 @@ class LocomotionEnv:
         frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
         # the sensor part only: the robot knows its command, clock and last action without delay
         frame = self.sensor_mask * frame + (1 - self.sensor_mask) * frame_now
-        history = observation.push_history(state.history, frame)
+        return _Seen(phase, attitude_error, obs_filter, frame_now, observation.push_history(state.history, frame))
 
-        # rewards
-        v_local = self.sensor(sd, "imu_linvel")
-        omega = self.sensor(sd, "imu_gyro")
-        gravity = observation.projected_gravity(self.sensor(sd, "imu_quat"))
+    def _feet(self, state: EnvState, sd) -> "_Feet":
+        """Foot contacts (touch sensor above 1 N), touchdowns, and air time counted through this step."""
         contact = jnp.stack([self.sensor(sd, f"foot_touch_{s}")[0] > 1.0 for s in "rl"]).astype(jnp.float32)
-        first_contact = contact * (1.0 - state.contact)
-        air_time = state.air_time + cfg.control_dt_s
-        foot_z = jnp.stack([self.sensor(sd, f"foot_pos_{s}")[2] for s in "rl"])
-        base_z = self.sensor(sd, "base_pos")[2]
-        fell = (base_z < cfg.min_base_height_m) | (gravity[2] > -jnp.cos(cfg.max_tilt_rad))
-        step_count = state.step + 1
-        timeout = step_count >= cfg.episode_steps
-        done = fell | physics.diverged | timeout
-        terms = {
-            "tracking_lin_vel": rewards.tracking_lin_vel(state.command[:2], v_local[:2], shape.tracking_sigma),
-            "tracking_ang_vel": rewards.tracking_ang_vel(state.command[2], omega[2], shape.tracking_sigma),
-            "lin_vel_z": rewards.lin_vel_z(v_local[2]),
-            "ang_vel_xy": rewards.ang_vel_xy(omega[:2]),
-            "orientation": rewards.orientation(gravity),
-            "torques": rewards.torques(self._motor_forces(sd)),
-            "action_rate": rewards.action_rate(action, state.last_action),
-            "action_magnitude": rewards.action_magnitude(action),
-            "feet_air_time": rewards.feet_air_time(air_time, first_contact, state.command, shape.air_time_threshold_s,
-                                                   shape.cmd_epsilon),
-            "foot_slip": rewards.foot_slip(jnp.stack([self.sensor(sd, f"foot_linvel_{s}") for s in "rl"]),
-                                           jnp.stack([self.sensor(sd, f"foot_angvel_{s}") for s in "rl"]), contact),
-            "feet_phase": rewards.feet_phase(foot_z, rewards.phase_swing_height(phase, shape.swing_height_m),
-                                             state.command, shape.feet_phase_sigma, shape.cmd_epsilon),
-            "stand_still": rewards.stand_still(self._motor_positions(sd), self.q_nom, state.command, shape.cmd_epsilon),
-            "termination": rewards.termination(fell | physics.diverged, step_count, cfg.episode_steps),
-            "capture_point": rewards.capture_point(*self.balance_state(sd), shape.capture_point_sigma_m),
-        }
-        scaled = {k: v * getattr(scales, k) for k, v in terms.items()}
-        reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
-        metrics = {f"reward/{k}": v for k, v in scaled.items()}
-        metrics["diverged"] = state.metrics["diverged"] + physics.diverged.astype(jnp.float32)
-        # set on the step an episode ends (zero otherwise), for episode statistics
-        metrics["episode_length"] = jnp.where(done, step_count, 0).astype(jnp.float32)
-        metrics["fell"] = (done & (fell | physics.diverged)).astype(jnp.float32)
-        truncated = timeout & ~fell & ~physics.diverged
+        return _Feet(contact, contact * (1.0 - state.contact), state.air_time + self.cfg.control_dt_s)
 
-        resample = jnp.mod(step_count, cfg.commands.resample_steps) == 0
-        command = jnp.where(resample, self._sample_command(k_cmd), state.command)
-        new = EnvState(physics, history.reshape(-1),
-                       self._privileged(sd, state.randomized, command, phase, contact, action), history,
-                       frame_now, action, target, buffer, filt, obs_filter, command, phase, stride, air_time * (1.0 - contact),
-                       contact, state.randomized, step_count, key, reward, done, truncated, metrics, attitude_error)
-        # Environments that ended, fell or diverged start a new episode (new randomisation).
-        # The step's reward, flags and metrics describe the episode that just ended.
-        fresh = dataclasses.replace(self.reset(k_reset), reward=reward, done=done, truncated=truncated,
-                                    metrics=metrics)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, new)
+    def _terminate(self, physics: PhysicsState, step_count) -> "_End":
+        """A fall (``termination.fallen``) or a diverged simulation ends the episode; the time limit
+        truncates it."""
+        sd = physics.sensordata
+        gravity = observation.projected_gravity(self.sensor(sd, "imu_quat"))
+        fell = termination.fallen(self.sensor(sd, "base_pos")[2], gravity[2], self.cfg, jnp)
+        timeout = step_count >= self.cfg.episode_steps
+        failed = fell | physics.diverged
+        return _End(failed, failed | timeout, timeout & ~fell & ~physics.diverged)
 
-    def _kick(self, physics: PhysicsState, step, k_big, k_small) -> PhysicsState:
-        dist = self.cfg.disturbances
-        dv = jnp.zeros(2)
-        for enabled, every, (lo, hi), k in ((dist.kicks, dist.kick_interval_steps, dist.kick_speed_mps, k_big),
-                                             (dist.small_kicks, dist.small_kick_interval_steps,
-                                              dist.small_kick_speed_mps, k_small)):
-            if not enabled:
-                continue
-            k1, k2 = jax.random.split(k)
-            speed = jax.random.uniform(k1, minval=lo, maxval=hi)
-            angle = jax.random.uniform(k2, minval=0.0, maxval=2 * jnp.pi)
-            dv = dv + jnp.where(jnp.mod(step, every) == 0, speed, 0.0) * jnp.array([jnp.cos(angle), jnp.sin(angle)])
-        qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame
-        return dataclasses.replace(physics, qvel=qvel)
+    def _reward_inputs(self, state: EnvState, sd, action, phase, feet: "_Feet", failed, step_count) -> rewards.Inputs:
+        """What the reward terms read, from the sensors after the step."""
+        def both(name):
+            return jnp.stack([self.sensor(sd, f"{name}_{s}") for s in "rl"])
+
+        return rewards.Inputs(
+            command=state.command, base_linvel=self.sensor(sd, "imu_linvel"), base_angvel=self.sensor(sd, "imu_gyro"),
+            gravity=observation.projected_gravity(self.sensor(sd, "imu_quat")), motor_forces=self._motor_forces(sd),
+            q_motor=self._motor_positions(sd), q_nom=self.q_nom, action=action, last_action=state.last_action,
+            contact=feet.contact, first_contact=feet.first_contact, air_time=feet.air_time,
+            foot_linvel=both("foot_linvel"), foot_angvel=both("foot_angvel"), foot_z=both("foot_pos")[:, 2],
+            phase=phase, failed=failed, step=step_count, balance=self.balance_state(sd))
+
+    def _reset_done(self, new: EnvState, key) -> EnvState:
+        """Environments that ended, fell or diverged start a new episode (new randomisation). The
+        step's reward, flags and metrics describe the episode that just ended."""
+        fresh = dataclasses.replace(self.reset(key), reward=new.reward, done=new.done, truncated=new.truncated,
+                                    metrics=new.metrics)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(new.done, a, b), fresh, new)
 
     @property
     def observation_size(self) -> int:
@@ -561,8 +575,48 @@ class LocomotionEnv:
         return self.nu
 
 
-#: Size of the critic's observation (``LocomotionEnv._privileged``).
-PRIVILEGED_SIZE = 3 + 3 + 3 + 1 + 16 * 3 + 2 + 2 + 2 + 2 + 3 + 16 + 1 + 16 + 3 + 1 + 1 + 1 + 1
+class _Act(NamedTuple):
+    buffer: jax.Array      # action delay ring buffer
+    filter: jax.Array      # Butterworth state
+    target: jax.Array      # [nu] motor targets sent
+    stride: jax.Array      # gait reference amplitude
+
+
+class _Seen(NamedTuple):
+    phase: jax.Array
+    attitude_error: jax.Array
+    obs_filter: jax.Array
+    frame_now: jax.Array   # undelayed
+    history: jax.Array
+
+
+class _Feet(NamedTuple):
+    contact: jax.Array
+    first_contact: jax.Array
+    air_time: jax.Array    # through this step, before the touchdowns reset it
+
+
+class _End(NamedTuple):
+    failed: jax.Array      # fell or diverged
+    done: jax.Array
+    truncated: jax.Array
+
+
+def _uniform(keys):
+    """``uniform(lo, hi, shape=())`` on ``jax.random`` for the shared sampling rules (``kicks``,
+    ``randomization``): one key of ``keys`` per draw, in order."""
+    keys = iter(keys)
+    return lambda lo, hi, shape=(): jax.random.uniform(next(keys), shape, minval=lo, maxval=hi)
+
+
+_NU = len(ACTUATORS)
+#: The critic's observation (``LocomotionEnv._privileged``), part by part: name -> size.
+PRIVILEGED = (("base_linvel", 3), ("base_angvel", 3), ("gravity", 3), ("base_height", 1), ("q_minus_q_nom", _NU),
+              ("qvel", _NU), ("torque", _NU), ("contact", 2), ("foot_z", 2), ("phase_sin", 2), ("phase_cos", 2),
+              ("command", 3), ("last_action", _NU), ("base_mass_scale", 1), ("kp_offset", _NU),
+              ("base_com_offset", 3), ("action_delay", 1), ("backlash_deg", 1), ("timeconst_scale", 1),
+              ("terrain_height", 1))
+PRIVILEGED_SIZE = sum(n for _, n in PRIVILEGED)
 
 
 _ROBOTS: dict[str, BruceModel] = {}

@@ -2,9 +2,10 @@
 
 Each term takes only the arrays it needs and returns a scalar per environment (no batch axis
 here: the environment is vmapped). Penalties are returned with the sign of the table (negative
-or zero); the environment multiplies each term by its scale from the config and logs it as
-``reward/<name>``. Besides the table's eleven rows the text names two more, "penalizing vertical
-motion" (``lin_vel_z``) and "high-magnitude actions" (``action_magnitude``): thirteen in all.
+or zero); ``compute`` evaluates every term on one control step's ``Inputs`` and multiplies it by
+its scale from the config (the environment logs each as ``reward/<name>``). Besides the table's
+eleven rows the text names two more, "penalizing vertical motion" (``lin_vel_z``) and
+"high-magnitude actions" (``action_magnitude``): thirteen in all.
 A fourteenth, ``capture_point``, stands for the first stages' "penalize deviations in the center of
 mass and body sway" (§IV-E), whose form the paper does not give; the final-stage table has no such
 term, so its default weight is 0.
@@ -12,7 +13,11 @@ term, so its default weight is 0.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
+
+from bruce_rl.env.config import RewardScales, RewardShape
 
 
 # ---------------------------------------------------------------------- tracking and motion
@@ -120,3 +125,50 @@ def termination(done: jnp.ndarray, step: jnp.ndarray, max_steps: int) -> jnp.nda
 TERMS = ("tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "orientation", "torques",
          "action_rate", "action_magnitude", "feet_air_time", "foot_slip", "feet_phase", "stand_still", "termination",
          "capture_point")
+
+
+class Inputs(NamedTuple):
+    """What the terms read after one control step of one environment (``LocomotionEnv.step``)."""
+
+    command: jnp.ndarray        # [3] vx, vy, yaw rate the step followed
+    base_linvel: jnp.ndarray    # [3] IMU frame
+    base_angvel: jnp.ndarray    # [3] IMU frame
+    gravity: jnp.ndarray        # [3] projected gravity, true orientation
+    motor_forces: jnp.ndarray   # [nu]
+    q_motor: jnp.ndarray        # [nu]
+    q_nom: jnp.ndarray          # [nu]
+    action: jnp.ndarray         # [nu] clipped to [-1, 1]
+    last_action: jnp.ndarray    # [nu]
+    contact: jnp.ndarray        # [2] 1 where a foot touches
+    first_contact: jnp.ndarray  # [2] 1 on a touchdown
+    air_time: jnp.ndarray       # [2] s since each foot's last contact, this step included
+    foot_linvel: jnp.ndarray    # [2, 3]
+    foot_angvel: jnp.ndarray    # [2, 3]
+    foot_z: jnp.ndarray         # [2]
+    phase: jnp.ndarray          # [2] gait phase of each foot after the step, rad
+    failed: jnp.ndarray         # fell or diverged
+    step: jnp.ndarray           # steps of the episode, this one included
+    balance: tuple              # (com_xy, com_vel_xy, com_height, support_xy): ``LocomotionEnv.balance_state``
+
+
+def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: int) -> dict:
+    """Every term of ``TERMS`` (in that order) times its scale."""
+    eps = shape.cmd_epsilon
+    terms = {
+        "tracking_lin_vel": tracking_lin_vel(x.command[:2], x.base_linvel[:2], shape.tracking_sigma),
+        "tracking_ang_vel": tracking_ang_vel(x.command[2], x.base_angvel[2], shape.tracking_sigma),
+        "lin_vel_z": lin_vel_z(x.base_linvel[2]),
+        "ang_vel_xy": ang_vel_xy(x.base_angvel[:2]),
+        "orientation": orientation(x.gravity),
+        "torques": torques(x.motor_forces),
+        "action_rate": action_rate(x.action, x.last_action),
+        "action_magnitude": action_magnitude(x.action),
+        "feet_air_time": feet_air_time(x.air_time, x.first_contact, x.command, shape.air_time_threshold_s, eps),
+        "foot_slip": foot_slip(x.foot_linvel, x.foot_angvel, x.contact),
+        "feet_phase": feet_phase(x.foot_z, phase_swing_height(x.phase, shape.swing_height_m), x.command,
+                                 shape.feet_phase_sigma, eps),
+        "stand_still": stand_still(x.q_motor, x.q_nom, x.command, eps),
+        "termination": termination(x.failed, x.step, episode_steps),
+        "capture_point": capture_point(*x.balance, shape.capture_point_sigma_m),
+    }
+    return {k: terms[k] * getattr(scales, k) for k in TERMS}

@@ -5,6 +5,12 @@ from __future__ import annotations
 import argparse
 import os
 
+from bruce_rl.engines import ENGINES
+from bruce_rl.evaluation.scenarios import SCENARIOS, SUITES
+
+#: The suite's engines: MuJoCo C and MJX, the two it is tested on (Warp is not offered).
+EVAL_ENGINES = tuple(e for e in ENGINES if e != "warp")
+
 
 def cmd_eval(args: argparse.Namespace) -> int:
     if not os.environ.get("DISPLAY"):
@@ -12,7 +18,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from bruce_rl.evaluation.suite import run_suite
 
     only = tuple(args.only.split(",")) if args.only else None
-    from bruce_rl.evaluation.scenarios import SCENARIOS
     from bruce_rl.files import UserError, refuse_flags
 
     if only and any(o not in SCENARIOS for o in only):
@@ -44,13 +49,13 @@ def add_cli(subparsers) -> None:
                    help="policy folder (policy.json + policy.msgpack) or 'zero' (the default for --controller rl)")
     p.add_argument("--controller", default="rl", choices=["rl", "mpc"],
                    help="rl: the policy; mpc: the model-based baseline through the same scenarios")
-    p.add_argument("--engine", default="mujoco", choices=["mujoco", "mjx"], help="physics engine (default MuJoCo C)")
-    p.add_argument("--engine-gap", default=None, choices=["mjx", "mujoco"],
+    p.add_argument("--engine", default="mujoco", choices=list(EVAL_ENGINES), help="physics engine (default MuJoCo C)")
+    p.add_argument("--engine-gap", default=None, choices=list(EVAL_ENGINES),
                    help="also run the training-floor scenarios on this engine and tabulate the differences "
                         "(MJX compiles for minutes on a CPU)")
-    p.add_argument("--suite", default="paper", choices=["paper", "quick"])
+    p.add_argument("--suite", default="paper", choices=list(SUITES))
     p.add_argument("--episodes", type=int, default=None, help="episodes per scenario (paper 10, quick 1)")
-    p.add_argument("--only", default=None, help="comma list of scenarios: surfaces,push,one_leg,walking,sweep,robustness")
+    p.add_argument("--only", default=None, help=f"comma list of scenarios: {','.join(SCENARIOS)}")
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--out", default="eval", help="output folder (results.json, results.md, runs.csv, PNG, MP4)")
     p.set_defaults(func=cmd_eval)

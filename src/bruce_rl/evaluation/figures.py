@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from bruce_rl.evaluation import metrics
+from bruce_rl.files import atomic_path
 
 
 def _plt():
@@ -19,9 +20,8 @@ def _plt():
 
 
 def _save(fig, path: Path) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
     _plt().close(fig)
     return path
 

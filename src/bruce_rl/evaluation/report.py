@@ -100,26 +100,16 @@ def _eval_section(folder: Path, root: Path) -> str:
 
 
 def _curves(metrics_csv: Path, stage: str) -> str:
-    """Training curves of one stage (survival and mean episode length against environment steps)."""
-    import matplotlib
+    """Training curves of one stage (the run's ``curves.png``, drawn from ``metrics.csv`` as it
+    stands) and its last row."""
+    from bruce_rl.training import curves
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = list(csv.DictReader(metrics_csv.open()))
+    with metrics_csv.open() as f:
+        rows = list(csv.DictReader(f))
     if not rows or "env_steps" not in rows[0]:
         return ""
-    x = [float(r["env_steps"]) for r in rows]
-    fig, axes = plt.subplots(1, 2, figsize=(8, 2.6))
-    for ax, key in zip(axes, ("survival", "mean_episode_length")):
-        if key in rows[0]:
-            ax.plot(x, [float(r[key] or "nan") for r in rows])
-            ax.set_title(f"{stage}: {key}", fontsize=9)
-            ax.set_xlabel("environment steps", fontsize=8)
-            ax.grid(alpha=0.3)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
+    curves.draw(curves.as_floats(rows), stage, buf, format="png", dpi=100, bbox_inches="tight")
     last = rows[-1]
     keys = [k for k in ("env_steps", "wall_s", "survival", "mean_episode_length", "falls") if k in last]
     table = ("<table><tr>" + "".join(f"<th>{k}</th>" for k in keys) + "</tr><tr>"

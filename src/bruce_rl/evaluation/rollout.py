@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from bruce_rl.env import observation
+from bruce_rl.env import termination
 from bruce_rl.env.config import EnvConfig
 from bruce_rl.env.locomotion import LocomotionEnv
 from bruce_rl.evaluation import metrics
@@ -96,7 +96,8 @@ def eval_config(cfg: EnvConfig, longest_steps: int) -> EnvConfig:
 
 
 class Runner:
-    """The batched step and restart of ``nslots`` environments (compiled once)."""
+    """The batched step, restart and reset of ``nslots`` environments (``step``, ``restart``,
+    ``reset``, each compiled once), and ``run``, which runs jobs through them."""
 
     def __init__(self, env: LocomotionEnv, policy: Callable | None, nslots: int):
         self.env, self.n = env, nslots
@@ -128,96 +129,121 @@ class Runner:
             return jax.tree_util.tree_map(
                 lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
 
-        self._step, self._restart = jax.jit(step), jax.jit(restart)
-        self._reset = jax.jit(jax.vmap(env.reset))
+        self.step, self.restart = jax.jit(step), jax.jit(restart)
+        self.reset = jax.jit(jax.vmap(env.reset))
         self.touch0 = np.asarray(touch(env.sensordata0[None]))[0] > metrics.CONTACT_N
 
     def run(self, jobs: list[Job], progress: Callable[[str], None] | None = None) -> list[Trajectory]:
-        env, n, dt = self.env, self.n, self.dt
         progress = progress or say
-        # Longest job first onto the least loaded slot (LPT): the suite lasts about its longest job.
-        queues: list[list[int]] = [[] for _ in range(n)]
-        load = np.zeros(n)
-        for i in sorted(range(len(jobs)), key=lambda i: -jobs[i].steps(dt)):
-            s = int(np.argmin(load))
-            queues[s].append(i)
-            load[s] += jobs[i].steps(dt)
-        total = int(load.max())
-        out: list[Trajectory | None] = [None] * len(jobs)
-        current = [-1] * n
-        start = np.zeros(n, int)
-        bufs: dict[int, dict] = {}
-        state = self._reset(jax.random.split(jax.random.PRNGKey(0), n))
-        command = np.zeros((n, 3), np.float32)
-        floors = np.zeros((n, FLOOR_SIZE), np.float32)
-
-        def begin(slots, g):
-            nonlocal state
-            mask = np.zeros(n, bool)
-            keys = np.zeros((n, 2), np.uint32)
-            nominal = np.ones(n, bool)
-            for s in slots:
-                if not queues[s]:
-                    current[s] = -1
-                    continue
-                i = queues[s].pop(0)
-                j = jobs[i]
-                current[s], start[s], mask[s] = i, g, True
-                keys[s] = np.asarray(jax.random.PRNGKey(j.seed))
-                nominal[s] = not j.randomized
-                command[s] = j.command
-                floors[s] = floor_row(j.surface)
-                T = j.steps(dt) + 1
-                bufs[i] = {"qpos": np.zeros((T, env.model.nq), np.float32), "vel": np.zeros((T, 6), np.float32),
-                           "contact": np.zeros((T, 2), bool), "sensor_vel": np.zeros((T, 3), np.float32), "k": 1, "fell": None, "push": j.push_steps(dt)}
-            if mask.any():
-                state = self._restart(state, jnp.asarray(mask), jnp.asarray(keys), jnp.asarray(nominal),
-                                      jnp.asarray(floors), jnp.asarray(command))
-                q = np.asarray(state.physics.qpos)
-                for s in np.flatnonzero(mask):
-                    b = bufs[current[s]]
-                    b["qpos"][0], b["contact"][0] = q[s], self.touch0
-
-        def finish(i):
-            b = bufs.pop(i)
-            k = b["k"]
-            out[i] = Trajectory(jobs[i], dt, b["qpos"][:k], b["vel"][:k], b["contact"][:k], b["sensor_vel"][:k], b["fell"],
-                                self.env.base_qadr, env.engine.name)
-
-        begin(range(n), 0)
-        g, t0, last = 0, time.time(), time.time()
-        done_jobs = 0
-        while any(c >= 0 for c in current):
-            dv = np.zeros((n, 2), np.float32)
-            for s in range(n):
-                if current[s] >= 0:
-                    dv[s] = bufs[current[s]]["push"].get(g - start[s] + 1, 0.0)
-            state, rec = self._step(state, jnp.asarray(command), jnp.asarray(dv))
-            qpos, vel, contact, svel, fell = map(np.asarray, rec)
-            g += 1
-            ended = []
-            for s in range(n):
-                i = current[s]
-                if i < 0:
-                    continue
-                b = bufs[i]
-                k = b["k"]
-                if fell[s]:
-                    b["fell"] = k * dt        # the env has already reset this slot: sample k is not recorded
-                else:
-                    b["qpos"][k], b["vel"][k], b["contact"][k], b["sensor_vel"][k] = qpos[s], vel[s], contact[s], svel[s]
-                    b["k"] = k + 1
-                if fell[s] or b["k"] == len(b["qpos"]):
-                    finish(i)
-                    done_jobs += 1
-                    ended.append(s)
-            if ended:
-                begin(ended, g)
+        batch = _Batch(self, jobs)
+        batch.begin(range(self.n), 0)
+        t0, last = time.time(), time.time()
+        while batch.running():
+            batch.step()
             if time.time() - last > 10:
                 last = time.time()
-                progress(f"  [eval {env.engine.name}] step {g}/{total}, {done_jobs}/{len(jobs)} runs done, "
-                         f"{time.time() - t0:.0f} s")
-        return [o for o in out if o is not None]
+                progress(f"  [eval {self.env.engine.name}] step {batch.g}/{batch.total}, {batch.done}/{len(jobs)} "
+                         f"runs done, {time.time() - t0:.0f} s")
+        return [o for o in batch.out if o is not None]
+
+
+def _schedule(jobs: list[Job], n: int, dt: float) -> tuple[list[list[int]], int]:
+    """Each slot's queue of job indices, longest job first onto the least loaded slot (LPT: the
+    suite lasts about its longest job), and the longest slot's steps."""
+    queues: list[list[int]] = [[] for _ in range(n)]
+    load = np.zeros(n)
+    for i in sorted(range(len(jobs)), key=lambda i: -jobs[i].steps(dt)):
+        s = int(np.argmin(load))
+        queues[s].append(i)
+        load[s] += jobs[i].steps(dt)
+    return queues, int(load.max())
+
+
+class _Batch:
+    """One ``Runner.run``: the job each slot runs (``current``; -1 once its queue is empty), the
+    running jobs' records (``bufs``, by job index) and the finished trajectories (``out``)."""
+
+    def __init__(self, runner: Runner, jobs: list[Job]):
+        n = runner.n
+        self.runner, self.jobs, self.dt = runner, jobs, runner.dt
+        self.queues, self.total = _schedule(jobs, n, self.dt)
+        self.out: list[Trajectory | None] = [None] * len(jobs)
+        self.current = [-1] * n
+        self.start = np.zeros(n, int)       # the global step at which each slot's job began
+        self.bufs: dict[int, dict] = {}
+        self.state = runner.reset(jax.random.split(jax.random.PRNGKey(0), n))
+        self.command = np.zeros((n, 3), np.float32)
+        self.floors = np.zeros((n, FLOOR_SIZE), np.float32)
+        self.g = 0                          # global control steps so far
+        self.done = 0
+
+    def running(self) -> bool:
+        return any(c >= 0 for c in self.current)
+
+    def begin(self, slots, g: int) -> None:
+        """Start the next job of each of ``slots`` at global step ``g`` (one batched restart)."""
+        n, env = self.runner.n, self.runner.env
+        mask = np.zeros(n, bool)
+        keys = np.zeros((n, 2), np.uint32)
+        nominal = np.ones(n, bool)
+        for s in slots:
+            if not self.queues[s]:
+                self.current[s] = -1
+                continue
+            i = self.queues[s].pop(0)
+            j = self.jobs[i]
+            self.current[s], self.start[s], mask[s] = i, g, True
+            keys[s] = np.asarray(jax.random.PRNGKey(j.seed))
+            nominal[s] = not j.randomized
+            self.command[s] = j.command
+            self.floors[s] = floor_row(j.surface)
+            T = j.steps(self.dt) + 1
+            self.bufs[i] = {"qpos": np.zeros((T, env.model.nq), np.float32), "vel": np.zeros((T, 6), np.float32),
+                            "contact": np.zeros((T, 2), bool), "sensor_vel": np.zeros((T, 3), np.float32), "k": 1,
+                            "fell": None, "push": j.push_steps(self.dt)}
+        if mask.any():
+            self.state = self.runner.restart(self.state, jnp.asarray(mask), jnp.asarray(keys), jnp.asarray(nominal),
+                                             jnp.asarray(self.floors), jnp.asarray(self.command))
+            q = np.asarray(self.state.physics.qpos)
+            for s in np.flatnonzero(mask):
+                b = self.bufs[self.current[s]]
+                b["qpos"][0], b["contact"][0] = q[s], self.runner.touch0
+
+    def step(self) -> None:
+        """One batched control step: record it, end the jobs that fell or are complete, start the
+        next ones on their slots."""
+        n = self.runner.n
+        dv = np.zeros((n, 2), np.float32)
+        for s in range(n):
+            if self.current[s] >= 0:
+                dv[s] = self.bufs[self.current[s]]["push"].get(self.g - self.start[s] + 1, 0.0)
+        self.state, rec = self.runner.step(self.state, jnp.asarray(self.command), jnp.asarray(dv))
+        qpos, vel, contact, svel, fell = map(np.asarray, rec)
+        self.g += 1
+        ended = []
+        for s in range(n):
+            i = self.current[s]
+            if i < 0:
+                continue
+            b = self.bufs[i]
+            k = b["k"]
+            if fell[s]:
+                b["fell"] = k * self.dt   # the env has already reset this slot: sample k is not recorded
+            else:
+                b["qpos"][k], b["vel"][k], b["contact"][k], b["sensor_vel"][k] = qpos[s], vel[s], contact[s], svel[s]
+                b["k"] = k + 1
+            if fell[s] or b["k"] == len(b["qpos"]):
+                self.finish(i)
+                ended.append(s)
+        if ended:
+            self.begin(ended, self.g)
+
+    def finish(self, i: int) -> None:
+        b = self.bufs.pop(i)
+        k, env = b["k"], self.runner.env
+        self.out[i] = Trajectory(self.jobs[i], self.dt, b["qpos"][:k], b["vel"][:k], b["contact"][:k],
+                                 b["sensor_vel"][:k], b["fell"], env.base_qadr, env.engine.name)
+        self.done += 1
 
 
 def run_policy(env: LocomotionEnv, policy: Callable | None, jobs: list[Job], max_slots: int = 48,
@@ -277,9 +303,7 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
             if k in pushes:
                 data.qvel[da:da + 2] += pushes[k]
             mujoco.mj_forward(model, data)
-            # the environment's fall test: the IMU site's height and tilt
-            gz = observation.projected_gravity(np.asarray(data.sensor("imu_quat").data), np)[2]
-            if data.sensor("base_pos").data[2] < cfg.min_base_height_m or gz > -np.cos(cfg.max_tilt_rad) or not np.isfinite(data.qpos).all():
+            if termination.sim_fallen(data, cfg):   # the environment's fall test, at the policy's limits
                 fell = k * cfg.control_dt_s
                 break
             qpos[k], vel[k] = data.qpos, data.qvel[da:da + 6]

@@ -2,7 +2,7 @@
 
 Values the paper gives are the defaults, cited; ASSUMED marks the rest. Times are seconds of
 simulation from the standing keyframe; a push adds to the free joint's world linear velocity
-(as the training kicks do, ``LocomotionEnv._kick``) right after the control step that ends at
+(as the training kicks do, ``env/kicks.py``) right after the control step that ends at
 ``time_s``.
 """
 
@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 
 from bruce_rl.files import UserError
+from bruce_rl.env import kicks
 from bruce_rl.env.config import Disturbances
 from bruce_rl.evaluation import surfaces as surf
 
@@ -99,6 +100,9 @@ class Suite:
     mpc_max_s: float = 60.0                       # cap of every MPC run (~3 ms per 2 ms step in Python)
 
 
+SUITES = ("paper", "quick")
+
+
 def suite(name: str, episodes: int | None = None) -> Suite:
     """``paper`` (every scenario at the paper's durations) or ``quick`` (CI: short runs, one episode,
     one video, a 3-command sweep)."""
@@ -113,7 +117,7 @@ def suite(name: str, episodes: int | None = None) -> Suite:
                   robustness=Robustness(randomized_s=10.0, push_mps=(0.7,), frictions=(0.2,), friction_s=5.0),
                   mpc_max_s=3.0)
     else:
-        raise UserError(f"unknown suite {name!r}: choose paper or quick")
+        raise UserError(f"unknown suite {name!r}: choose {' or '.join(SUITES)}")
     if episodes is not None:
         if episodes < 1:
             raise UserError(f"--episodes must be >= 1, got {episodes}")
@@ -149,18 +153,18 @@ class Job:
 
 
 def training_kicks(dist: Disturbances, duration_s: float, dt: float, seed: int) -> tuple[tuple[float, float, float], ...]:
-    """The stage's kicks as explicit pushes, drawn as ``LocomotionEnv._kick`` draws them (every
-    ``interval`` steps a speed in the range, a uniform direction)."""
+    """The stage's kicks as explicit pushes ``(time s, dvx, dvy)``, by the environment's rule
+    (``env/kicks.py``) on numpy: every kind's kicks in turn, each step's one after the other."""
     rng = np.random.default_rng(seed)
     steps = int(round(duration_s / dt))
     out = []
-    for enabled, every, (lo, hi) in ((dist.kicks, dist.kick_interval_steps, dist.kick_speed_mps),
-                                     (dist.small_kicks, dist.small_kick_interval_steps, dist.small_kick_speed_mps)):
-        if not enabled:
+    for kick in kicks.kinds(dist):
+        if not kick.enabled:
             continue
-        for k in range(every, steps + 1, every):
-            v, a = rng.uniform(lo, hi), rng.uniform(0, 2 * np.pi)
-            out.append((k * dt, float(v * np.cos(a)), float(v * np.sin(a))))
+        for k in range(1, steps + 1):
+            if kicks.due(kick, k):
+                dv = kicks.velocity(kick, rng.uniform, np)
+                out.append((k * dt, float(dv[0]), float(dv[1])))
     return tuple(out)
 
 

@@ -72,20 +72,32 @@ def _run_row(tr) -> dict:
 
 
 def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
-    """Every scenario's figures from its trajectories (plain numbers, JSON-ready)."""
+    """Every scenario's figures from its trajectories (plain numbers, JSON-ready); a scenario
+    without runs is left out."""
     lab = _by_label(trajs)
-    res: dict = {}
+    parts = {"surfaces": _surfaces(lab, s), "push": _pushes(lab, s), "one_leg": _one_leg(lab, s),
+             "walking": _walking(lab, s, gait_hz), "sweep": _sweep(lab, s), "robustness": _robustness(lab)}
+    return {k: v for k, v in parts.items() if v}
+
+
+def _success_rate(tr) -> float:
+    return float(np.mean([metrics.survived(t.fell_at) for t in tr]))
+
+
+def _surfaces(lab, s: scenarios.Suite) -> dict:
     sc = {}
     for name in s.surfaces.surfaces:
         tr = lab.get(f"surfaces/{name}", [])
         if tr:
-            sc[name] = {"episodes": len(tr), "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
+            sc[name] = {"episodes": len(tr), "success_rate": _success_rate(tr),
                         "seconds": float(np.mean([t.t[-1] for t in tr])),
                         "fell_at_s": [t.fell_at for t in tr],
                         "steps_taken_mean": _mean([metrics.steps_taken(t.contact, t.dt) for t in tr]),
                         "gait_frequency_hz": _mean([metrics.gait_frequency_both(t.contact, t.dt) for t in tr])}
-    if sc:
-        res["surfaces"] = sc
+    return sc
+
+
+def _pushes(lab, s: scenarios.Suite) -> dict:
     pu = {}
     for p in s.pushes:
         tr = lab.get(f"push/{p.name}", [])
@@ -96,7 +108,7 @@ def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
         rec = [None if r is None else round(r, 3) for r in rec]
         k = int(round(p.time_s / tr[0].dt))
         pu[p.name] = {"push_mps": list(p.velocity_mps), "time_s": p.time_s, "episodes": len(tr),
-                      "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
+                      "success_rate": _success_rate(tr),
                       "recovery_time_s": rec, "recovery_time_s_mean": _mean(rec),
                       "never_settled": int(sum(r is None and t.fell_at is None for r, t in zip(rec, tr))),
                       "steps_taken_mean": _mean([metrics.steps_taken(t.contact, t.dt, p.time_s) for t in tr]),
@@ -104,35 +116,45 @@ def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
                                                   for t in tr if len(t.vel) > k]),
                       "peak_speed_after_mps": _mean([float(np.max(np.linalg.norm(t.vel[k:, :2], axis=1)))
                                                      for t in tr if len(t.vel) > k])}
-    if pu:
-        res["push"] = pu
+    return pu
+
+
+def _one_leg(lab, s: scenarios.Suite) -> dict | None:
     tr = lab.get("one_leg", [])
-    if tr:
-        o = s.one_leg
-        air = [metrics.longest_air_time(t.contact, t.dt, o.time_s) for t in tr]
-        res["one_leg"] = {"push_mps": list(o.velocity_mps), "time_s": o.time_s, "episodes": len(tr),
-                          "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
-                          "air_time_s": air, "air_time_s_mean": _mean(air), "air_time_s_max": float(max(air))}
+    if not tr:
+        return None
+    o = s.one_leg
+    air = [metrics.longest_air_time(t.contact, t.dt, o.time_s) for t in tr]
+    return {"push_mps": list(o.velocity_mps), "time_s": o.time_s, "episodes": len(tr),
+            "success_rate": _success_rate(tr),
+            "air_time_s": air, "air_time_s_mean": _mean(air), "air_time_s_max": float(max(air))}
+
+
+def _walking(lab, s: scenarios.Suite, gait_hz: float) -> dict | None:
     tr = lab.get("walking", [])
-    if tr:
-        w = s.walking
-        freq, peak, mean_v, steps = [], [], [], []
-        for t in tr:
-            keep = t.t >= w.settle_s
-            freq.append(metrics.gait_frequency_both(t.contact[keep], t.dt))
-            yaw = np.unwrap(metrics.yaw_of(t.base_quat))
-            fwd = np.cumsum(metrics.heading_velocity(t.vel[:, :2], yaw)[:, 0]) * t.dt   # distance along the heading
-            if t.fell_at is not None:       # a falling base is fast but not walking: drop the last second
-                fwd = fwd[:max(0, len(fwd) - int(round(1.0 / t.dt)))]
-            peak.append(metrics.peak_speed(fwd, t.dt))
-            mean_v.append(metrics.tracking(t.t, t.vel[:, :2], t.base_quat, t.job.command, w.settle_s)["measured"])
-            steps.append(metrics.steps_taken(t.contact, t.dt, w.settle_s))
-        res["walking"] = {"command_vx_mps": tr[0].job.command[0], "set_gait_frequency_hz": gait_hz,
-                          "episodes": len(tr), "success_rate": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
-                          "fell_at_s": [t.fell_at for t in tr], "gait_frequency_hz": freq, "gait_frequency_hz_mean": _mean(freq),
-                          "peak_forward_speed_mps": _mean(peak),
-                          "mean_forward_speed_mps": _mean([m[0] if m else None for m in mean_v]),
-                          "steps_taken_mean": _mean(steps), "measured_s": w.measure_s}
+    if not tr:
+        return None
+    w = s.walking
+    freq, peak, mean_v, steps = [], [], [], []
+    for t in tr:
+        keep = t.t >= w.settle_s
+        freq.append(metrics.gait_frequency_both(t.contact[keep], t.dt))
+        yaw = np.unwrap(metrics.yaw_of(t.base_quat))
+        fwd = np.cumsum(metrics.heading_velocity(t.vel[:, :2], yaw)[:, 0]) * t.dt   # distance along the heading
+        if t.fell_at is not None:       # a falling base is fast but not walking: drop the last second
+            fwd = fwd[:max(0, len(fwd) - int(round(1.0 / t.dt)))]
+        peak.append(metrics.peak_speed(fwd, t.dt))
+        mean_v.append(metrics.tracking(t.t, t.vel[:, :2], t.base_quat, t.job.command, w.settle_s)["measured"])
+        steps.append(metrics.steps_taken(t.contact, t.dt, w.settle_s))
+    return {"command_vx_mps": tr[0].job.command[0], "set_gait_frequency_hz": gait_hz,
+            "episodes": len(tr), "success_rate": _success_rate(tr),
+            "fell_at_s": [t.fell_at for t in tr], "gait_frequency_hz": freq, "gait_frequency_hz_mean": _mean(freq),
+            "peak_forward_speed_mps": _mean(peak),
+            "mean_forward_speed_mps": _mean([m[0] if m else None for m in mean_v]),
+            "steps_taken_mean": _mean(steps), "measured_s": w.measure_s}
+
+
+def _sweep(lab, s: scenarios.Suite) -> dict | None:
     rows = []
     for c in s.sweep.commands:
         tr = lab.get(f"sweep/{c[0]:+.2f},{c[1]:+.2f},{c[2]:+.2f}", [])
@@ -144,19 +166,20 @@ def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
                      "fell_at_s": [t.fell_at for t in tr],
                      "measured": meas, "error_lin_mps": _mean([x["error_lin"] for x in m]),
                      "error_yaw_rad_s": _mean([x["error_yaw"] for x in m]), "rms_lin_mps": _mean([x["rms_lin"] for x in m])})
-    if rows:
-        errs = [r["rms_lin_mps"] for r in rows if r["rms_lin_mps"] is not None]
-        res["sweep"] = {"commands": rows, "rms_lin_mps_mean": _mean(errs)}
+    if not rows:
+        return None
+    errs = [r["rms_lin_mps"] for r in rows if r["rms_lin_mps"] is not None]
+    return {"commands": rows, "rms_lin_mps_mean": _mean(errs)}
+
+
+def _robustness(lab) -> dict:
     rb = {}
     for label, tr in lab.items():
         if label.startswith("robustness/"):
-            rb[label.split("/", 1)[1]] = {"episodes": len(tr),
-                                          "survival": float(np.mean([metrics.survived(t.fell_at) for t in tr])),
+            rb[label.split("/", 1)[1]] = {"episodes": len(tr), "survival": _success_rate(tr),
                                           "mean_time_to_fall_s": _mean([t.fell_at for t in tr]),
                                           "seconds": float(max(t.job.duration_s for t in tr))}
-    if rb:
-        res["robustness"] = rb
-    return res
+    return rb
 
 
 def engine_gap(a, b) -> dict:
@@ -198,70 +221,89 @@ def markdown(results: dict) -> str:
     lines = [f"# Evaluation: {r['policy']} ({r['controller']}, stage {r['stage']}), suite {r['suite']}, "
              f"engine {r['engine']}", "",
              f"{r['episodes']} episode(s) per scenario; wall time {r['wall_s']:.0f} s; {r['host']}.", ""]
-    if "surfaces" in sc:
-        lines += ["## In-place stepping success (paper: Table \"In-place stepping success\")", "",
-                  "| surface | success rate | seconds | steps taken | paper (hardware) |", "|---|---|---|---|---|"]
-        for name, v in sc["surfaces"].items():
-            paper = PAPER["surfaces"][who].get(name)
-            lines.append(f"| {name} | {v['success_rate']:.0%} ({v['episodes']}) | {v['seconds']:.0f} | "
-                         f"{_f(v['steps_taken_mean'], '{:.1f}')} | {'✓' if paper else '✗'} |")
-        lines.append("")
-    if "push" in sc:
-        lines += ["## Standstill pushes (paper: Fig. \"Perturbation disturbance rejection\": 0.38 m/s at 0.66 s, "
-                  "steady after 5 s, two steps)", "",
-                  "| push | velocity (m/s) | at (s) | measured jump (m/s) | success | recovery (s) | steps | peak speed (m/s) |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for name, v in sc["push"].items():
-            lines.append(f"| {name} | {v['push_mps']} | {v['time_s']} | {_f(v['velocity_jump_mps'])} | "
-                         f"{v['success_rate']:.0%} | {_f(v['recovery_time_s_mean'])}"
-                         f"{' (%d never settled)' % v['never_settled'] if v['never_settled'] else ''} | "
-                         f"{_f(v['steps_taken_mean'], '{:.1f}')} | {_f(v['peak_speed_after_mps'])} |")
-        lines.append("")
-    if "one_leg" in sc:
-        v = sc["one_leg"]
-        lines += ["## One-leg balance after a sideways push (paper: left leg in the air 1.07 s)", "",
-                  f"push {v['push_mps']} m/s at {v['time_s']} s: success {v['success_rate']:.0%}, longest single-foot "
-                  f"support {_f(v['air_time_s_mean'])} s mean, {_f(v['air_time_s_max'])} s max.", ""]
-    if "walking" in sc:
-        v = sc["walking"]
-        lines += ["## Walking (paper: set 1.9 Hz, measured 1.91 Hz; peak forward speed 0.18 m/s on hardware)", "",
-                  f"command vx = {v['command_vx_mps']:.2f} m/s for {v['measured_s']:.0f} s after settling: success "
-                  f"{v['success_rate']:.0%}, gait frequency {_f(v['gait_frequency_hz_mean'])} Hz (set "
-                  f"{_f(v['set_gait_frequency_hz'], '{}')} Hz; '—' = no periodic stepping), peak forward speed "
-                  f"{_f(v['peak_forward_speed_mps'], '{:.3f}')} m/s, mean {_f(v['mean_forward_speed_mps'], '{:.3f}')} m/s, "
-                  f"{_f(v['steps_taken_mean'], '{:.1f}')} steps"
-                  + (f"; falls at {', '.join(f'{x:.2f}' for x in v['fell_at_s'] if x is not None)} s" if v["success_rate"] < 1 else "")
-                  + ".", ""]
-    if "sweep" in sc:
-        lines += ["## Velocity tracking over a command sweep", "",
-                  "| command (vx, vy, yaw) | falls | measured (vx, vy, yaw) | error of mean (m/s) | RMS 1-s error (m/s) |",
-                  "|---|---|---|---|---|"]
-        for row in sc["sweep"]["commands"]:
-            meas = "—" if row["measured"] is None else ", ".join(f"{x:+.3f}" for x in row["measured"])
-            lines.append(f"| {', '.join(f'{x:+.2f}' for x in row['command'])} | {row['falls']}/{row['episodes']} | "
-                         f"{meas} | {_f(row['error_lin_mps'], '{:.3f}')} | {_f(row['rms_lin_mps'], '{:.3f}')} |")
-        lines.append("")
-    if "robustness" in sc:
-        lines += ["## Robustness (survival)", "", "| condition | episodes | survival | mean time to fall (s) |",
-                  "|---|---|---|---|"]
-        for name, v in sc["robustness"].items():
-            lines.append(f"| {name} | {v['episodes']} | {v['survival']:.0%} | {_f(v['mean_time_to_fall_s'])} |")
-        lines.append("")
+    sections = (("surfaces", lambda v: _md_surfaces(v, who)), ("push", _md_pushes), ("one_leg", _md_one_leg),
+                ("walking", _md_walking), ("sweep", _md_sweep), ("robustness", _md_robustness))
+    for key, section in sections:
+        if key in sc:
+            lines += section(sc[key]) + [""]
     if r.get("engine_gap"):
-        engines = [k for k in next(iter(r["engine_gap"].values())) if isinstance(next(iter(r["engine_gap"].values()))[k], dict)]
-        e0, e1 = engines
-        lines += ["## Engine gap (same runs, seeds and pushes on both engines)", "",
-                  f"| run | success {e0} | success {e1} | fall {e0} (s) | fall {e1} (s) | steps {e0} | steps {e1} | "
-                  f"max base position difference (m) | at (s) |", "|---|---|---|---|---|---|---|---|---|"]
-        for label, v in r["engine_gap"].items():
-            a, b = v[e0], v[e1]
-            lines.append(f"| {label} | {_f(a['success_rate'])} | {_f(b['success_rate'])} | {_f(a['fell_at_s'])} | "
-                         f"{_f(b['fell_at_s'])} | {_f(a['steps'], '{:.1f}')} | {_f(b['steps'], '{:.1f}')} | "
-                         f"{_f(v['max_base_position_difference_m'], '{:.5f}')} | {_f(v['at_s'])} |")
-        lines.append("")
+        lines += _md_engine_gap(r["engine_gap"]) + [""]
     for note in r.get("notes", []):
         lines.append(f"* {note}")
     return "\n".join(lines) + "\n"
+
+
+def _md_surfaces(surfaces: dict, who: str) -> list[str]:
+    lines = ["## In-place stepping success (paper: Table \"In-place stepping success\")", "",
+             "| surface | success rate | seconds | steps taken | paper (hardware) |", "|---|---|---|---|---|"]
+    for name, v in surfaces.items():
+        paper = PAPER["surfaces"][who].get(name)
+        lines.append(f"| {name} | {v['success_rate']:.0%} ({v['episodes']}) | {v['seconds']:.0f} | "
+                     f"{_f(v['steps_taken_mean'], '{:.1f}')} | {'✓' if paper else '✗'} |")
+    return lines
+
+
+def _md_pushes(pushes: dict) -> list[str]:
+    lines = ["## Standstill pushes (paper: Fig. \"Perturbation disturbance rejection\": 0.38 m/s at 0.66 s, "
+             "steady after 5 s, two steps)", "",
+             "| push | velocity (m/s) | at (s) | measured jump (m/s) | success | recovery (s) | steps | peak speed (m/s) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, v in pushes.items():
+        lines.append(f"| {name} | {v['push_mps']} | {v['time_s']} | {_f(v['velocity_jump_mps'])} | "
+                     f"{v['success_rate']:.0%} | {_f(v['recovery_time_s_mean'])}"
+                     f"{' (%d never settled)' % v['never_settled'] if v['never_settled'] else ''} | "
+                     f"{_f(v['steps_taken_mean'], '{:.1f}')} | {_f(v['peak_speed_after_mps'])} |")
+    return lines
+
+
+def _md_one_leg(v: dict) -> list[str]:
+    return ["## One-leg balance after a sideways push (paper: left leg in the air 1.07 s)", "",
+            f"push {v['push_mps']} m/s at {v['time_s']} s: success {v['success_rate']:.0%}, longest single-foot "
+            f"support {_f(v['air_time_s_mean'])} s mean, {_f(v['air_time_s_max'])} s max."]
+
+
+def _md_walking(v: dict) -> list[str]:
+    return ["## Walking (paper: set 1.9 Hz, measured 1.91 Hz; peak forward speed 0.18 m/s on hardware)", "",
+            f"command vx = {v['command_vx_mps']:.2f} m/s for {v['measured_s']:.0f} s after settling: success "
+            f"{v['success_rate']:.0%}, gait frequency {_f(v['gait_frequency_hz_mean'])} Hz (set "
+            f"{_f(v['set_gait_frequency_hz'], '{}')} Hz; '—' = no periodic stepping), peak forward speed "
+            f"{_f(v['peak_forward_speed_mps'], '{:.3f}')} m/s, mean {_f(v['mean_forward_speed_mps'], '{:.3f}')} m/s, "
+            f"{_f(v['steps_taken_mean'], '{:.1f}')} steps"
+            + (f"; falls at {', '.join(f'{x:.2f}' for x in v['fell_at_s'] if x is not None)} s" if v["success_rate"] < 1 else "")
+            + "."]
+
+
+def _md_sweep(sweep: dict) -> list[str]:
+    lines = ["## Velocity tracking over a command sweep", "",
+             "| command (vx, vy, yaw) | falls | measured (vx, vy, yaw) | error of mean (m/s) | RMS 1-s error (m/s) |",
+             "|---|---|---|---|---|"]
+    for row in sweep["commands"]:
+        meas = "—" if row["measured"] is None else ", ".join(f"{x:+.3f}" for x in row["measured"])
+        lines.append(f"| {', '.join(f'{x:+.2f}' for x in row['command'])} | {row['falls']}/{row['episodes']} | "
+                     f"{meas} | {_f(row['error_lin_mps'], '{:.3f}')} | {_f(row['rms_lin_mps'], '{:.3f}')} |")
+    return lines
+
+
+def _md_robustness(robustness: dict) -> list[str]:
+    lines = ["## Robustness (survival)", "", "| condition | episodes | survival | mean time to fall (s) |",
+             "|---|---|---|---|"]
+    for name, v in robustness.items():
+        lines.append(f"| {name} | {v['episodes']} | {v['survival']:.0%} | {_f(v['mean_time_to_fall_s'])} |")
+    return lines
+
+
+def _md_engine_gap(gap: dict) -> list[str]:
+    first = next(iter(gap.values()))
+    e0, e1 = [k for k in first if isinstance(first[k], dict)]
+    lines = ["## Engine gap (same runs, seeds and pushes on both engines)", "",
+             f"| run | success {e0} | success {e1} | fall {e0} (s) | fall {e1} (s) | steps {e0} | steps {e1} | "
+             f"max base position difference (m) | at (s) |", "|---|---|---|---|---|---|---|---|---|"]
+    for label, v in gap.items():
+        a, b = v[e0], v[e1]
+        lines.append(f"| {label} | {_f(a['success_rate'])} | {_f(b['success_rate'])} | {_f(a['fell_at_s'])} | "
+                     f"{_f(b['fell_at_s'])} | {_f(a['steps'], '{:.1f}')} | {_f(b['steps'], '{:.1f}')} | "
+                     f"{_f(v['max_base_position_difference_m'], '{:.5f}')} | {_f(v['at_s'])} |")
+    return lines
 
 
 # ---------------------------------------------------------------------- driver
@@ -320,7 +362,6 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
     that receives every run's ``rollout.Trajectory``)."""
     import platform
 
-    from bruce_rl.env.locomotion import LocomotionEnv, robot
     from bruce_rl.evaluation import rollout
 
     progress = progress or rollout.say
@@ -337,35 +378,16 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
         from bruce_rl.env.config import stage
 
         cfg = stage("stand")
-    dt = cfg.control_dt_s
-    notes = []
-    job_list = scenarios.jobs(s, cfg.commands.vx_mps[1], cfg.disturbances, dt, only)
+    job_list = scenarios.jobs(s, cfg.commands.vx_mps[1], cfg.disturbances, cfg.control_dt_s, only)
     if not job_list:
         raise UserError(f"nothing to run: --only {','.join(only)} leaves no runs in suite {s.name}")
-    longest = max(j.steps(dt) for j in job_list)
     progress(f"[eval] {controller} {policy} (stage {meta.get('stage')}), suite {s.name}, {s.episodes} episode(s), "
              f"engine {engine if controller == 'rl' else 'mujoco (500 Hz loop)'}")
-    gap = None
+    gap, notes = None, []
     if controller == "rl":
-        env = LocomotionEnv.from_config(rollout.eval_config(cfg, longest), engine)
-        trajs = rollout.run_policy(env, act, job_list, progress=progress)
-        if engine_gap_engine:
-            other = [dataclasses.replace(j, video=False) for j in job_list if j.surface.name == "training"]
-            env2 = LocomotionEnv.from_config(rollout.eval_config(cfg, max(j.steps(dt) for j in other)),
-                                             engine_gap_engine)
-            progress(f"[eval] engine gap: the {len(other)} runs on the training floor again on {engine_gap_engine}")
-            trajs2 = rollout.run_policy(env2, act, other, progress=progress)
-            gap = engine_gap([t for t in trajs if t.job.surface.name == "training"], trajs2)
-        model = env.model
+        trajs, model, gap = _run_rl(act, cfg, job_list, engine, engine_gap_engine, progress)
     else:
-        trajs = rollout.run_mpc(job_list, s.mpc_max_s, cfg, progress)
-        for tr in trajs:
-            if tr.failure:
-                notes.append(f"MPC {tr.job.label} #{tr.job.episode}: counted as a failure at {tr.fell_at:.2f} s, "
-                             f"{tr.failure}")
-        notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each (its Python QPs run slower than real time); "
-                     f"randomised runs are skipped (no randomisation path in the controller)")
-        model = robot(rollout.eval_config(cfg, longest)).model
+        trajs, model, notes = _run_mpc(cfg, s, job_list, progress)
     if trajectories is not None:
         trajectories.extend(trajs)
     if act is None and controller == "rl":
@@ -379,6 +401,45 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
                "config": {"suite": dataclasses.asdict(s), "surfaces": {k: surf.as_dict(v) for k, v in surf.SURFACES.items()},
                           "nominal_action_delay_steps": min(1, cfg.latency.max_action_delay_steps)},
                "engine_gap": gap, "notes": notes, "policy_meta": {k: v for k, v in meta.items() if k in ("stage", "provenance")}}
+    _write_results(results, trajs, s, model, out, progress, t0)
+    return results
+
+
+def _run_rl(act, cfg, job_list, engine: str, engine_gap_engine: str | None, progress):
+    """The policy's trajectories through the environment, the model they ran on and, with
+    ``engine_gap_engine``, the gap to that engine on the training floor's runs."""
+    from bruce_rl.env.locomotion import LocomotionEnv
+    from bruce_rl.evaluation import rollout
+
+    dt = cfg.control_dt_s
+    env = LocomotionEnv.from_config(rollout.eval_config(cfg, max(j.steps(dt) for j in job_list)), engine)
+    trajs = rollout.run_policy(env, act, job_list, progress=progress)
+    gap = None
+    if engine_gap_engine:
+        other = [dataclasses.replace(j, video=False) for j in job_list if j.surface.name == "training"]
+        env2 = LocomotionEnv.from_config(rollout.eval_config(cfg, max(j.steps(dt) for j in other)), engine_gap_engine)
+        progress(f"[eval] engine gap: the {len(other)} runs on the training floor again on {engine_gap_engine}")
+        trajs2 = rollout.run_policy(env2, act, other, progress=progress)
+        gap = engine_gap([t for t in trajs if t.job.surface.name == "training"], trajs2)
+    return trajs, env.model, gap
+
+
+def _run_mpc(cfg, s: scenarios.Suite, job_list, progress):
+    """The model-based baseline's trajectories, the model they ran on and the notes they need."""
+    from bruce_rl.env.locomotion import robot
+    from bruce_rl.evaluation import rollout
+
+    trajs = rollout.run_mpc(job_list, s.mpc_max_s, cfg, progress)
+    notes = [f"MPC {tr.job.label} #{tr.job.episode}: counted as a failure at {tr.fell_at:.2f} s, {tr.failure}"
+             for tr in trajs if tr.failure]
+    notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each (its Python QPs run slower than real time); "
+                 f"randomised runs are skipped (no randomisation path in the controller)")
+    longest = max(j.steps(cfg.control_dt_s) for j in job_list)
+    return trajs, robot(rollout.eval_config(cfg, longest)).model, notes
+
+
+def _write_results(results: dict, trajs, s: scenarios.Suite, model, out: Path, progress, t0: float) -> None:
+    """Figures, videos, ``runs.csv``, ``results.json`` and ``results.md`` (also printed) into ``out``."""
     progress("[eval] figures and videos")
     results["figures"] = _figures(trajs, s, out, results)
     results["videos"] = _videos(trajs, model, out, progress) if s.videos else []
@@ -390,7 +451,6 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
     progress(md)
     progress(f"[eval] wrote {out}/results.json, results.md, runs.csv, {len(results['figures'])} PNG, "
              f"{len(results['videos'])} MP4 in {results['wall_s']:.0f} s")
-    return results
 
 
 def _json_default(x):

@@ -377,11 +377,22 @@ class _Builder:
 
     # -- legs
     def _leg(self, base: mujoco.MjsBody, s: str) -> None:
-        p, o = self.p, self.o
+        """One leg: its serial chain, then its three mechanisms (closed or their ideal mappings)."""
+        yaw, thigh, foot = self._leg_bodies(base, s)
+        self._hip_differential(s, yaw)
+        self.transmissions[f"knee_motor_{s}"] = ("joint", f"knee_pitch_{s}")
+        crank = self._ankle_crank(s, thigh)
+        self._knee_five_bar(s, crank, foot)
+        self._ankle_four_bar(s, thigh, crank)
+        self.transmissions[f"hip_yaw_{s}"] = ("joint", f"hip_yaw_{s}")
+        self._rebalance_masses(s)
+
+    def _leg_bodies(self, base: mujoco.MjsBody, s: str) -> tuple[mujoco.MjsBody, mujoco.MjsBody, mujoco.MjsBody]:
+        """The serial chain hip yaw -> pitch -> roll (thigh) -> knee (shank) -> ankle (foot); returns
+        (hip yaw, thigh, foot), the bodies the mechanisms attach to."""
+        p = self.p
         flip = -1.0 if s == "l" else 1.0  # mirrored conventions: roll and yaw axes flip
         bear, passive = p.bear.joint, mjcf.PASSIVE_JOINT
-        diff_closed, fb_closed, fourb_closed = (o.closed(m) for m in MECHANISMS)
-
         yaw = base.add_body(name=f"hip_yaw_{s}", pos=list(mirror(p.hip_pos, s)))
         _inertial(yaw, p.hip_yaw, s)
         mjcf.add_hinge(yaw, f"hip_yaw_{s}", (0, 0, -flip), bear, p.hip_yaw_range)
@@ -404,10 +415,14 @@ class _Builder:
         _capsule(shank, (0, 0, 0), ankle_pos, 0.016)
         _add_geom(shank, mujoco.mjtGeom.mjGEOM_CAPSULE, [0.0155], fromto=list(0.25 * ankle_pos) + list(0.75 * ankle_pos),
                   name=f"shin_collision_{s}", **_LINK)
+        return yaw, thigh, self._foot(shank, s, ankle_pos)
 
+    def _foot(self, shank: mujoco.MjsBody, s: str, ankle_pos) -> mujoco.MjsBody:
+        """The foot on its ankle-pitch joint: the sole capsule, its sites and the touch sensor's zone."""
+        p = self.p
         foot = shank.add_body(name=f"ankle_pitch_{s}", pos=list(ankle_pos))
         _inertial(foot, p.foot, s)
-        mjcf.add_hinge(foot, f"ankle_pitch_{s}", (0, 1, 0), passive, p.ankle_range)
+        mjcf.add_hinge(foot, f"ankle_pitch_{s}", (0, 1, 0), mjcf.PASSIVE_JOINT, p.ankle_range)
         zc = -p.sole_depth + p.foot_radius
         _add_geom(foot, mujoco.mjtGeom.mjGEOM_CAPSULE, [p.foot_radius],
                   fromto=[p.foot_center_x - p.foot_half_length, 0, zc, p.foot_center_x + p.foot_half_length, 0, zc],
@@ -419,12 +434,17 @@ class _Builder:
                               type=mujoco.mjtGeom.mjGEOM_BOX,
                               size=[p.foot_half_length + 2 * p.foot_radius, 2 * p.foot_radius, 2 * p.foot_radius])
         touch.rgba = [0, 0, 0, 0]
+        return foot
 
-        # ---- hip differential (eq. 1)
+    def _hip_differential(self, s: str, yaw: mujoco.MjsBody) -> None:
+        """The hip cable differential (eq. 1): its two motors drive hip roll and pitch."""
+        p = self.p
+        bear = p.bear.joint
+        closed = self.o.closed("differential")
         dnames = differential.DifferentialNames(
             motor_l=f"hip_motor1_{s}", motor_r=f"hip_motor2_{s}", roll=f"hip_roll_{s}", pitch=f"hip_pitch_{s}",
             eq_roll=f"differential_roll_{s}", eq_pitch=f"differential_pitch_{s}")
-        if diff_closed:
+        if closed:
             soft = self.softness("differential", equality=dnames.eq_roll)
             self.softness("differential", equality=dnames.eq_pitch)
             differential.add_closed(self.spec, p.differential, dnames, yaw, np.zeros(3), (0, 1, 0), bear, soft)
@@ -433,91 +453,105 @@ class _Builder:
         else:
             for m, tendon in differential.add_ideal(self.spec, p.differential, dnames, bear).items():
                 self.transmissions[m] = ("tendon", tendon)
-        self._record("differential", s, diff_closed, [dnames.motor_l, dnames.motor_r], [dnames.roll, dnames.pitch],
-                     [dnames.roll, dnames.pitch] if diff_closed else [],
-                     [dnames.eq_roll, dnames.eq_pitch] if diff_closed else [], "rad",
+        self._record("differential", s, closed, [dnames.motor_l, dnames.motor_r], [dnames.roll, dnames.pitch],
+                     [dnames.roll, dnames.pitch] if closed else [],
+                     [dnames.eq_roll, dnames.eq_pitch] if closed else [], "rad",
                      {"rho_l": p.differential.rho_l, "rho_r": p.differential.rho_r,
                       "jacobian": differential.jacobian(p.differential).tolist()})
 
-        # ---- ankle crank: four-bar output and five-bar input, coaxial with the knee
-        self.transmissions[f"knee_motor_{s}"] = ("joint", f"knee_pitch_{s}")
+    def _ankle_crank(self, s: str, thigh: mujoco.MjsBody) -> mujoco.MjsBody | None:
+        """The ankle crank, coaxial with the knee: the four-bar's output and the five-bar's input
+        (None when neither is closed)."""
+        if not (self.o.closed("five_bar") or self.o.closed("four_bar")):
+            return None
         crank_name = f"ankle_crank_{s}"
-        g_five = self.kin.five_bar.linear_inverse()[1]  # crank = g . (knee, ankle), nominal Jacobian
-        rho4 = self.kin.four_bar_ratio_nominal           # motor = rho4 * crank (ρ_4 = θ̇_in / θ̇_out)
-        crank = None
-        if fb_closed or fourb_closed:
-            crank = mjcf.add_link_body(thigh, crank_name, knee_pos, mass=mjcf.ROD_MASS_KG, inertia=(2e-6, 2e-6, 2e-6))
-            mjcf.add_hinge(crank, crank_name, (0, 1, 0), passive)
-            _capsule(crank, (0, 0, 0), (-p.five_bar_crank_m, 0, 0), 0.006, rgba=(0.9, 0.6, 0.2, 1))
+        crank = mjcf.add_link_body(thigh, crank_name, mirror(self.p.knee_pos, s), mass=mjcf.ROD_MASS_KG,
+                                   inertia=(2e-6, 2e-6, 2e-6))
+        mjcf.add_hinge(crank, crank_name, (0, 1, 0), mjcf.PASSIVE_JOINT)
+        _capsule(crank, (0, 0, 0), (-self.p.five_bar_crank_m, 0, 0), 0.006, rgba=(0.9, 0.6, 0.2, 1))
+        return crank
 
+    def _knee_five_bar(self, s: str, crank: mujoco.MjsBody | None, foot: mujoco.MjsBody) -> None:
+        """The five-bar from the ankle crank to the foot (eqs. 2-4): a point constraint (loop), a
+        polynomial tendon coupling (poly), or, open, its ideal mapping."""
+        p, o = self.p, self.o
+        closed = o.closed("five_bar")
+        crank_name = f"ankle_crank_{s}"
         fb = self.kin.five_bar
         fnames = five_bar.FiveBarNames(crank=crank_name, coupler=f"ankle_5bar_coupler_{s}",
                                        coupler_tip_site=f"ankle_5bar_coupler_tip_{s}",
                                        attachment_site=f"ankle_attachment_{s}", equality=f"five_bar_{s}",
                                        link1_joint=f"knee_pitch_{s}", link2_joint=f"ankle_pitch_{s}")
         five_loop = o.five_bar == "loop"
-        if fb_closed and five_loop:
+        if closed and five_loop:
             five_bar.add_closed(self.spec, fb, fnames, crank, foot, planar.body_to_plane(p.ankle_pos),
                                 self.softness("five_bar", self.levers["five_bar"], fnames.equality))
             pts = five_bar.nominal_points(fb)
             coupler_body = self.spec.body(fnames.coupler)
             _capsule(coupler_body, (0, 0, 0), planar.plane_to_body(pts["D"] - pts["P4"]), 0.004, rgba=(0.9, 0.6, 0.2, 1))
-            fb_equalities = [fnames.equality]
-        elif fb_closed:
+            equalities = [fnames.equality]
+        elif closed:
             five_bar.add_closed_poly(self.spec, fb, fnames, self.softness("five_bar", equality=fnames.equality))
-            fb_equalities = [fnames.equality]
-        elif fourb_closed:
+            equalities = [fnames.equality]
+        elif o.closed("four_bar"):
             # The four-bar drives the crank; the open five-bar maps it to the ankle ideally.
+            g_five = fb.linear_inverse()[1]  # crank = g . (knee, ankle), nominal Jacobian
             tendon = f"five_bar_ideal_residual_{s}"
             mjcf.add_fixed_tendon(self.spec, tendon, {crank_name: 1.0, f"knee_pitch_{s}": -g_five[0],
                                                       f"ankle_pitch_{s}": -g_five[1]})
             mjcf.add_tendon_equality(self.spec, f"five_bar_ideal_{s}", tendon,
                                      self.softness("five_bar", equality=f"five_bar_ideal_{s}"))
-            fb_equalities = []
+            equalities = []
         else:
-            fb_equalities = []
+            equalities = []
         a5, fit5_max, fit5_rms = fb.fit_polynomial()
-        self._record("five_bar", s, fb_closed, [f"knee_motor_{s}", crank_name if crank is not None else f"ankle_motor_{s}"],
+        self._record("five_bar", s, closed, [f"knee_motor_{s}", crank_name if crank is not None else f"ankle_motor_{s}"],
                      [f"knee_pitch_{s}", f"ankle_pitch_{s}"],
-                     ([f"ankle_pitch_{s}", fnames.coupler] if five_loop else [f"ankle_pitch_{s}"]) if fb_closed else [],
-                     fb_equalities, "m" if five_loop else "rad",
+                     ([f"ankle_pitch_{s}", fnames.coupler] if five_loop else [f"ankle_pitch_{s}"]) if closed else [],
+                     equalities, "m" if five_loop else "rad",
                      {"l1_shank_m": fb.l1, "l2_foot_lever_m": fb.l2, "l3_coupler_m": fb.l3, "l4_crank_m": fb.l4,
                       "ground_m": list(fb.ground), "branch": fb.branch, "representation": o.five_bar,
                       "nominal_jacobian": fb.jacobian(0.0, 0.0).tolist(), "polycoef": a5.tolist(),
                       "poly_fit_max_error_rad": fit5_max, "poly_fit_rms_error_rad": fit5_rms})
 
+    def _ankle_four_bar(self, s: str, thigh: mujoco.MjsBody, crank: mujoco.MjsBody | None) -> None:
+        """The four-bar on the thigh from the ankle motor to the crank (eqs. 5-8), or, open, the
+        motor's ideal transmission (to the crank, or through the five-bar's too to knee and ankle)."""
+        p, o = self.p, self.o
+        closed = o.closed("four_bar")
+        crank_name = f"ankle_crank_{s}"
+        rho4 = self.kin.four_bar_ratio_nominal           # motor = rho4 * crank (ρ_4 = θ̇_in / θ̇_out)
         fourb = self.kin.four_bar
         rnames = four_bar.FourBarNames(motor=f"ankle_motor_{s}", output=crank_name,
                                        coupler=f"ankle_4bar_coupler_{s}", coupler_tip_site=f"ankle_4bar_coupler_tip_{s}",
                                        rocker_tip_site=f"ankle_4bar_rocker_tip_{s}", equality=f"four_bar_{s}")
         motor = f"ankle_motor_{s}"
-        if fourb_closed:
+        if closed:
             lever = self.levers["four_bar"] if o.four_bar == "loop" else self.levers["four_bar_poly"]
             placement = self.kin.four_bar_placement
-            four_bar.add_closed(self.spec, fourb, rnames, placement, thigh, crank, bear,
+            four_bar.add_closed(self.spec, fourb, rnames, placement, thigh, crank, p.bear.joint,
                                 self.softness("four_bar", lever, rnames.equality), o.four_bar)
             self._four_bar_visuals(s, placement)
             self.transmissions[motor] = ("joint", motor)
-        elif fb_closed:
+        elif o.closed("five_bar"):
             tendon = f"{motor}_transmission"
-            mjcf.add_fixed_tendon(self.spec, tendon, {crank_name: rho4}, bear)
+            mjcf.add_fixed_tendon(self.spec, tendon, {crank_name: rho4}, p.bear.joint)
             self.transmissions[motor] = ("tendon", tendon)
         else:
+            g_five = self.kin.five_bar.linear_inverse()[1]  # crank = g . (knee, ankle), nominal Jacobian
             tendon = f"{motor}_transmission"
             mjcf.add_fixed_tendon(self.spec, tendon, {f"knee_pitch_{s}": rho4 * g_five[0],
-                                                      f"ankle_pitch_{s}": rho4 * g_five[1]}, bear)
+                                                      f"ankle_pitch_{s}": rho4 * g_five[1]}, p.bear.joint)
             self.transmissions[motor] = ("tendon", tendon)
         a, fit_max, fit_rms = fourb.fit_polynomial(inverse=True)
-        passive4 = ([crank_name, rnames.coupler] if o.four_bar == "loop" else [crank_name]) if fourb_closed else []
-        self._record("four_bar", s, fourb_closed, [motor], [crank_name if crank is not None else f"ankle_pitch_{s}"],
-                     passive4, [rnames.equality] if fourb_closed else [],
+        passive4 = ([crank_name, rnames.coupler] if o.four_bar == "loop" else [crank_name]) if closed else []
+        self._record("four_bar", s, closed, [motor], [crank_name if crank is not None else f"ankle_pitch_{s}"],
+                     passive4, [rnames.equality] if closed else [],
                      "m" if o.four_bar == "loop" else "rad of motor",
                      {"crank_m": fourb.crank_m, "coupler_m": fourb.coupler_m, "rocker_m": fourb.rocker_m,
                       "ground_m": fourb.ground_m, "representation": o.four_bar, "grashof": fourb.grashof_class(),
                       "ratio_nominal": rho4, "motor_range_rad": list(fourb.motor_range()),
                       "polycoef": a.tolist(), "poly_fit_max_error_rad": fit_max, "poly_fit_rms_error_rad": fit_rms})
-        self.transmissions[f"hip_yaw_{s}"] = ("joint", f"hip_yaw_{s}")
-        self._rebalance_masses(s)
 
     def _rebalance_masses(self, s: str) -> None:
         """Take the mechanism links' mass out of the body that carries them: every variant weighs the same."""

@@ -258,56 +258,81 @@ def check_linkages(params: BruceParams = OG_BRUCE, rep: str = "loop", seed: int 
     """
     rng = np.random.default_rng(seed)
     bm = build(BuildOptions(mechanisms="all", four_bar=rep, five_bar=rep, fixed_base=True), params)
-    kin = bm.kinematics
     rig = _Rig(bm)
     stats = {k: dict(pos=0.0, vn=0.0, vd=0.0, gap=0.0, meas=1.0) for k in ("five_bar", "four_bar")}
     for s in SIDES:
-        eq5, eq4 = _mech(bm, "five_bar", s).equalities, _mech(bm, "four_bar", s).equalities
-        knee, ankle, crank, motor = f"knee_pitch_{s}", f"ankle_pitch_{s}", f"ankle_crank_{s}", f"ankle_motor_{s}"
-        for tgt in _linkage_targets(bm, rng, N_TARGETS):
-            rig.move_to({f"knee_motor_{s}": tgt["knee"], f"ankle_motor_{s}": tgt["motor"]})
-            q_knee, q_crank, q_motor = rig.q(knee), rig.q(crank), rig.q(motor)
-            ankle_cf = kin.five_bar.forward(q_knee, q_crank)[1]
-            crank_cf = kin.four_bar.output_from_motor(q_motor)
-            stats["five_bar"]["pos"] = max(stats["five_bar"]["pos"], abs(planar.wrap(ankle_cf - rig.q(ankle))))
-            stats["four_bar"]["pos"] = max(stats["four_bar"]["pos"], abs(planar.wrap(crank_cf - q_crank)))
-            stats["five_bar"]["gap"] = max(stats["five_bar"]["gap"], rig.eq_gap(eq5))
-            stats["four_bar"]["gap"] = max(stats["four_bar"]["gap"], rig.eq_gap(eq4))
-            stats["five_bar"]["meas"] = min(stats["five_bar"]["meas"], kin.five_bar.singularity_measure(q_knee, q_crank))
-            stats["four_bar"]["meas"] = min(stats["four_bar"]["meas"],
-                                            kin.four_bar.singularity_measure(kin.four_bar.input_nominal_rad + q_motor))
-        # Four-bar across its whole motor range (the knee follows so the ankle stays inside its limits).
-        m_lo, m_hi = kin.four_bar.motor_range()
-        for q_m in np.linspace(m_lo, m_hi, 25):
-            c = kin.four_bar.output_from_motor(q_m)
-            rig.move_to({f"knee_motor_{s}": float(np.clip(c + 0.2, 0.05, 2.3)), f"ankle_motor_{s}": q_m},
-                        seconds=0.2, hold=0.3)
-            crank_cf = kin.four_bar.output_from_motor(rig.q(motor))
-            stats["four_bar"]["pos"] = max(stats["four_bar"]["pos"], abs(planar.wrap(crank_cf - rig.q(crank))))
-            stats["four_bar"]["gap"] = max(stats["four_bar"]["gap"], rig.eq_gap(eq4))
-            stats["four_bar"]["meas"] = min(stats["four_bar"]["meas"],
-                                            kin.four_bar.singularity_measure(kin.four_bar.input_nominal_rad + rig.q(motor)))
-        rig.move_to({f"knee_motor_{s}": 1.0, f"ankle_motor_{s}": kin.four_bar.motor_from_output(0.3)})
-        t0 = rig.d.time
+        _linkage_at_targets(bm, rig, rng, s, stats)
+        _four_bar_sweep(bm, rig, s, stats)
+        _linkage_velocity(bm, rig, s, stats)
+    return _linkage_reports(bm, params, rep, stats)
 
-        def sample():
-            if rig.d.time - t0 < 0.2:
-                return
-            q_knee, q_crank, q_motor = rig.q(knee), rig.q(crank), rig.q(motor)
-            j5 = kin.five_bar.jacobian(q_knee, q_crank)
-            v5 = j5 @ np.array([rig.v(knee), rig.v(crank)])
-            stats["five_bar"]["vn"] += float((rig.v(ankle) - v5[1]) ** 2)
-            stats["five_bar"]["vd"] += float(v5[1] ** 2)
-            v4 = kin.four_bar.jacobian(kin.four_bar.input_nominal_rad + q_motor) * rig.v(motor)
-            stats["four_bar"]["vn"] += float((rig.v(crank) - v4) ** 2)
-            stats["four_bar"]["vd"] += float(v4**2)
 
-        for i in range(int(VELOCITY_S / rig.m.opt.timestep)):
-            t = i * rig.m.opt.timestep
-            k = 1.0 + 0.5 * math.sin(2 * math.pi * 1.1 * t)
-            c = 0.3 + 0.5 * math.sin(2 * math.pi * 0.8 * t)
-            rig.set_ctrl({f"knee_motor_{s}": k, f"ankle_motor_{s}": kin.four_bar.motor_from_output(c)})
-            rig.step(rig.m.opt.timestep, sample)
+def _linkage_at_targets(bm: BruceModel, rig: _Rig, rng: np.random.Generator, s: str, stats: dict) -> None:
+    """Position error, closure gap and singularity measure at random (knee, crank) targets of side ``s``."""
+    kin = bm.kinematics
+    eq5, eq4 = _mech(bm, "five_bar", s).equalities, _mech(bm, "four_bar", s).equalities
+    knee, ankle, crank, motor = f"knee_pitch_{s}", f"ankle_pitch_{s}", f"ankle_crank_{s}", f"ankle_motor_{s}"
+    for tgt in _linkage_targets(bm, rng, N_TARGETS):
+        rig.move_to({f"knee_motor_{s}": tgt["knee"], f"ankle_motor_{s}": tgt["motor"]})
+        q_knee, q_crank, q_motor = rig.q(knee), rig.q(crank), rig.q(motor)
+        ankle_cf = kin.five_bar.forward(q_knee, q_crank)[1]
+        crank_cf = kin.four_bar.output_from_motor(q_motor)
+        stats["five_bar"]["pos"] = max(stats["five_bar"]["pos"], abs(planar.wrap(ankle_cf - rig.q(ankle))))
+        stats["four_bar"]["pos"] = max(stats["four_bar"]["pos"], abs(planar.wrap(crank_cf - q_crank)))
+        stats["five_bar"]["gap"] = max(stats["five_bar"]["gap"], rig.eq_gap(eq5))
+        stats["four_bar"]["gap"] = max(stats["four_bar"]["gap"], rig.eq_gap(eq4))
+        stats["five_bar"]["meas"] = min(stats["five_bar"]["meas"], kin.five_bar.singularity_measure(q_knee, q_crank))
+        stats["four_bar"]["meas"] = min(stats["four_bar"]["meas"],
+                                        kin.four_bar.singularity_measure(kin.four_bar.input_nominal_rad + q_motor))
+
+
+def _four_bar_sweep(bm: BruceModel, rig: _Rig, s: str, stats: dict) -> None:
+    """The four-bar across its whole motor range (the knee follows so the ankle stays inside its limits)."""
+    kin = bm.kinematics
+    eq4 = _mech(bm, "four_bar", s).equalities
+    crank, motor = f"ankle_crank_{s}", f"ankle_motor_{s}"
+    m_lo, m_hi = kin.four_bar.motor_range()
+    for q_m in np.linspace(m_lo, m_hi, 25):
+        c = kin.four_bar.output_from_motor(q_m)
+        rig.move_to({f"knee_motor_{s}": float(np.clip(c + 0.2, 0.05, 2.3)), f"ankle_motor_{s}": q_m},
+                    seconds=0.2, hold=0.3)
+        crank_cf = kin.four_bar.output_from_motor(rig.q(motor))
+        stats["four_bar"]["pos"] = max(stats["four_bar"]["pos"], abs(planar.wrap(crank_cf - rig.q(crank))))
+        stats["four_bar"]["gap"] = max(stats["four_bar"]["gap"], rig.eq_gap(eq4))
+        stats["four_bar"]["meas"] = min(stats["four_bar"]["meas"],
+                                        kin.four_bar.singularity_measure(kin.four_bar.input_nominal_rad + rig.q(motor)))
+
+
+def _linkage_velocity(bm: BruceModel, rig: _Rig, s: str, stats: dict) -> None:
+    """Velocity error of both linkages of side ``s`` over a sinusoidal drive of knee and crank."""
+    kin = bm.kinematics
+    knee, ankle, crank, motor = f"knee_pitch_{s}", f"ankle_pitch_{s}", f"ankle_crank_{s}", f"ankle_motor_{s}"
+    rig.move_to({f"knee_motor_{s}": 1.0, f"ankle_motor_{s}": kin.four_bar.motor_from_output(0.3)})
+    t0 = rig.d.time
+
+    def sample():
+        if rig.d.time - t0 < 0.2:
+            return
+        q_knee, q_crank, q_motor = rig.q(knee), rig.q(crank), rig.q(motor)
+        j5 = kin.five_bar.jacobian(q_knee, q_crank)
+        v5 = j5 @ np.array([rig.v(knee), rig.v(crank)])
+        stats["five_bar"]["vn"] += float((rig.v(ankle) - v5[1]) ** 2)
+        stats["five_bar"]["vd"] += float(v5[1] ** 2)
+        v4 = kin.four_bar.jacobian(kin.four_bar.input_nominal_rad + q_motor) * rig.v(motor)
+        stats["four_bar"]["vn"] += float((rig.v(crank) - v4) ** 2)
+        stats["four_bar"]["vd"] += float(v4**2)
+
+    for i in range(int(VELOCITY_S / rig.m.opt.timestep)):
+        t = i * rig.m.opt.timestep
+        k = 1.0 + 0.5 * math.sin(2 * math.pi * 1.1 * t)
+        c = 0.3 + 0.5 * math.sin(2 * math.pi * 0.8 * t)
+        rig.set_ctrl({f"knee_motor_{s}": k, f"ankle_motor_{s}": kin.four_bar.motor_from_output(c)})
+        rig.step(rig.m.opt.timestep, sample)
+
+
+def _linkage_reports(bm: BruceModel, params: BruceParams, rep: str, stats: dict) -> list[MechanismReport]:
+    """The two linkages' reports from the drive's ``stats``, with their torque and backlash checks."""
+    kin = bm.kinematics
     t5, t4 = _linkage_torque(bm)
     conf5, meas5 = _backlash_linkage(params, "five_bar", "ankle_pitch_r", rep)
     conf4, meas4 = _backlash_linkage(params, "four_bar", "ankle_crank_r", rep)

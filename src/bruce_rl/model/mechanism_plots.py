@@ -151,14 +151,20 @@ def _draw_five_bar(ax, pts: dict[str, np.ndarray], color, ls="-", label=None, al
 
 def _five_bar_figure(plt, kin: LegKinematics):
     fb = kin.five_bar
-    (k_lo, k_hi), (a_lo, a_hi) = fb.q1_range, fb.q2_range
-    thr = planar.SINGULARITY_THRESHOLD
     fig, axes = plt.subplots(2, 2, figsize=(12.5, 10), layout="constrained")
     fig.suptitle(f"Knee/ankle five-bar (paper §III-B, eqs. 2-4): l$_1$={fb.l1:.4f} m (shank), "
                  f"l$_2$={fb.l2:.3f} m (foot lever), l$_3$={fb.l3:.4f} m (coupler), l$_4$={fb.l4:.3f} m (crank)")
+    _five_bar_poses(axes[0, 0], fb)
+    q1s, q2s, meas, detj, ends = _five_bar_grids(fb)
+    _five_bar_workspace(plt, fig, axes[0, 1], fb, q1s, ends)
+    _five_bar_singularity(fig, axes[1, 0], fb, q1s, q2s, meas)
+    _five_bar_det_j(fig, axes[1, 1], fb, detj)
+    return fig
 
-    # (a) the linkage at a few poses; both assembly branches at the nominal pose
-    ax = axes[0, 0]
+
+def _five_bar_poses(ax, fb) -> None:
+    """(a) the linkage at a few poses; both assembly branches at the nominal pose."""
+    (k_lo, k_hi), (a_lo, a_hi) = fb.q1_range, fb.q2_range
     nominal_crank = float(fb.inverse(0.0, 0.0)[1])
     both = fb.forward_all(0.0, nominal_crank)
     i_nom = planar.branch_index(fb.branch)
@@ -183,7 +189,11 @@ def _five_bar_figure(plt, kin: LegKinematics):
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7.5)
     ax.grid(alpha=0.3)
 
-    # grids over the (knee, ankle) box
+
+def _five_bar_grids(fb):
+    """Over the (knee, ankle) box: the axes, the singularity measure, det J and the end point C
+    (arrays indexed [ankle, knee])."""
+    (k_lo, k_hi), (a_lo, a_hi) = fb.q1_range, fb.q2_range
     q1s = np.linspace(k_lo, k_hi, _N_GRID)
     q2s = np.linspace(a_lo, a_hi, _N_GRID)
     meas = np.full((_N_GRID, _N_GRID), np.nan)   # [ankle index, knee index]
@@ -198,9 +208,12 @@ def _five_bar_figure(plt, kin: LegKinematics):
                 continue
             meas[i, j] = fb.singularity_measure(q1, p4)
             detj[i, j] = float(np.linalg.det(fb.jacobian(q1, p4)))
+    return q1s, q2s, meas, detj, ends
 
-    # (b) workspace of the end point C
-    ax = axes[0, 1]
+
+def _five_bar_workspace(plt, fig, ax, fb, q1s, ends) -> None:
+    """(b) workspace of the end point C."""
+    (k_lo, k_hi), (a_lo, a_hi) = fb.q1_range, fb.q2_range
     cmap = plt.get_cmap("viridis")
     for j in range(0, _N_GRID, 4):
         ax.plot(ends[:, j, 1], ends[:, j, 0], color=cmap(j / (_N_GRID - 1)), lw=1.0)
@@ -219,10 +232,16 @@ def _five_bar_figure(plt, kin: LegKinematics):
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
 
-    extent = (k_lo, k_hi, a_lo, a_hi)
-    # (c) singularity measure
-    ax = axes[1, 0]
-    im = ax.imshow(meas, origin="lower", extent=extent, aspect="auto", cmap="magma", vmin=0.0, vmax=1.0)
+
+def _box_extent(fb) -> tuple[float, float, float, float]:
+    (k_lo, k_hi), (a_lo, a_hi) = fb.q1_range, fb.q2_range
+    return (k_lo, k_hi, a_lo, a_hi)
+
+
+def _five_bar_singularity(fig, ax, fb, q1s, q2s, meas) -> None:
+    """(c) singularity measure over the box, the singular grid points marked."""
+    thr = planar.SINGULARITY_THRESHOLD
+    im = ax.imshow(meas, origin="lower", extent=_box_extent(fb), aspect="auto", cmap="magma", vmin=0.0, vmax=1.0)
     fig.colorbar(im, ax=ax, label="min(|sin(θ$_3$−θ$_2$)|, |sin(θ$_3$−θ$_4$)|) [-]")
     ax.contour(q1s, q2s, meas, levels=[thr], colors="cyan", linewidths=1.2)
     bad = meas < thr
@@ -236,14 +255,14 @@ def _five_bar_figure(plt, kin: LegKinematics):
            title=f"(c) singularity measure (crank: inverse of eq. 4)\nmin {np.nanmin(meas):.3f}; "
                  f"{n_bad} of {meas.size} grid points singular (< {thr:g})")
 
-    # (d) det J
-    ax = axes[1, 1]
-    im = ax.imshow(detj, origin="lower", extent=extent, aspect="auto", cmap="coolwarm")
+
+def _five_bar_det_j(fig, ax, fb, detj) -> None:
+    """(d) det J of the closure over the box."""
+    im = ax.imshow(detj, origin="lower", extent=_box_extent(fb), aspect="auto", cmap="coolwarm")
     fig.colorbar(im, ax=ax, label="det J = det ∂(q$_1$, q$_2$)/∂(θ$_1$, θ$_4$) [-]")
     ax.plot([0.0], [0.0], "k*", ms=9)
     ax.set(xlabel="knee q$_1$ [rad]", ylabel="ankle q$_2$ [rad]",
            title=f"(d) det J of the eq. (4) closure over the box\nrange [{np.nanmin(detj):.4f}, {np.nanmax(detj):.4f}]")
-    return fig
 
 
 # ---------------------------------------------------------------------- differential (eq. 1)

@@ -149,7 +149,7 @@ def _rollout_mjx(model: mujoco.MjModel, key: int, ctrl: np.ndarray) -> dict:
     import jax
     import jax.numpy as jp
 
-    import bruce_rl.engines  # noqa: F401  (imports mjx without its "Failed to import warp" notes)
+    import bruce_rl.engines.base  # noqa: F401  (imports mjx without its "Failed to import warp" notes)
     from mujoco import mjx
 
     try:
@@ -219,6 +219,30 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+#: The gaps reported (name, unit suffix of their keys).
+_GAPS = (("qpos", ""), ("base_pos", "_m"), ("base_ang", "_rad"), ("actuator_length", ""))
+
+
+def _travel(model: mujoco.MjModel, qpos: np.ndarray) -> dict:
+    """How far a rollout moved from its start: a gap means something only against motion well beyond it."""
+    keep = np.setdiff1d(np.arange(model.nq), _quaternion_qpos(model))
+    base = _base_qposadr(model)
+    return {"qpos_travel_max": _finite_or_none(np.max(np.abs(qpos[:, keep] - qpos[:1, keep]))),
+            "base_travel_max_m": None if base is None else _finite_or_none(
+                np.max(np.linalg.norm(qpos[:, base:base + 3] - qpos[:1, base:base + 3], axis=1)))}
+
+
+def _gaps_at_checkpoints(gaps: dict[str, np.ndarray], nstep: int, dt: float) -> dict:
+    """The gaps at ``CHECKPOINTS_S`` inside the rollout and at its end, with the maxima so far."""
+    at: dict = {}
+    for t in sorted({*(t for t in CHECKPOINTS_S if t < nstep * dt - 0.5 * dt), nstep * dt}):
+        k = min(nstep, int(round(t / dt)))
+        at[f"{t:g}"] = {f"{name}_diff{unit}": _finite_or_none(gaps[name][k]) for name, unit in _GAPS if name in gaps}
+        at[f"{t:g}"].update({f"{name}_max_diff_so_far{unit}": _finite_or_none(np.max(gaps[name][:k + 1]))
+                             for name, unit in (("qpos", ""), ("base_pos", "_m")) if name in gaps})
+    return at
+
+
 def mjx_vs_mujoco(model: mujoco.MjModel, seconds: float = 1.0, key: int = 0, ctrl_noise: float = 0.05,
                   seed: int = 0, x64: bool = False) -> dict:
     """Roll ``model`` out from keyframe ``key`` for ``seconds`` in MuJoCo C and in MJX; compare.
@@ -250,7 +274,7 @@ def mjx_vs_mujoco(model: mujoco.MjModel, seconds: float = 1.0, key: int = 0, ctr
         "ctrl_hold_steps": CTRL_HOLD_STEPS, "mjx_dtype": x["dtype"], "mjx_finite": x["finite"],
         "c_finite": c["finite"],
     }
-    for name, unit in (("qpos", ""), ("base_pos", "_m"), ("base_ang", "_rad"), ("actuator_length", "")):
+    for name, unit in _GAPS:
         if name not in gaps:
             report[f"{name}_max_diff{unit}"] = report[f"{name}_final_diff{unit}"] = None
             continue
@@ -258,22 +282,8 @@ def mjx_vs_mujoco(model: mujoco.MjModel, seconds: float = 1.0, key: int = 0, ctr
         report[f"{name}_max_diff{unit}"] = _finite_or_none(np.max(g))
         report[f"{name}_final_diff{unit}"] = _finite_or_none(g[-1])
     report["qpos_note"] = "qpos gaps exclude quaternion coordinates"
-    # how far MuJoCo C's rollout moved: a gap means something only against motion well beyond it
-    quat = _quaternion_qpos(model)
-    keep = np.setdiff1d(np.arange(model.nq), quat)
-    report["qpos_travel_max"] = _finite_or_none(np.max(np.abs(c["qpos"][:, keep] - c["qpos"][:1, keep])))
-    base = _base_qposadr(model)
-    report["base_travel_max_m"] = None if base is None else _finite_or_none(
-        np.max(np.linalg.norm(c["qpos"][:, base:base + 3] - c["qpos"][:1, base:base + 3], axis=1)))
-    at: dict = {}
-    for t in sorted({*(t for t in CHECKPOINTS_S if t < nstep * dt - 0.5 * dt), nstep * dt}):
-        k = min(nstep, int(round(t / dt)))
-        at[f"{t:g}"] = {f"{name}_diff{unit}": _finite_or_none(gaps[name][k])
-                        for name, unit in (("qpos", ""), ("base_pos", "_m"), ("base_ang", "_rad"),
-                                           ("actuator_length", "")) if name in gaps}
-        at[f"{t:g}"].update({f"{name}_max_diff_so_far{unit}": _finite_or_none(np.max(gaps[name][:k + 1]))
-                             for name, unit in (("qpos", ""), ("base_pos", "_m")) if name in gaps})
-    report["at_s"] = at
+    report.update(_travel(model, c["qpos"]))
+    report["at_s"] = _gaps_at_checkpoints(gaps, nstep, dt)
     report["eq_violation_c"] = _violation_summary(c["per_eq"], c["eq_norm"], model)
     report["eq_violation_mjx"] = _violation_summary(x["per_eq"], x["eq_norm"], model)
     for side in ("eq_violation_c", "eq_violation_mjx"):

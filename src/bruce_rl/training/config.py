@@ -12,8 +12,10 @@ import json
 from pathlib import Path
 
 from bruce_rl.config_io import from_dict, to_dict
-from bruce_rl.env.config import STAGES
+from bruce_rl.engines import ENGINES
 from bruce_rl.files import UserError
+from bruce_rl.training.curriculum import CURRICULUM, StageGoal
+from bruce_rl.training.curriculum import stage as curriculum_stage
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,9 +30,8 @@ class PPOConfig:
     learning_rate: float = 3e-4      # the first one: ADAPTIVE_KL then adapts it
     learning_rate_schedule: str = "ADAPTIVE_KL"  # Brax's LRSchedule: NONE | ADAPTIVE_KL
     # Not rsl_rl / legged_gym's 0.01: a mean step d costs a KL of d^2 / 2 std^2 per action, so with
-    # this robot's small std (below) 0.01 holds the mean to steps of ~0.001 and the learning rate
-    # near 3e-5. Measured (env.gyro=xyz, std 0.01, ~2.75M kicks steps from a stand policy):
-    # 0.01 / 0.05 / 0.2 -> 24 % / 43 % / 50 % survival in the evaluation (docs/training.md).
+    # this robot's small std (below) 0.01 holds the mean to tiny steps (measured: docs/training.md,
+    # "Settings")
     desired_kl: float = 0.2
     min_learning_rate: float = 1e-5
     max_learning_rate: float = 1e-2
@@ -47,14 +48,10 @@ class PPOConfig:
     warm_start_normaliser_steps: int = 102_400
     # Gaussian with a learned state-independent std, clipped to [-1, 1] by the environment: unlike
     # Brax's default tanh-normal (std ~0.7 at init) its first actions are small enough for the
-    # robot to stay up (measured: i.i.d. noise of 0.05 rad on the servo targets topples 94 % of
-    # randomised robots within 3 s; kp 65 N m/rad makes it a torque noise of 3 N m on a 5 kg robot).
+    # robot to stay up (measured: docs/training.md, "Settings")
     distribution: str = "normal"     # normal | tanh_normal
-    # x action_scale 0.5 = 25 mrad. Measured under the kicks stage (bench balance, 64 x 10 s): such
-    # i.i.d. noise on the zero action cuts survival from 30 % to 17 % (0.01) and 8 % (0.03), and
-    # the stand stage needs 676k steps to its criterion instead of 205k with 0.01; but the kicks
-    # stage learns from it: 50 % / 67 % / 69 % survival in the evaluation with 0.01 / 0.03 / 0.05
-    # after 2.7M / 2.7M / 2.3M kicks steps (env.gyro=xyz, desired KL 0.2; docs/training.md).
+    # x action_scale 0.5 = 25 mrad on the targets: such noise costs survival on this robot, yet the
+    # kicks stage learns best from it (measured: docs/training.md, "Settings")
     init_noise_std: float = 0.05
     policy_hidden: tuple[int, ...] = (128, 128, 128)
     value_hidden: tuple[int, ...] = (256, 256, 256)
@@ -79,52 +76,43 @@ class PPOConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class StageGoal:
-    """When a stage ends: on the measured criterion once ``min_steps`` are done, or on the budget
-    (and ``noise_std``, how its policy explores from a warm start).
-
-    ``survival`` is the probability of lasting a whole episode (20 s) that the training shows:
-    ``exp(-episode_steps x falls per step)`` over the last ``window`` iterations, with the
-    stochastic policy and the training disturbances, once the window holds ``min_episodes``
-    episodes' worth of steps; ``tracking`` is the mean velocity-tracking reward per step relative to
-    its weight (walking stage only; 0 ignores it).
-    """
-
-    min_steps: int = 200_000
-    max_steps: int = 5_000_000
-    survival: float = 0.97
-    tracking: float = 0.0
-    window: int = 10
-    min_episodes: int = 100
-    # > 0: a warm start sets the policy's action std to this (0 keeps the previous stage's, which
-    # balancing has shrunk to ~0.04: too little to find a gait)
-    noise_std: float = 0.0
-
-
-@dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    stages: tuple[str, ...] = STAGES
+    stages: tuple[str, ...] = tuple(CURRICULUM)
     engine: str = "mujoco"
     ppo: PPOConfig = PPOConfig()
-    stand: StageGoal = StageGoal(survival=0.9)
-    kicks: StageGoal = StageGoal(survival=0.95)
-    terrain: StageGoal = StageGoal(max_steps=10_000_000)
-    walk: StageGoal = StageGoal(min_steps=5_000_000, max_steps=50_000_000, survival=0.9, tracking=0.6)
+    # One goal per stage of the curriculum (training/curriculum.py, which sets the defaults), by the
+    # stage's name: the shape of a run's config.json and of --set stand.max_steps=...
+    stand: StageGoal = CURRICULUM["stand"].goal
+    kicks: StageGoal = CURRICULUM["kicks"].goal
+    terrain: StageGoal = CURRICULUM["terrain"].goal
+    walk: StageGoal = CURRICULUM["walk"].goal
     checkpoint_every_s: float = 60.0     # and at the end of every stage
     eval_episodes: int = 100             # end-of-stage evaluation in MuJoCo C (20 s each)
     video_seconds: float = 10.0          # end-of-stage MP4 (0: none)
-    env: dict = dataclasses.field(default_factory=dict)  # overrides of every stage's EnvConfig, "a.b": value
+    # overrides of every stage's EnvConfig, "a.b": value (checked against each stage's EnvConfig here,
+    # so a typo fails when the configuration is read; a dict, as config.json and policy files hold it)
+    env: dict = dataclasses.field(default_factory=dict)
     init_from: str | None = None         # warm-start the first stage from this checkpoint (file or folder)
 
     def __post_init__(self) -> None:
-        bad = [s for s in self.stages if s not in STAGES]
+        bad = [s for s in self.stages if s not in CURRICULUM]
         if bad:
-            raise UserError(f"unknown stage(s) {bad}: stages are {', '.join(STAGES)}")
-        if self.engine not in ("mujoco", "mjx", "warp"):
+            raise UserError(f"unknown stage(s) {bad}: stages are {', '.join(CURRICULUM)}")
+        if self.engine not in ENGINES:
             raise UserError(f"engine must be mujoco, mjx or warp, got {self.engine!r}")
+        for stage in self.stages:
+            try:
+                env_config(self, stage)
+            except ValueError as e:
+                raise UserError(f"stage {stage}: {e}") from None
 
     def goal(self, stage: str) -> StageGoal:
-        return getattr(self, stage)
+        """The stage's goal with this run's settings."""
+        return getattr(self, curriculum_stage(stage).name)
+
+
+if [f.name for f in dataclasses.fields(TrainConfig) if f.type in ("StageGoal", StageGoal)] != list(CURRICULUM):
+    raise RuntimeError("TrainConfig needs one StageGoal field per stage of training/curriculum.py, in its order")
 
 
 # ---------------------------------------------------------------------- overrides
@@ -144,7 +132,7 @@ def apply_overrides(cfg: TrainConfig, settings: list[str]) -> TrainConfig:
         key, text = item.split("=", 1)
         value = _parse_value(text)
         if key.startswith("env."):
-            data["env"][key[4:]] = value  # checked against EnvConfig when a stage is built
+            data["env"][key[4:]] = value  # checked against every stage's EnvConfig by TrainConfig
             continue
         _set_path(data, key, value, f"unknown setting {key!r}")
     return from_dict(TrainConfig, data)
@@ -177,10 +165,10 @@ def load(path: str | Path | None, settings: list[str]) -> TrainConfig:
 
 
 def env_config(cfg: TrainConfig, stage: str):
-    """The stage's EnvConfig (env/config.py) with the run's ``env`` overrides applied."""
-    from bruce_rl.env.config import EnvConfig, stage as stage_config
+    """The stage's EnvConfig (training/curriculum.py) with the run's ``env`` overrides applied."""
+    from bruce_rl.env.config import EnvConfig
 
-    base = to_dict(stage_config(stage))
+    base = to_dict(curriculum_stage(stage).env)
     for key, value in cfg.env.items():
         _set_path(base, key, value, f"unknown environment setting env.{key}")
     return from_dict(EnvConfig, base, "env.")

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import functools
 
-import bruce_rl.engines  # noqa: F401, I001  (imports mjx, which brax imports too, without its warp notes)
+import bruce_rl.engines.base  # noqa: F401, I001  (imports mjx, which brax imports too, without its warp notes)
 import flax
 import jax
 import jax.numpy as jnp

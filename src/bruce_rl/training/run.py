@@ -31,8 +31,8 @@ import jax
 import numpy as np
 
 from bruce_rl.config_io import from_dict, to_dict
-from bruce_rl.files import UserError, atomic_write
-from bruce_rl.training import checkpoint
+from bruce_rl.files import UserError, atomic_path, atomic_write
+from bruce_rl.training import checkpoint, curves
 from bruce_rl.training.config import TrainConfig, env_config
 
 
@@ -77,12 +77,7 @@ def open_run(run_dir: Path, cfg: TrainConfig, resume: bool) -> TrainConfig:
         return from_dict(TrainConfig, json.loads(cfg_path.read_text()))
     if cfg_path.exists():
         raise UserError(f"{run_dir} already holds a run: continue it with --resume, or choose another --run-dir")
-    for stage in cfg.stages:   # a bad env setting fails here, before the run folder exists
-        try:
-            env_config(cfg, stage)
-        except ValueError as e:
-            raise UserError(f"stage {stage}: {e}") from None
-    if cfg.init_from:          # and so does a warm start from nowhere
+    if cfg.init_from:          # a warm start from nowhere fails here, before the run folder exists
         init_source(cfg.init_from)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(cfg_path, json.dumps(to_dict(cfg), indent=1))
@@ -132,8 +127,7 @@ class Logger:
         self.stage = stage
         self.rows = []
         if self.csv_path.exists():  # resumed: keep the earlier rows
-            with open(self.csv_path) as f:
-                self.rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+            self.rows = curves.read_rows(self.csv_path)
 
     def log(self, row: dict, total_steps: int):
         self.rows.append(row)
@@ -154,36 +148,9 @@ class Logger:
 
 
 def plot_curves(rows: list[dict], path: Path, stage: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    if not rows:
-        return
-    steps = np.array([r["env_steps"] for r in rows]) / 1e6
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
-    ax[0, 0].plot(steps, [r["survival"] for r in rows])
-    ax[0, 0].set(title="20 s survival (training episodes)", ylim=(0, 1.02))
-    ax[0, 1].plot(steps, [r["reward_per_step"] for r in rows])
-    ax[0, 1].set(title="reward per step")
-    for k in sorted(k for k in rows[0] if k.startswith("reward/")):
-        ax[1, 0].plot(steps, [r[k] for r in rows], label=k[7:])
-    ax[1, 0].set(title="reward terms (scaled, per step)")
-    ax[1, 0].legend(fontsize=6, ncol=2)
-    for k in ("loss/policy_loss", "loss/v_loss", "loss/kl_mean"):
-        ax[1, 1].plot(steps, [r[k] for r in rows], label=k[5:])
-    ax[1, 1].set(title="PPO losses", yscale="symlog")
-    ax[1, 1].legend(fontsize=7)
-    for a in ax.flat:
-        a.set_xlabel("env steps (M)")
-        a.grid(alpha=0.3)
-    fig.suptitle(f"stage {stage}")
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+    if rows:
+        with atomic_path(path) as tmp:
+            curves.draw(rows, stage, tmp, dpi=90)
 
 
 def _window_stats(window: deque, episode_steps: int) -> tuple[float, float]:
@@ -251,20 +218,54 @@ def _warm_started(ts, ppo_cfg, goal):
 
 
 def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> bool:
-    from tqdm import tqdm
-
+    """Train ``stage`` until its goal, its step budget or this invocation's ``budget``; export its
+    policy and curves either way. True when the stage is done."""
     from bruce_rl.training.ppo import Learner
 
     goal = cfg.goal(stage)
     stage_dir = run_dir / stage
-    ckpt_dir = stage_dir / "checkpoints"
     stage_dir.mkdir(parents=True, exist_ok=True)
     env = stage_env(cfg, stage, run_dir=run_dir)
     learner = Learner(env, cfg.ppo)
-    ts = learner.init(cfg.ppo.seed)
-    own = checkpoint.latest(ckpt_dir)
+    ts, warm_start = _starting_state(cfg, run_dir, stage, previous, learner.init(cfg.ppo.seed), goal, say)
+    rec.update(status="running", warm_start=warm_start)
+    progress.save()
+
+    loop = _StageLoop(cfg, run_dir, stage, env, learner, ts, wall0=float(rec.get("wall_s", 0.0)))
+    reason = loop.run(budget)
+    done = reason is not None
+    if done:
+        loop.save()
+        wall = loop.current_wall_s()
+        say(f"[{stage}] advanced after {loop.steps:,} steps, {wall / 60:.1f} min: {reason} "
+            f"(evaluated once training is over)")
+    else:
+        # Out of budget mid-stage: export (and, after training, evaluate) the policy as it stands, so
+        # a run cut short still says what it reached (``--resume`` continues training and overwrites both).
+        wall = loop.wall_s
+        rec.update(steps=loop.steps, wall_s=wall)
+        progress.save()
+        say(f"[{stage}] budget reached after {loop.steps:,} steps: exporting the policy as it stands "
+            f"(evaluated once training is over)")
+    export_policy(stage_dir / "policy", cfg, stage, env, learner.unreplicate(loop.rts), loop.steps, wall,
+                  warm_start=rec.get("warm_start"))
+    plot_curves(loop.logger.rows, stage_dir / "curves.png", stage)
+    if done:
+        rec.update(status="done", steps=loop.steps, wall_s=wall, reason=reason,
+                   steps_per_s=loop.steps / max(wall, 1e-9))
+    else:
+        rec["eval_steps"] = loop.steps
+    rec["eval_pending"] = True
+    progress.save()
+    return done
+
+
+def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, goal, say):
+    """The stage's first ``TrainingState`` (its own latest checkpoint, else a warm start from the
+    previous stage or ``--init-from``, else ``ts``) and what it warm-started from."""
+    own = checkpoint.latest(run_dir / stage / "checkpoints")
     if own is not None:
-        ts, meta = checkpoint.load(own, ts)
+        ts, _ = checkpoint.load(own, ts)
         say(f"[{stage}] resuming from {own.name} ({int(ts.env_steps):,} steps)")
     elif previous is not None:
         prev = checkpoint.latest(run_dir / previous / "checkpoints")
@@ -279,89 +280,94 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
         ts = _warm_started(ts, cfg.ppo, goal)
         previous = str(src)
         say(f"[{stage}] warm start from {src}: parameters, value, normaliser, optimiser state")
-    rec.update(status="running", warm_start=previous)
-    progress.save()
+    return ts, previous
 
-    wall0 = float(rec.get("wall_s", 0.0))
-    t_stage = time.time()
-    logger = Logger(run_dir, stage)
-    window = deque(maxlen=goal.window)
-    for r in logger.rows[-goal.window:]:
-        window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"]})
-    key = jax.random.PRNGKey(cfg.ppo.seed + int(ts.env_steps))
-    rts = learner.replicate(ts)
-    env_state = learner.reset_envs(key)
-    steps = int(ts.env_steps)
-    bar = tqdm(total=goal.max_steps, initial=steps, unit="step", unit_scale=True, desc=stage, dynamic_ncols=True,
-               mininterval=2.0)
-    last_ckpt = time.time()
-    reason = None
 
-    def save():
-        meta = {"config": to_dict(cfg), "stage": stage, "git": checkpoint.git_revision(), "hardware": hardware(),
-                "wall_s": wall0 + time.time() - t_stage, "engine": cfg.engine}
-        checkpoint.save(ckpt_dir, learner.unreplicate(rts), meta)
+class _StageLoop:
+    """One stage's PPO iterations in this invocation: each logged (CSV, TensorBoard, progress bar),
+    checkpointed every ``checkpoint_every_s``, until the stage's goal or step budget (``run``'s
+    reason) or the invocation's budget (None, after a checkpoint)."""
 
-    try:
-        while True:
-            t0 = time.time()
-            rts, env_state, stats = learner.iteration(rts, env_state)
-            stats = {k: float(np.asarray(v)[0]) for k, v in stats.items()}
-            dt = time.time() - t0
-            steps += cfg.ppo.steps_per_iteration
-            budget.used_steps += cfg.ppo.steps_per_iteration
-            window.append({"steps": cfg.ppo.steps_per_iteration, "falls": stats["falls"]})
-            surv, n_ep = _window_stats(window, env.cfg.episode_steps)
-            row = {"env_steps": steps, "wall_s": wall0 + time.time() - t_stage,
-                   "steps_per_s": cfg.ppo.steps_per_iteration / dt, "survival": surv, "window_episodes": n_ep,
-                   "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
-            logger.log(row, steps)
-            bar.update(cfg.ppo.steps_per_iteration)
-            bar.set_postfix(survival=f"{surv:.2f}", reward=f"{stats['reward_per_step']:.3f}",
-                            sps=f"{row['steps_per_s']:.0f}", refresh=False)
-            tracking = stats.get("reward/tracking_lin_vel", 0.0) / max(cfg_scale(env, "tracking_lin_vel"), 1e-9)
-            if steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
-                    (goal.tracking <= 0 or tracking >= goal.tracking):
-                reason = (f"criterion: survival {surv:.3f} >= {goal.survival} over {n_ep:.0f} episodes' steps"
-                          + (f", tracking {tracking:.2f} >= {goal.tracking}" if goal.tracking > 0 else ""))
-                break
-            if steps >= goal.max_steps:
-                reason = f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f})"
-                break
-            if time.time() - last_ckpt >= cfg.checkpoint_every_s:
-                save()
-                last_ckpt = time.time()
-            if budget.exhausted():
-                save()
-                rec.update(steps=steps, wall_s=row["wall_s"])
-                progress.save()
-                break
-    finally:
-        bar.close()
-        logger.close()
+    def __init__(self, cfg, run_dir: Path, stage: str, env, learner, ts, wall0: float):
+        self.cfg, self.stage, self.env, self.learner = cfg, stage, env, learner
+        self.goal = cfg.goal(stage)
+        self.ckpt_dir = run_dir / stage / "checkpoints"
+        self.wall0, self.t_stage = wall0, time.time()
+        self.logger = Logger(run_dir, stage)
+        self.window = deque(maxlen=self.goal.window)
+        for r in self.logger.rows[-self.goal.window:]:
+            self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"]})
+        key = jax.random.PRNGKey(cfg.ppo.seed + int(ts.env_steps))
+        self.rts = learner.replicate(ts)
+        self.env_state = learner.reset_envs(key)
+        self.steps = int(ts.env_steps)
+        self.wall_s = wall0   # the stage's wall time at the last iteration
 
-    done = reason is not None
-    if done:
-        save()
-        wall = wall0 + time.time() - t_stage
-        say(f"[{stage}] advanced after {steps:,} steps, {wall / 60:.1f} min: {reason} "
-            f"(evaluated once training is over)")
-    else:
-        # Out of budget mid-stage: export (and, after training, evaluate) the policy as it stands, so
-        # a run cut short still says what it reached (``--resume`` continues training and overwrites both).
-        wall = rec["wall_s"]
-        say(f"[{stage}] budget reached after {steps:,} steps: exporting the policy as it stands "
-            f"(evaluated once training is over)")
-    export_policy(stage_dir / "policy", cfg, stage, env, learner.unreplicate(rts), steps, wall,
-                  warm_start=rec.get("warm_start"))
-    plot_curves(logger.rows, stage_dir / "curves.png", stage)
-    if done:
-        rec.update(status="done", steps=steps, wall_s=wall, reason=reason, steps_per_s=steps / max(wall, 1e-9))
-    else:
-        rec["eval_steps"] = steps
-    rec["eval_pending"] = True
-    progress.save()
-    return done
+    def current_wall_s(self) -> float:
+        return self.wall0 + time.time() - self.t_stage
+
+    def save(self) -> None:
+        cfg = self.cfg
+        meta = {"config": to_dict(cfg), "stage": self.stage, "git": checkpoint.git_revision(), "hardware": hardware(),
+                "wall_s": self.current_wall_s(), "engine": cfg.engine}
+        checkpoint.save(self.ckpt_dir, self.learner.unreplicate(self.rts), meta)
+
+    def run(self, budget: Budget) -> str | None:
+        from tqdm import tqdm
+
+        n = self.cfg.ppo.steps_per_iteration
+        bar = tqdm(total=self.goal.max_steps, initial=self.steps, unit="step", unit_scale=True, desc=self.stage,
+                   dynamic_ncols=True, mininterval=2.0)
+        last_ckpt = time.time()
+        try:
+            while True:
+                row, stats, surv, n_ep = self.iteration()
+                budget.used_steps += n
+                bar.update(n)
+                bar.set_postfix(survival=f"{surv:.2f}", reward=f"{stats['reward_per_step']:.3f}",
+                                sps=f"{row['steps_per_s']:.0f}", refresh=False)
+                reason = self.advanced(stats, surv, n_ep)
+                if reason is not None:
+                    return reason
+                if time.time() - last_ckpt >= self.cfg.checkpoint_every_s:
+                    self.save()
+                    last_ckpt = time.time()
+                if budget.exhausted():
+                    self.save()
+                    return None
+        finally:
+            bar.close()
+            self.logger.close()
+
+    def iteration(self):
+        """One PPO iteration, logged: its row, the learner's statistics, the window's survival and
+        how many episodes' worth of steps the window holds."""
+        n = self.cfg.ppo.steps_per_iteration
+        t0 = time.time()
+        self.rts, self.env_state, stats = self.learner.iteration(self.rts, self.env_state)
+        stats = {k: float(np.asarray(v)[0]) for k, v in stats.items()}
+        dt = time.time() - t0
+        self.steps += n
+        self.window.append({"steps": n, "falls": stats["falls"]})
+        surv, n_ep = _window_stats(self.window, self.env.cfg.episode_steps)
+        self.wall_s = self.current_wall_s()
+        row = {"env_steps": self.steps, "wall_s": self.wall_s, "steps_per_s": n / dt, "survival": surv,
+               "window_episodes": n_ep,
+               "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
+        self.logger.log(row, self.steps)
+        return row, stats, surv, n_ep
+
+    def advanced(self, stats: dict, surv: float, n_ep: float) -> str | None:
+        """Why the stage ends after this iteration (its criterion or its step budget), or None."""
+        goal, steps = self.goal, self.steps
+        tracking = stats.get("reward/tracking_lin_vel", 0.0) / max(cfg_scale(self.env, "tracking_lin_vel"), 1e-9)
+        if steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
+                (goal.tracking <= 0 or tracking >= goal.tracking):
+            return (f"criterion: survival {surv:.3f} >= {goal.survival} over {n_ep:.0f} episodes' steps"
+                    + (f", tracking {tracking:.2f} >= {goal.tracking}" if goal.tracking > 0 else ""))
+        if steps >= goal.max_steps:
+            return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f})"
+        return None
 
 
 def cfg_scale(env, term: str) -> float:

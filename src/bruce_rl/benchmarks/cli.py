@@ -1,0 +1,154 @@
+"""``bruce-rl bench sim|formulations|env|balance``: commands that print numbers (``add_cli`` registers
+the group on ``bruce-rl``'s parser and returns its subparsers, for other layers' benchmarks)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from bruce_rl.engines import ENGINES
+from bruce_rl.env.config import STAGES
+from bruce_rl.files import atomic_write, refuse_flags
+from bruce_rl.model.builder import FIVE_BAR_REPRESENTATIONS, FOUR_BAR_REPRESENTATIONS
+
+
+def _progress(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _write_json(path: str | None, result) -> None:
+    """A benchmark's result to ``path`` (atomically), when one was given."""
+    if path:
+        atomic_write(path, json.dumps(result, indent=2))
+        print(f"wrote {path}")
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import sim
+
+    if args.engine != "mujoco":
+        refuse_flags({"--threads": args.threads}, f"--engine {args.engine} runs on JAX's devices, not MuJoCo C's "
+                                                  "threads", "or use --engine mujoco")
+    config = sim.SimBenchConfig(engine=args.engine, envs=args.envs, steps=args.steps, hold=args.hold,
+                                variants=sim.parse_variants(args.variants), repeats=args.repeats,
+                                model_xml=tuple(args.model_xml or ()), seed=args.seed, nthreads=args.threads or 0,
+                                four_bar=args.four_bar, five_bar=args.five_bar)
+    result = sim.run(config, progress=_progress)
+    print()
+    print(sim.markdown(result))
+    sim.write_outputs(result, args.json, args.markdown)
+    for path in (args.json, args.markdown):
+        if path:
+            print(f"wrote {path}")
+    return 0
+
+
+def cmd_bench_formulations(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import formulations
+
+    only = tuple(n.strip() for n in args.only.split(",")) if args.only else None
+    rows = formulations.run(envs=args.envs, steps=args.steps, repeats=args.repeats, callgrind=args.callgrind,
+                            check=args.check, only=only, progress=_progress)
+    table = formulations.markdown(rows)
+    print(table)
+    if args.json:
+        atomic_write(args.json, json.dumps(rows, indent=2))
+    if args.markdown:
+        atomic_write(args.markdown, table + "\n")
+    return 0
+
+
+def cmd_bench_env(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import env as env_bench
+
+    result = env_bench.run(engine=args.engine, envs=args.envs, steps=args.steps, repeats=args.repeats,
+                           progress=_progress)
+    _write_json(args.json, result)
+    return 0
+
+
+def cmd_bench_balance(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import balance
+
+    result = balance.run(stage=args.stage, episodes=args.episodes, seconds=args.seconds,
+                         noise=tuple(args.noise), gains=tuple(args.gains), policy_dir=args.policy, seed=args.seed,
+                         fit_frames=tuple(args.fit_frames), settings=tuple(args.set), progress=_progress)
+    _write_json(args.json, result)
+    return 0
+
+
+def _add_sim(sub) -> None:
+    from bruce_rl.benchmarks.sim import PAPER_VARIANTS
+
+    p = sub.add_parser("sim", help="the paper's simulation-overhead table on one physics engine")
+    p.add_argument("--engine", default="mujoco", choices=list(ENGINES))
+    p.add_argument("--envs", type=int, default=None,
+                   help="parallel simulations (default: 8192 on a GPU; 256 MuJoCo C / 64 MJX or Warp on a CPU)")
+    p.add_argument("--steps", type=int, default=400, help="physics steps per simulation (paper: 400)")
+    p.add_argument("--hold", type=int, default=10, help="steps between new servo targets (10 = 20 ms)")
+    p.add_argument("--variants", default=",".join(PAPER_VARIANTS))
+    p.add_argument("--four-bar", default="loop", choices=list(FOUR_BAR_REPRESENTATIONS))
+    p.add_argument("--five-bar", default="loop", choices=list(FIVE_BAR_REPRESENTATIONS))
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--model-xml", nargs="*", help="more MJCF files to step under the same protocol")
+    # None when not given, so that it can be refused where it does not apply (MJX, Warp)
+    p.add_argument("--threads", type=int, default=None, help="MuJoCo C threads (0: every core)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="write the results (with the machine description) to this JSON file")
+    p.add_argument("--markdown", help="write the table to this markdown file")
+    p.set_defaults(func=cmd_bench_sim)
+
+
+def _add_formulations(sub) -> None:
+    p = sub.add_parser("formulations", help="cost of each closed-chain formulation on MuJoCo C")
+    p.add_argument("--envs", type=int, default=256)
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--callgrind", action="store_true", help="also count mj_step instructions with valgrind")
+    p.add_argument("--check", action="store_true", help="also run the model check's accuracy criteria")
+    p.add_argument("--only", help="comma list of formulation names (default all), e.g. 'serial,all: both poly'")
+    p.add_argument("--json")
+    p.add_argument("--markdown")
+    p.set_defaults(func=cmd_bench_formulations)
+
+
+def _add_env(sub) -> None:
+    p = sub.add_parser("env", help="control steps/s of the environment vs bare mujoco.batch stepping")
+    p.add_argument("--engine", default="mujoco", choices=list(ENGINES))
+    p.add_argument("--envs", type=int, default=256)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_bench_env)
+
+
+def _add_balance(sub) -> None:
+    p = sub.add_parser("balance", help="survival of reference controllers (zero action, exploration noise, "
+                                       "capture-point feedback on the true state) under a stage's disturbances")
+    p.add_argument("--stage", default="kicks", choices=list(STAGES))
+    p.add_argument("--episodes", type=int, default=64)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--noise", type=float, nargs="*", default=[0.01, 0.03], help="std of the noisy zero actions")
+    p.add_argument("--gains", type=float, nargs="*", default=[5.0, 10.0, 20.0],
+                   help="capture-point feedback gains, action units per metre")
+    p.add_argument("--policy", help="also a trained policy folder (e.g. runs/NAME/kicks/policy)")
+    p.add_argument("--fit-frames", type=int, nargs="*", default=[],
+                   help="also fit the capture-point feedback linearly from this many frames of the policy's "
+                        "observation and run the fit (e.g. 1 5)")
+    p.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
+                   help="environment setting, as for train (e.g. env.disturbances.obs_noise=0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_bench_balance)
+
+
+def add_cli(subparsers):
+    """``bruce-rl bench`` and its sim, formulations, env and balance commands; returns the group's
+    subparsers (the deployment adds ``bench inference``)."""
+    bench = subparsers.add_parser("bench", help="benchmarks: commands that print numbers")
+    sub = bench.add_subparsers(dest="command", required=True)
+    _add_sim(sub)
+    _add_formulations(sub)
+    _add_env(sub)
+    _add_balance(sub)
+    return sub

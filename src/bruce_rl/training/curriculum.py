@@ -1,0 +1,68 @@
+"""The curriculum (§IV-E): its stages in order, each a ``Stage`` of its environment and the goal
+that ends it.
+
+The environment part is ``env/config.py: stage`` (the environment layer, which cannot import
+training, reads it there too), the goal part is here; ``CURRICULUM`` is the one list of stages
+and refuses, at import, an environment stage without a goal or the other way round.
+``TrainConfig`` keeps one goal slot per stage, this goal its default, because a run's
+``config.json`` and ``--set stand.max_steps=...`` name a stage's goal by the stage's name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from bruce_rl.env.config import STAGES, EnvConfig
+from bruce_rl.env.config import stage as stage_env_config
+from bruce_rl.files import UserError
+
+
+@dataclasses.dataclass(frozen=True)
+class StageGoal:
+    """When a stage ends: on the measured criterion once ``min_steps`` are done, or on the budget
+    (and ``noise_std``, how its policy explores from a warm start).
+
+    ``survival`` is the probability of lasting a whole episode (20 s) that the training shows:
+    ``exp(-episode_steps x falls per step)`` over the last ``window`` iterations, with the
+    stochastic policy and the training disturbances, once the window holds ``min_episodes``
+    episodes' worth of steps; ``tracking`` is the mean velocity-tracking reward per step relative to
+    its weight (walking stage only; 0 ignores it).
+    """
+
+    min_steps: int = 200_000
+    max_steps: int = 5_000_000
+    survival: float = 0.97
+    tracking: float = 0.0
+    window: int = 10
+    min_episodes: int = 100
+    # > 0: a warm start sets the policy's action std to this (0 keeps the previous stage's, which
+    # balancing has shrunk to ~0.04: too little to find a gait)
+    noise_std: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    name: str
+    goal: StageGoal
+
+    @property
+    def env(self) -> EnvConfig:
+        """The stage's environment before a run's ``env`` overrides (``config.env_config``)."""
+        return stage_env_config(self.name)
+
+
+CURRICULUM: dict[str, Stage] = {s.name: s for s in (
+    Stage("stand", StageGoal(survival=0.9)),
+    Stage("kicks", StageGoal(survival=0.95)),
+    Stage("terrain", StageGoal(max_steps=10_000_000)),
+    Stage("walk", StageGoal(min_steps=5_000_000, max_steps=50_000_000, survival=0.9, tracking=0.6)),
+)}
+if tuple(CURRICULUM) != STAGES:
+    raise RuntimeError(f"the curriculum's goals ({', '.join(CURRICULUM)}) and env/config.py's stage environments "
+                      f"({', '.join(STAGES)}) must name the same stages in the same order")
+
+
+def stage(name: str) -> Stage:
+    if name not in CURRICULUM:
+        raise UserError(f"unknown stage {name!r}: stages are {', '.join(CURRICULUM)}")
+    return CURRICULUM[name]
