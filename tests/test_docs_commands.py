@@ -307,23 +307,17 @@ def test_reader_follows_the_rules(tmp_path):
     assert [c.line for c in commands(md)] == [3, 5, 5, 12]
 
 
-def test_an_unknown_command_fails(tmp_path, monkeypatch, capfd):
+@pytest.mark.parametrize("block,needle", [
+    ("mjpython -m mujoco.viewer\n", "not a bruce-rl command and not in NOT_RUN"),     # an unknown command
+    ("bruce-rl model info --json\nbruce-rl report nowhere\n", r"x.md:3: bruce-rl report nowhere\nexit 2"),
+])
+def test_an_unknown_or_failing_command_fails(tmp_path, monkeypatch, capfd, block, needle):
     doc = tmp_path / "x.md"
-    doc.write_text("```bash\nmjpython -m mujoco.viewer\n```\n")
+    doc.write_text(f"```bash\n{block}```\n")
     work = tmp_path / "work"
     work.mkdir()
     monkeypatch.chdir(work)
-    with pytest.raises(AssertionError, match="not a bruce-rl command and not in NOT_RUN"):
-        run_file(doc, work, capfd)
-
-
-def test_a_failing_command_fails(tmp_path, monkeypatch, capfd):
-    doc = tmp_path / "x.md"
-    doc.write_text("```bash\nbruce-rl model info --json\nbruce-rl report nowhere\n```\n")
-    work = tmp_path / "work"
-    work.mkdir()
-    monkeypatch.chdir(work)
-    with pytest.raises(AssertionError, match=r"x.md:3: bruce-rl report nowhere\nexit 2"):
+    with pytest.raises(AssertionError, match=needle):
         run_file(doc, work, capfd)
 
 
