@@ -20,16 +20,13 @@ import math
 
 import numpy as np
 
+from bruce_rl.env.observation import quat_from_gravity
+
 
 def quat_from_accelerometer(acc) -> np.ndarray:
     """The orientation with zero yaw whose gravity matches a reading at rest: the filter's start,
-    so there is no convergence transient."""
-    ax, ay, az = (float(v) for v in acc)
-    roll = math.atan2(ay, az)
-    pitch = math.atan2(-ax, math.hypot(ay, az))
-    cr, sr, cp, sp = math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2)
-    # q = q_y(pitch) * q_x(roll): R = Ry Rx, whose third row (-sp, cp sr, cp cr) is acc / |acc|
-    return np.array([cp * cr, cp * sr, sp * cr, -sp * sr])
+    so there is no convergence transient (the environment's own start, ``quat_from_gravity``)."""
+    return quat_from_gravity(np.asarray(acc, np.float64), xp=np)
 
 
 class Madgwick:

@@ -407,7 +407,9 @@ class LocomotionEnv:
         command = jnp.asarray(command, jnp.float32)
         zeros = jnp.zeros(self.nu)
         phase, contact = jnp.array([0.0, jnp.pi]), jnp.ones(2)
-        frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs, phase)
+        attitude_error = self.imu_estimate_reset(physics.sensordata, rnd)
+        quat = _quat_mul(attitude_error, self.imu(physics.sensordata, rnd)[2])
+        frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs, phase, quat)
         history = jnp.broadcast_to(frame, (cfg.history, self.layout.size))
         metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
         metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()))
@@ -417,7 +419,7 @@ class LocomotionEnv:
                         zeros, self.q_nom, latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
-                        self.imu_estimate_reset(physics.sensordata, rnd))
+                        attitude_error)
 
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):

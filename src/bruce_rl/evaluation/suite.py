@@ -434,8 +434,7 @@ def _run_mpc(cfg, s: scenarios.Suite, job_list, progress):
              for tr in trajs if tr.failure]
     notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each (its Python QPs run slower than real time); "
                  f"randomised runs are skipped (no randomisation path in the controller)")
-    longest = max(j.steps(cfg.control_dt_s) for j in job_list)
-    return trajs, robot(rollout.eval_config(cfg, longest)).model, notes
+    return trajs, robot(rollout.eval_config(cfg, 0)).model, notes       # the flat-floor model, for the videos
 
 
 def _write_results(results: dict, trajs, s: scenarios.Suite, model, out: Path, progress, t0: float) -> None:
