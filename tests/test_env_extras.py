@@ -149,7 +149,7 @@ def test_displaced_accelerometer_biases_the_observed_gravity_as_the_filter_does(
 
     from bruce_rl.deploy.madgwick import Madgwick
 
-    base = stage("stand")
+    base = dataclasses.replace(stage("stand"), gravity_estimate="madgwick")
     cfg = dataclasses.replace(base, disturbances=dataclasses.replace(base.disturbances, obs_noise=0.0),
                               latency=dataclasses.replace(base.latency, obs_delay_std_s=0.0))
     bm = build()
@@ -223,7 +223,7 @@ def test_once_per_control_step_filter_follows_the_runtimes_500_hz_filter():
     from bruce_rl.env import observation
 
     bm = build()
-    env = LocomotionEnv(bm, EnvConfig())
+    env = LocomotionEnv(bm, EnvConfig(gravity_estimate="madgwick"))
     r = np.array([0.006, -0.006, 0.006])                       # the paper's largest displacement
     spec = bm.spec.copy()
     imu_site = spec.site("imu")

@@ -23,11 +23,7 @@ def to_dict(obj) -> Any:
 
 
 def from_dict(cls, data: dict, where: str = ""):
-    """Build dataclass ``cls`` from ``data``, refusing unknown keys (a typo must not pass silently).
-
-    A key missing from ``data`` takes the class's default, or, where the class lists it in
-    ``LEGACY_DEFAULTS``, the value that reproduces what a configuration stored before the field
-    existed meant (a policy file keeps behaving as it was trained)."""
+    """Build dataclass ``cls`` from ``data``, refusing unknown keys (a typo must not pass silently)."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
@@ -35,7 +31,6 @@ def from_dict(cls, data: dict, where: str = ""):
         raise UserError(f"unknown setting(s) {', '.join(sorted(where + k for k in unknown))}: "
                         f"valid keys at this level are {', '.join(sorted(names))}")
     kwargs = {}
-    data = {**{k: v for k, v in getattr(cls, "LEGACY_DEFAULTS", {}).items() if k not in data}, **data}
     for k, v in data.items():
         t = hints[k]
         if dataclasses.is_dataclass(t):

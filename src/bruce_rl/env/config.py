@@ -7,7 +7,6 @@ Formulations for Final-Stage Locomotion". Values the paper does not give are mar
 from __future__ import annotations
 
 import dataclasses
-import typing
 
 from bruce_rl.env.observation import GYRO
 
@@ -40,8 +39,9 @@ class Disturbances:
 
     The IMU displacement moves the simulated accelerometer off the base site (a rigid-body
     effect, alpha x r + omega x (omega x r)); the gyro and the orientation of a rigid IMU do not
-    change with it. It reaches the policy through the projected gravity, which the Madgwick filter
-    estimates from gyro and accelerometer as on the robot (``EnvConfig.gravity_estimate``).
+    change with it. It reaches the policy only through a projected gravity estimated from the
+    accelerometer: with ``EnvConfig.gravity_estimate="madgwick"`` (the robot's filter); the paper's
+    ``"exact"`` observation reads no accelerometer, so there it draws but cannot act.
     """
 
     obs_noise: float = 0.03                       # [P] ±0.03 on IMU and joint readings (uniform)
@@ -152,10 +152,6 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    #: Stored configurations (policy files, run folders) written before these fields existed were
-    #: trained with these values (``config_io.from_dict``).
-    LEGACY_DEFAULTS: typing.ClassVar[dict] = {"gravity_estimate": "exact"}
-
     control_dt_s: float = 0.02                    # policy at 50 Hz (§V-B)
     substeps: int = 10                            # 10 x 2 ms physics steps
     episode_steps: int = 1000                     # 20 s
@@ -172,10 +168,11 @@ class EnvConfig:
     # ASSUMED: the reference's amplitude ramps over this time when the command starts or stops moving,
     # because switched on at once it tips the robot over (docs/training.md, "A gait reference")
     gait_reference_ramp_s: float = 0.5
-    # the policy's projected gravity (eq. projected_g): "madgwick" from the Madgwick filter's
-    # orientation, as on the robot (§IV-B; gyro and the tilted, displaced accelerometer); "exact"
-    # from the tilted IMU's true orientation (before the displacement acted; the accelerometer unused)
-    gravity_estimate: str = "madgwick"
+    # the policy's projected gravity (eq. projected_g): "exact" from the tilted IMU's orientation in
+    # the simulator (the paper's: §IV-B names the Madgwick filter "on hardware"), which no accelerometer
+    # enters, so the IMU displacement cannot act; "madgwick" (not the paper's in training) from the
+    # robot's filter of gyro and the tilted, displaced accelerometer (docs/training.md, measured)
+    gravity_estimate: str = "exact"
     # ASSUMED: the filter's gain, the deployment runtime's default (deploy/export.py DEFAULT_BETA)
     madgwick_beta: float = 0.05
     action_scale: float = 0.5                     # q_t = q_nom + scale * a_t, ASSUMED
