@@ -179,6 +179,15 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
     assert policy(obs).shape == (16,)
     ctl.command = np.zeros(3, np.float32)   # standing: the clock held at phase pi
     np.testing.assert_allclose(ctl.observe(reading)[9:11], [0.0, -1.0], atol=1e-6)
+    ctl.step_in_place = True                # ordered to step in place: it runs on, as in LocomotionEnv
+    w = 2 * np.pi * 1.9 * 0.02 * 7
+    np.testing.assert_allclose(ctl.observe(reading)[9:11], [np.sin(w), np.cos(w)], atol=1e-6)
+    # a policy not trained on such orders is refused them
+    assert not cfg.step_in_place
+    from bruce_rl.deploy.sim_eval import sim_survival
+
+    with pytest.raises(UserError, match="step in place"):
+        sim_survival(tmp_path / "p.onnx", 1, 0.1, step_in_place=True)
     # metadata claiming a clock without its frequency is refused
     bad = _edit_observation_metadata(tmp_path / "p.onnx", tmp_path / "bad.onnx", lambda d: d.pop("gait_clock_hz"))
     with pytest.raises(UserError, match="gait_clock_hz"):

@@ -99,9 +99,14 @@ def test_curriculum_stages():
 
     cfgs = {s: stage(s) for s in STAGES}
     assert not cfgs["stand"].disturbances.kicks and not cfgs["stand"].disturbances.small_kicks
-    assert cfgs["kicks"].disturbances.small_kicks and not cfgs["kicks"].disturbances.kicks
-    assert cfgs["terrain"].disturbances.kicks
+    # ours: the kicks stage has the large kicks too, at a third of the paper's rate
+    assert cfgs["kicks"].disturbances.small_kicks and cfgs["kicks"].disturbances.kicks
+    assert cfgs["kicks"].disturbances.kick_interval_steps == 150 and cfgs["terrain"].disturbances.kick_interval_steps == 50
+    assert cfgs["terrain"].disturbances.kicks and cfgs["terrain"].terrain == cfgs["walk"].terrain == "rough"
     assert cfgs["stand"].commands.zero_probability == 1.0 and cfgs["walk"].commands.zero_probability < 1.0
+    # stepping in place is ordered in every stage; no stage's policy can do without the clock
+    assert all(c.commands.step_probability > 0 for c in cfgs.values())
+    assert all(c.gait_clock and c.gait.push_hold_s > 0 and c.reward_scales.swing_load > 0 for c in cfgs.values())
     with pytest.raises(ValueError, match="unknown stage"):
         stage("run")
 

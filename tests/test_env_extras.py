@@ -303,11 +303,16 @@ def test_gait_clock_is_observed_exactly_despite_noise_and_delay():
         np.testing.assert_allclose(np.asarray(state.obs[9:11]), [np.sin(w), np.cos(w)], atol=1e-5)
         np.testing.assert_allclose(np.asarray(state.obs[43 + 9:43 + 11]), [np.sin(w - 2 * np.pi * 1.9 * 0.02),
                                                                            np.cos(w - 2 * np.pi * 1.9 * 0.02)], atol=1e-5)
-    # the sensor part is noisy and delayed: the upright gravity z is not exactly -1
-    assert abs(float(state.obs[5]) + 1.0) > 1e-4
+    # the sensor part is noisy and delayed: the observed joints are not the simulator's
+    exact = np.asarray(env._motor_positions(state.physics.sensordata) - env.q_nom)
+    assert np.abs(np.asarray(state.obs[11:27]) - exact).max() > 1e-3
     # standing (a command below the rewards' epsilon) the clock shows phase pi, both feet in stance
     state = step(dataclasses.replace(state, command=jnp.array([0.03, 0.0, 0.0])), jnp.zeros(16))
     np.testing.assert_allclose(np.asarray(state.obs[9:11]), [0.0, -1.0], atol=1e-6)
+    # ordered to step in place, at zero velocity, the clock runs on where it is
+    state = step(dataclasses.replace(state, command=jnp.zeros(3), step_order=jnp.array(True)), jnp.zeros(16))
+    w2 = w + 2 * (2 * np.pi * 1.9 * 0.02)     # two steps on: the phase ran while the clock showed pi
+    np.testing.assert_allclose(np.asarray(state.obs[9:11]), [np.sin(w2), np.cos(w2)], atol=1e-5)
 
 
 def test_observation_filter_is_scipy_butterworth_on_the_sensor_part_only():
@@ -380,8 +385,9 @@ def test_a_kick_adds_the_same_velocity_to_every_body():
     cfg = stage("kicks")
     env = LocomotionEnv(build(), cfg)
     state = env.reset(jax.random.PRNGKey(0))
-    kicked = env._kick(state.physics, cfg.disturbances.small_kick_interval_steps, jax.random.PRNGKey(1),
-                       jax.random.PRNGKey(2))
+    kicked, big = env._kick(state.physics, cfg.disturbances.small_kick_interval_steps, jax.random.PRNGKey(1),
+                            jax.random.PRNGKey(2))
+    assert not bool(big)         # a small kick only
     m = env.model
     vel = []
     for phys in (state.physics, kicked):
@@ -393,5 +399,31 @@ def test_a_kick_adds_the_same_velocity_to_every_body():
     lo, hi = cfg.disturbances.small_kick_speed_mps
     assert lo - 1e-6 <= np.linalg.norm(dv[:2]) <= hi + 1e-6 and abs(dv[2]) < 1e-9
     # off the kick interval nothing happens
-    same = env._kick(state.physics, 3, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
+    same, big = env._kick(state.physics, 3, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
     np.testing.assert_array_equal(np.asarray(same.qvel), np.asarray(state.physics.qvel))
+    assert not bool(big)
+    _, big = env._kick(state.physics, cfg.disturbances.kick_interval_steps, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
+    assert bool(big)
+
+
+def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
+    """``gait.py``: at zero command with no order, the stand-still penalty acts until a large kick;
+    then it is off (the air-time reward on) for ``push_hold_s``; an order to step in place turns
+    on the feet-phase and swing-load terms instead."""
+    cfg = dataclasses.replace(stage("kicks"), disturbances=dataclasses.replace(stage("kicks").disturbances,
+                                                                               small_kicks=False))
+    env = LocomotionEnv.from_config(cfg)
+    step = jax.jit(env.step)
+    s0 = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), command=jnp.zeros(3), step_order=jnp.array(False))
+    a = 0.05 * jnp.ones(16)                   # off the nominal pose: stand_still has something to penalise
+    quiet = step(s0, a)
+    assert float(quiet.metrics["reward/stand_still"]) < 0 and float(quiet.push_timer) == 0.0
+    assert float(quiet.metrics["reward/feet_phase"]) == 0.0 and float(quiet.metrics["reward/swing_load"]) == 0.0
+    kicked = step(dataclasses.replace(s0, step=jnp.asarray(cfg.disturbances.kick_interval_steps - 1)), a)
+    assert float(kicked.push_timer) == pytest.approx(cfg.gait.push_hold_s)
+    assert float(kicked.metrics["reward/stand_still"]) == 0.0 and float(kicked.metrics["gait/pushed"]) == 1.0
+    later = step(kicked, a)
+    assert float(later.push_timer) == pytest.approx(cfg.gait.push_hold_s - cfg.control_dt_s)
+    ordered = step(dataclasses.replace(s0, step_order=jnp.array(True)), a)
+    assert float(ordered.metrics["reward/stand_still"]) == 0.0 and float(ordered.metrics["gait/ordered"]) == 1.0
+    assert float(ordered.metrics["reward/feet_phase"]) > 0.0 and float(ordered.metrics["reward/swing_load"]) < 0.0

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from bruce_rl.env import filters, latency, rewards
+from bruce_rl.env import filters, gait, latency, rewards
 
 
 # ---------------------------------------------------------------------- rewards, by hand
@@ -38,12 +38,40 @@ def test_control_penalties():
     assert float(rewards.action_magnitude(jnp.array([0.1, -0.3]))) == pytest.approx(-0.1)
 
 
-def test_feet_air_time_rewards_touchdown_only_when_commanded():
+def test_feet_air_time_rewards_touchdown_only_when_gated():
     air = jnp.array([0.35, 0.1])
     first = jnp.array([1.0, 0.0])
-    cmd = jnp.array([0.2, 0.0, 0.0])
-    assert float(rewards.feet_air_time(air, first, cmd, 0.2, 0.05)) == pytest.approx(0.15)
-    assert float(rewards.feet_air_time(air, first, jnp.zeros(3), 0.2, 0.05)) == 0.0
+    assert float(rewards.feet_air_time(air, first, jnp.array(True), 0.2)) == pytest.approx(0.15)
+    assert float(rewards.feet_air_time(air, first, jnp.array(False), 0.2)) == 0.0
+
+
+def test_the_gait_gates_are_the_papers_without_orders_or_pushes():
+    """[R]'s gate ``|c| > eps``: gait.ordered is exactly it when no stepping in place is ordered."""
+    eps = 0.05
+    for c, moving in (((0.2, 0.0, 0.0), True), ((0.04, 0.04, 0.0), True), ((0.03, 0.03, 0.0), False), ((0.0, 0.0, 0.04), False), ((0, 0, 0), False)):
+        assert bool(gait.ordered(jnp.array(c), jnp.array(False), eps, jnp)) == moving
+        assert bool(gait.ordered(jnp.array(c), jnp.array(True), eps, jnp))      # ordered to step in place
+    # the push allowance: hold after a large kick, then count down one control step at a time
+    g = gait.Gait(push_hold_s=0.6)
+    t = gait.push_timer(jnp.array(0.0), jnp.array(True), g, 0.02, jnp)
+    assert float(t) == pytest.approx(0.6)
+    assert float(gait.push_timer(t, jnp.array(False), g, 0.02, jnp)) == pytest.approx(0.58)
+    assert float(gait.push_timer(jnp.array(0.01), jnp.array(False), g, 0.02, jnp)) == 0.0
+    # the clock shows pi (both feet in stance) unless the gait is ordered
+    assert float(gait.shown(jnp.array(1.0), jnp.array(False), jnp)) == pytest.approx(math.pi)
+    assert float(gait.shown(jnp.array(1.0), jnp.array(True), jnp)) == 1.0
+    assert float(gait.advance(jnp.array(6.2), 1.9, 0.02, jnp)) == pytest.approx(6.2 + 2 * math.pi * 0.038 - 2 * math.pi,
+                                                                                 rel=1e-5)
+
+
+def test_swing_load_is_the_weight_share_on_the_swinging_foot():
+    # phase pi/2: the right foot swings (sin > 0), the left (phase + pi) stands; 20 N of 50 N on the right
+    phase = jnp.array([math.pi / 2, 3 * math.pi / 2])
+    force = jnp.array([20.0, 30.0])
+    assert float(rewards.swing_load(force, phase, jnp.array(True), jnp.array(50.0))) == pytest.approx(-0.4)
+    assert float(rewards.swing_load(force, phase, jnp.array(False), jnp.array(50.0))) == 0.0
+    # half a cycle later the left swings
+    assert float(rewards.swing_load(force, phase + math.pi, jnp.array(True), jnp.array(50.0))) == pytest.approx(-0.6)
 
 
 def test_foot_slip_counts_feet_in_contact():
@@ -56,16 +84,15 @@ def test_feet_phase_and_swing_target():
     target = rewards.phase_swing_height(jnp.array([math.pi / 2, 3 * math.pi / 2]), 0.035)
     np.testing.assert_allclose(np.asarray(target), [0.035, 0.0], atol=1e-7)
     z = jnp.array([0.025, 0.0])
-    cmd = jnp.array([0.2, 0.0, 0.0])
     # |(0.025 - 0.035, 0)|^2 = 1e-4, sigma 0.01 -> exp(-1e-4 / 2e-4) = exp(-0.5)
-    assert float(rewards.feet_phase(z, target, cmd, 0.01, 0.05)) == pytest.approx(math.exp(-0.5), rel=1e-5)
-    assert float(rewards.feet_phase(z, target, jnp.zeros(3), 0.01, 0.05)) == 0.0
+    assert float(rewards.feet_phase(z, target, jnp.array(True), 0.01)) == pytest.approx(math.exp(-0.5), rel=1e-5)
+    assert float(rewards.feet_phase(z, target, jnp.array(False), 0.01)) == 0.0
 
 
 def test_stand_still_and_termination():
     q, q0 = jnp.array([0.1, -0.2]), jnp.zeros(2)
-    assert float(rewards.stand_still(q, q0, jnp.zeros(3), 0.05)) == pytest.approx(-0.3)
-    assert float(rewards.stand_still(q, q0, jnp.array([0.3, 0.0, 0.0]), 0.05)) == 0.0
+    assert float(rewards.stand_still(q, q0, jnp.array(True))) == pytest.approx(-0.3)
+    assert float(rewards.stand_still(q, q0, jnp.array(False))) == 0.0
     assert float(rewards.termination(jnp.array(True), jnp.array(10), 1000)) == -1.0
     assert float(rewards.termination(jnp.array(True), jnp.array(1000), 1000)) == 0.0  # time limit, not a fall
     assert float(rewards.termination(jnp.array(False), jnp.array(10), 1000)) == 0.0
@@ -82,8 +109,8 @@ def test_capture_point_is_the_lip_capture_point():
                                        jnp.array([0.3, -0.2]), 0.02)) == pytest.approx(1.0)
 
 
-def test_fourteen_terms_the_tables_thirteen_and_the_balance_stages_capture_point():
-    assert len(rewards.TERMS) == 14 and all(hasattr(rewards, t) for t in rewards.TERMS)
+def test_fifteen_terms_the_tables_thirteen_the_balance_stages_capture_point_and_swing_load():
+    assert len(rewards.TERMS) == 15 and all(hasattr(rewards, t) for t in rewards.TERMS)
 
 
 # ---------------------------------------------------------------------- filters vs scipy

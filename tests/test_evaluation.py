@@ -145,20 +145,30 @@ def test_scenario_summaries_of_hand_made_runs():
     recovered = _traj(push, v)
     _, v_fall = _push_velocity(0.8, seconds=1.3)
     fallen = _traj(dataclasses.replace(push, episode=1), v_fall * 0 + 0.5, fell_at=1.3)
-    grass = scenarios.Job("surfaces", "surfaces/synthetic_grass", 0, 10.0, surface=surfaces.GRASS)
+    grass = scenarios.Job("surfaces", "surfaces/synthetic_grass", 0, 10.0, surface=surfaces.GRASS, step_in_place=True)
     t = np.arange(501) * DT
     stepping = np.stack([_gait(1.9, 10.02), _gait(1.9, 10.02, phase=0.5)], axis=1)
+    stand = scenarios.Job("surfaces", "standing/training", 0, 10.0)
     walk = scenarios.Job("walking", "walking", 0, 10.0, command=(0.15, 0.0, 0.0))
     v_walk = np.stack([np.full_like(t, 0.15), np.zeros_like(t)], axis=1)
-    res = summarize([recovered, fallen, _traj(grass, np.zeros((501, 2))),
+    res = summarize([recovered, fallen, _traj(grass, np.zeros((501, 2)), stepping[:501]),
                      _traj(dataclasses.replace(grass, episode=1), np.zeros((90, 2)), fell_at=1.8),
-                     _traj(walk, v_walk, stepping[:501])], s, 1.9)
+                     _traj(dataclasses.replace(grass, episode=2), np.zeros((501, 2))),      # stood: no stepping
+                     _traj(walk, v_walk, stepping[:501]), _traj(stand, np.zeros((501, 2))),
+                     _traj(dataclasses.replace(stand, episode=1), np.zeros((501, 2)), stepping[:501])], s, 1.9)
     fwd = res["push"]["forward"]
     assert fwd["success_rate"] == 0.5
     assert fwd["recovery_time_s"][1] is None
     # 0.2-s mean of a decay of 0.8 s from 0.38 m/s: below 0.05 m/s between 1.62 s and 1.82 s after the push
     assert 0.8 * np.log(0.38 / 0.05) - 1e-9 <= fwd["recovery_time_s"][0] <= 0.8 * np.log(0.38 / 0.05) + 0.2
-    assert res["surfaces"]["synthetic_grass"]["success_rate"] == 0.5
+    # in-place stepping: a success needs the steps (half of 2 x 1.9 Hz x 10 s = 19 touchdowns) and no fall
+    grass_res = res["surfaces"]["synthetic_grass"]
+    assert grass_res["success_rate"] == pytest.approx(1 / 3) and grass_res["survival"] == pytest.approx(2 / 3)
+    assert grass_res["steps_needed"] == pytest.approx(19.0) and grass_res["steps_taken"][0] >= 36
+    # standing: touchdowns per 10 s (none when standing still; ~38 for the 1.9 Hz gait)
+    st = res["standing"]["training"]
+    assert st["success_rate"] == 1.0 and st["touchdowns_per_10s_max"] == pytest.approx(38, abs=2)
+    assert st["touchdowns_per_10s_mean"] == pytest.approx(19, abs=1)
     w = res["walking"]
     assert w["success_rate"] == 1.0 and w["gait_frequency_hz_mean"] == pytest.approx(1.9, abs=0.03)
     assert w["peak_forward_speed_mps"] == pytest.approx(0.15, abs=1e-3)
@@ -258,7 +268,7 @@ def test_push_is_applied_at_the_requested_time_and_magnitude(pushed):
 def test_push_results_and_files(pushed):
     out, results, _ = pushed
     on_disk = json.loads((out / "results.json").read_text())
-    assert set(on_disk["scenarios"]["push"]) == {"forward", "left", "right"}
+    assert set(on_disk["scenarios"]["push"]) == {"forward", "backward", "left", "right", "forward_0.5"}
     fwd = on_disk["scenarios"]["push"]["forward"]
     assert fwd["push_mps"] == [0.38, 0.0] and fwd["time_s"] == 0.66
     assert fwd["velocity_jump_mps"] == pytest.approx(0.38, abs=0.02)   # the state MuJoCo integrates from

@@ -56,11 +56,12 @@ def cmd_sim(args) -> int:
     keep: list = []
     onnx_path = _onnx_of(args.policy, keep)
     out = {"runtime": sim_survival(onnx_path, args.episodes, args.seconds, seed=args.seed, backend=args.backend,
-                                   command=tuple(args.command))}
+                                   command=tuple(args.command), step_in_place=args.step_in_place)}
     if args.compare_env:
         if not Path(args.policy).is_dir():
             raise UserError("--compare-env needs the policy folder (the JAX policy), not an ONNX file")
-        out["env"] = env_survival(args.policy, args.episodes, args.seconds, seed=args.seed, command=tuple(args.command))
+        out["env"] = env_survival(args.policy, args.episodes, args.seconds, seed=args.seed, command=tuple(args.command),
+                                  step_in_place=args.step_in_place)
     for k, v in out.items():
         print(f"{v['where']}: survival {v['survival']:.0%} over {v['episodes']} episodes of {v['seconds']} s "
               f"at command {v['command']}, seed {v['seed']} ({v['falls']} falls, mean time to fall "
@@ -93,6 +94,9 @@ def add_cli(subparsers) -> None:
     s.add_argument("--backend", choices=["onnx", "numpy"], default="onnx")
     s.add_argument("--command", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("VX", "VY", "YAW_RATE"),
                    help="constant velocity command (m/s, m/s, rad/s); default standing")
+    s.add_argument("--step-in-place", action="store_true",
+                   help="order the policy to step in place (its gait clock runs at zero velocity; policies trained "
+                        "with env.commands.step_probability > 0)")
     s.add_argument("--compare-env", action="store_true", help="also evaluate the JAX policy in the training env "
                                                               "(same --command, --seed, --episodes, --seconds)")
     s.add_argument("--json", help="write the figures to this JSON file")

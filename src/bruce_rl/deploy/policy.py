@@ -58,6 +58,7 @@ class DeployConfig:
     madgwick_beta: float
     gait_clock_hz: float = 0.0            # frequency of the observation's gait clock (layouts with one) ...
     gait_clock_cmd_epsilon: float = 0.0   # ... held at pi for commands of this norm or less
+    step_in_place: bool = False           # trained to step in place on order (the clock at zero velocity)
     gait_reference: np.ndarray | None = None   # [2K, A] Fourier coefficients added to the targets (env.gait_reference)
     gait_reference_ramp_s: float = 0.0    # its amplitude ramps over this time when the command starts or stops
     fall_limits: tuple[float, float] | None = None   # (min base height m, max tilt rad) of training; older files: None
@@ -86,6 +87,7 @@ class DeployConfig:
                   np.asarray(a["ctrl_hi"], np.float32), tuple(d["actuators"]), float(r["control_dt_s"]),
                   float(r["imu_hz"]), lowpass(f["action"]), lowpass(f["observation"]), float(d["madgwick"]["beta"]),
                   float(o.get("gait_clock_hz", 0.0)), float(o.get("gait_clock_cmd_epsilon", 0.0)),
+                  bool(o.get("gait_clock_step_in_place", False)),
                   *cls._reference(a.get("gait_reference"), where), cls._fall_limits(meta.get("termination")))
         cfg.check(where)
         return cfg

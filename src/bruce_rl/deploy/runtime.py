@@ -6,7 +6,8 @@ builder (``bruce_rl.env.observation.Layout.frame`` with ``xp=np``, the Madgwick 
 the simulator's orientation), passed through the same Butterworth and deadband as in training
 (``bruce_rl.env.filters``, coefficients from the metadata) and pushed into the ``H``-frame
 history (with the gait clock, where the layout has one, advanced a control period a tick from 0 at
-``reset`` and held while the command is near zero, as in training); the policy's action becomes
+``reset`` and shown while the gait is ordered — a command above epsilon or ``step_in_place`` —
+as in training, ``env/gait.py``); the policy's action becomes
 ``q_nom + action_scale * clip(a, -1, 1)`` (plus the gait reference at the clock's phase, ramped
 in and out with the command, where the policy has one), clipped to the servos' range and
 low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the robot brings
@@ -31,7 +32,7 @@ import numpy as np
 from bruce_rl.deploy.madgwick import Madgwick
 from bruce_rl.deploy.policy import DeployConfig
 from bruce_rl.deploy.robot import RobotInterface, SensorReading
-from bruce_rl.env import filters, gait_reference, observation
+from bruce_rl.env import filters, gait, gait_reference, observation
 from bruce_rl.files import UserError
 
 STANDARD_GRAVITY = 9.81   # m/s^2: the model's |g|, and what an accelerometer at rest reads
@@ -68,9 +69,11 @@ class GravityWait:
 class PolicyRuntime:
     """The state the runtime carries between ticks, as ``EnvState`` carries it in training."""
 
-    def __init__(self, policy: Callable[[np.ndarray], np.ndarray], config: DeployConfig, command=(0.0, 0.0, 0.0)):
+    def __init__(self, policy: Callable[[np.ndarray], np.ndarray], config: DeployConfig, command=(0.0, 0.0, 0.0),
+                 step_in_place: bool = False):
         self.policy, self.cfg = policy, config
         self.command = np.asarray(command, np.float32)
+        self.step_in_place = bool(step_in_place)
         self.madgwick = Madgwick(config.madgwick_beta)
         self.action_lpf = filters.Butterworth(config.action_filter.b, config.action_filter.a)
         self.obs_lpf = filters.Butterworth(config.obs_filter.b, config.obs_filter.a)
@@ -87,6 +90,7 @@ class PolicyRuntime:
         self.last_action = np.zeros(cfg.action_size, np.float32)
         self.ticks = 0
         self.stride = 0.0
+        self.phase = 0.0
         frame = self._raw_frame(r)
         self.history = np.broadcast_to(frame, (cfg.history, cfg.frame_size)).copy()
         self.last_frame = frame
@@ -100,14 +104,16 @@ class PolicyRuntime:
     def _raw_frame(self, r: SensorReading) -> np.ndarray:
         cfg, phase = self.cfg, None
         if self.layout.clock:
-            self.phase = np.mod(2 * np.pi * cfg.gait_clock_hz * cfg.control_dt_s * self.ticks, 2 * np.pi)
-            phase = observation.clock_phase(self.phase, self.command, cfg.gait_clock_cmd_epsilon, xp=np)
+            ordered = gait.ordered(self.command, float(self.step_in_place), cfg.gait_clock_cmd_epsilon, np)
+            phase = gait.shown(self.phase, ordered, np)
         return self.layout.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
                                  cfg.q_nom, self.last_action, xp=np, phase=phase).astype(np.float32)
 
     def observe(self, r: SensorReading) -> np.ndarray:
         """The policy input ``O_t`` (newest frame first), advancing the clock, the filters and the history."""
         self.ticks += 1
+        if self.layout.clock:
+            self.phase = float(gait.advance(self.phase, self.cfg.gait_clock_hz, self.cfg.control_dt_s, np))
         raw = self._raw_frame(r)
         self.obs_filter, smooth = self.obs_lpf.step(self.obs_filter, raw, xp=np)
         smooth = filters.deadband(self.last_frame, smooth, self.cfg.obs_filter.deadband, xp=np)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from bruce_rl.env.gait import Gait
 from bruce_rl.env.observation import GYRO
 
 
@@ -100,6 +101,7 @@ class RewardScales:
     stand_still: float = 0.5
     termination: float = 1.0
     capture_point: float = 0.0                    # not in [R]; the stages before walking set it
+    swing_load: float = 0.0                       # not in [R]: the load on the foot the clock swings (rewards.py)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -126,6 +128,13 @@ class Commands:
     yaw_rate: tuple[float, float] = (-0.5, 0.5)
     resample_steps: int = 250                     # ASSUMED: new command every 5 s
     zero_probability: float = 0.2                 # ASSUMED: share of standing commands
+    # not in the paper: the share of the zero commands that order stepping in place (the gait clock
+    # runs at zero velocity: gait.py); 0 = the paper's commands
+    step_probability: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.step_probability <= 1.0:
+            raise ValueError(f"commands.step_probability must be in [0, 1], got {self.step_probability}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,6 +171,8 @@ class EnvConfig:
     # the gait clock (sin, cos of the phase feet_phase follows) in the observation: not in eq. (obs),
     # where the policy cannot see the clock the feet-phase reward [R] follows (docs/training.md)
     gait_clock: bool = False
+    # stepping allowed after a large kick (gait.py); the default is the paper's gates
+    gait: Gait = Gait()
     # a stepping reference added to the motor targets while the command moves (env/gait_reference.py;
     # not in the paper): the policy learns the residual. Needs gait_clock, to see the phase it follows.
     gait_reference: bool = False
@@ -205,6 +216,9 @@ class EnvConfig:
         if self.gait_reference and not self.gait_clock:
             raise ValueError("gait_reference=true needs gait_clock=true: the policy must observe the phase "
                              "the reference follows (set both)")
+        if self.commands.step_probability > 0 and not self.gait_clock:
+            raise ValueError("commands.step_probability > 0 needs gait_clock=true: the policy sees an order to step "
+                             "in place only through its clock (set env.gait_clock=true)")
         if self.gait_reference_ramp_s < 0:
             raise ValueError(f"gait_reference_ramp_s must be >= 0, got {self.gait_reference_ramp_s}")
         if self.gait_reference and self.action_space != "position":
@@ -228,23 +242,45 @@ def _stage_configs() -> dict[str, EnvConfig]:
       episode; the model must be built with ``terrain="rough"``);
     * ``walk``: walking on random velocity commands with every disturbance.
 
+    Beyond the paper, every stage (``_STEPPING``, each a flag away, docs/training.md "An
+    end-to-end policy"): all three gyro rates, the gait clock in the observation, stepping allowed
+    for 0.6 s after a large kick (``gait.py``), the ``swing_load`` term, feet-phase sigma 0.02;
+    in every stage, orders to step in place (half the zero commands) and, in the kicks
+    stage, large kicks of 0.1-0.3 m/s at a third of the paper's rate.
     training/curriculum.py pairs each with the goal that ends it.
     """
-    base = EnvConfig()
+    base = EnvConfig(**_STEPPING)
+    shape = dataclasses.replace(base.reward_shape, feet_phase_sigma=0.02)
     standing = dataclasses.replace(base.commands, zero_probability=1.0)
+    stepping = dataclasses.replace(standing, step_probability=0.5)
     # §IV-E: the balancing stages reward the CoM over the feet and little sway (ASSUMED weight).
-    balance = dataclasses.replace(base.reward_scales, capture_point=2.0)
+    balance = dataclasses.replace(base.reward_scales, capture_point=2.0, swing_load=1.0)
+    walking = dataclasses.replace(base.reward_scales, swing_load=1.0)
+    d = base.disturbances
     return {
-        "stand": dataclasses.replace(base, commands=standing, reward_scales=balance,
-                                     disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=False)),
-        "kicks": dataclasses.replace(base, commands=standing, reward_scales=balance,
-                                     disturbances=dataclasses.replace(base.disturbances, kicks=False, small_kicks=True)),
-        "terrain": dataclasses.replace(base, commands=standing, terrain="rough", reward_scales=balance),
+        # ours: stepping in place is ordered from the first stage on, where the policy learns it on
+        # flat ground without kicks (docs/training.md, "An end-to-end policy")
+        "stand": dataclasses.replace(base, commands=stepping, reward_scales=balance, reward_shape=shape,
+                                     disturbances=dataclasses.replace(d, kicks=False, small_kicks=False)),
+        # ours: large kicks too, every 150 steps and of 0.1-0.3 m/s (about what the ankles absorb:
+        # docs/training.md), so that stepping begins to pay before the terrain stage's paper kicks
+        "kicks": dataclasses.replace(base, commands=stepping, reward_scales=balance, reward_shape=shape,
+                                     disturbances=dataclasses.replace(d, kicks=True, small_kicks=True,
+                                                                      kick_interval_steps=150,
+                                                                      kick_speed_mps=(0.1, 0.3))),
+        "terrain": dataclasses.replace(base, commands=stepping, terrain="rough", reward_scales=balance,
+                                       reward_shape=shape),
         # ASSUMED sigma: the default 0.25 pays standing still at a walking command nearly the whole
         # tracking reward (docs/training.md, "Settings"); the balancing stages keep 0.25
-        "walk": dataclasses.replace(base, terrain="rough",
-                                    reward_shape=dataclasses.replace(base.reward_shape, tracking_sigma=0.1)),
+        "walk": dataclasses.replace(base, terrain="rough", reward_scales=walking,
+                                    commands=dataclasses.replace(base.commands, zero_probability=0.3,
+                                                                 step_probability=0.5),
+                                    reward_shape=dataclasses.replace(shape, tracking_sigma=0.1)),
     }
+
+
+#: What every stage sets beyond EnvConfig's paper defaults (each undone by one --set env.KEY=VALUE).
+_STEPPING = {"gyro": "xyz", "gait_clock": True, "gait": Gait(push_hold_s=0.6)}
 
 
 _STAGES = _stage_configs()   # frozen, so one instance each serves every caller

@@ -41,7 +41,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.engines import ModelFields, PhysicsState, make_engine
-from bruce_rl.env import filters, gait_reference, kicks, latency, observation, randomization, rewards, termination
+from bruce_rl.env import filters, gait, gait_reference, kicks, latency, observation, randomization, rewards, termination
 from bruce_rl.env.config import EnvConfig
 from bruce_rl.model import ACTUATORS, BruceModel
 
@@ -86,7 +86,9 @@ class EnvState:
     action_filter: jax.Array     # [2, nu] Butterworth state
     obs_filter: jax.Array        # [2, frame size] Butterworth state of the observation
     command: jax.Array           # [3] vx, vy, yaw rate
-    phase: jax.Array             # [2] gait phase of each foot, rad
+    phase: jax.Array             # [2] gait phase of each foot, rad (gait.py)
+    push_timer: jax.Array        # [] s the last large kick still allows stepping (gait.push_timer)
+    step_order: jax.Array        # [] bool: stepping in place ordered (the command's gait part)
     stride: jax.Array            # [] amplitude of the gait reference in [0, 1] (0 without one)
     air_time: jax.Array          # [2]
     contact: jax.Array           # [2]
@@ -282,6 +284,11 @@ class LocomotionEnv:
         cmd = jax.random.uniform(k1, (3,), minval=lo, maxval=hi)
         return jnp.where(jax.random.uniform(k2) < c.zero_probability, 0.0, cmd)
 
+    def _sample_order(self, key, command):
+        """Stepping in place ordered: a share ``commands.step_probability`` of the zero commands."""
+        zero = jnp.all(command == 0.0)
+        return zero & (jax.random.uniform(key) < self.cfg.commands.step_probability)
+
     # ------------------------------------------------------------------ observation
     def imu(self, sensordata, rnd: Randomized):
         """Gyro, accelerometer and true orientation of the tilted, displaced IMU.
@@ -333,13 +340,13 @@ class LocomotionEnv:
         up = -observation.projected_gravity(quat)      # specific force at rest, IMU frame
         return _quat_mul(observation.quat_from_gravity(up), _quat_conj(quat))
 
-    def _frame(self, sensordata, rnd, command, last_action, key, phase, quat=None):
-        """One noisy observation frame; ``quat``: the IMU orientation the projected gravity comes
-        from (``imu_estimate``; default: the filter's at an episode's start)."""
+    def _frame(self, sensordata, rnd, command, last_action, key, clock, quat=None):
+        """One noisy observation frame, its gait clock at the phase ``clock`` (``gait.shown``);
+        ``quat``: the IMU orientation the projected gravity comes from (``imu_estimate``; default:
+        the filter's at an episode's start)."""
         gyro, _, true_quat = self.imu(sensordata, rnd)
         if quat is None:
             quat = _quat_mul(self.imu_estimate_reset(sensordata, rnd), true_quat)
-        clock = observation.clock_phase(phase[0], command, self.cfg.reward_shape.cmd_epsilon)
         f = self.layout.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action,
                               phase=clock)
         n = self.cfg.disturbances.obs_noise
@@ -360,7 +367,7 @@ class LocomotionEnv:
         feet = jnp.stack([self.sensor(sensordata, f"foot_pos_{s}") for s in "rl"])
         return com[:2], self.sensor(sensordata, "com_linvel")[:2], com[2] - jnp.mean(feet[:, 2]), jnp.mean(feet[:, :2], axis=0)
 
-    def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action):
+    def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action, push_timer, step_order):
         """The critic's observation: ground truth the policy cannot see (asymmetric actor-critic),
         its parts in the order and of the sizes of ``PRIVILEGED``."""
         parts = {
@@ -375,6 +382,7 @@ class LocomotionEnv:
             "kp_offset": rnd.kp / self.kp0 - 1.0, "base_com_offset": (rnd.base_com - self.base_com0) / 0.015,
             "action_delay": rnd.action_delay[None].astype(jnp.float32), "backlash_deg": rnd.backlash_deg[None],
             "timeconst_scale": rnd.timeconst_scale[None], "terrain_height": rnd.terrain_pos[2:3] * 50.0,
+            "gait": jnp.stack([push_timer / max(self.cfg.gait.push_hold_s, 1e-3), step_order.astype(jnp.float32)]),
         }
         built = [(name, v.shape) for name, v in parts.items()]
         if built != [(name, (n,)) for name, n in PRIVILEGED]:     # at trace time: the table is the layout
@@ -384,13 +392,15 @@ class LocomotionEnv:
     # ------------------------------------------------------------------ reset
     def reset(self, key) -> EnvState:
         """A new episode: the randomisation and the command drawn from ``key``."""
-        k_rnd, k_cmd, k_start = jax.random.split(key, 3)
-        return self.start(k_start, self.randomize(k_rnd), self._sample_command(k_cmd))
+        k_rnd, k_cmd, k_order, k_start = jax.random.split(key, 4)
+        command = self._sample_command(k_cmd)
+        return self.start(k_start, self.randomize(k_rnd), command, self._sample_order(k_order, command))
 
-    def start(self, key, rnd: Randomized, command) -> EnvState:
+    def start(self, key, rnd: Randomized, command, step_order=False) -> EnvState:
         """A new episode of the robot ``rnd`` (``nominal_randomization``, ``with_floor``, or
-        drawn) under ``command`` [vx, vy, yaw rate]: at rest in the standing keyframe, its
-        observation, history, filters and privileged observation built from them."""
+        drawn) under ``command`` [vx, vy, yaw rate] (and ``step_order``: step in place): at rest in
+        the standing keyframe, its observation, history, filters and privileged observation built
+        from them."""
         cfg = self.cfg
         k_obs, k_next = jax.random.split(key)
         m = self.model
@@ -405,19 +415,25 @@ class LocomotionEnv:
         physics = PhysicsState(qpos, jnp.zeros(m.nv), jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
                                sensordata, jnp.zeros((), bool))
         command = jnp.asarray(command, jnp.float32)
+        step_order = jnp.asarray(step_order, bool)
         zeros = jnp.zeros(self.nu)
         phase, contact = jnp.array([0.0, jnp.pi]), jnp.ones(2)
+        ordered = gait.ordered(command, step_order, cfg.reward_shape.cmd_epsilon, jnp)
         attitude_error = self.imu_estimate_reset(physics.sensordata, rnd)
         quat = _quat_mul(attitude_error, self.imu(physics.sensordata, rnd)[2])
-        frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs, phase, quat)
+        frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs, gait.shown(phase[0], ordered, jnp), quat)
         history = jnp.broadcast_to(frame, (cfg.history, self.layout.size))
         metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
-        metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()))
+        metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()),
+                       **{f"gait/{k}": jnp.zeros(()) for k in GAIT_METRICS})
         false = jnp.zeros((), bool)
+        timer = jnp.zeros(())
         return EnvState(physics, history.reshape(-1),
-                        self._privileged(physics.sensordata, rnd, command, phase, contact, zeros), history, frame,
+                        self._privileged(physics.sensordata, rnd, command, phase, contact, zeros, timer, step_order),
+                        history, frame,
                         zeros, self.q_nom, latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
-                        self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, jnp.zeros(()), jnp.zeros(2),
+                        self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, timer, step_order,
+                        jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
                         attitude_error)
 
@@ -464,16 +480,18 @@ class LocomotionEnv:
         ``_terminate``, the rewards (``rewards.compute``), and ``_reset_done``."""
         cfg = self.cfg
         action = jnp.clip(action, -1.0, 1.0)
-        key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd = jax.random.split(state.key, 7)
+        key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd, k_order = jax.random.split(state.key, 8)
         step_count = state.step + 1
         act = self._act(state, action)
         physics = self.engine.step(state.physics, act.target, self._fields(state.randomized))
-        physics = self._kick(physics, step_count, k_kick, k_small)
+        physics, kicked = self._kick(physics, step_count, k_kick, k_small)
+        push_timer = gait.push_timer(state.push_timer, kicked, cfg.gait, cfg.control_dt_s, jnp)
         sd = physics.sensordata
         seen = self._observe(state, sd, action, k_obs, k_delay)
         feet = self._feet(state, sd)
         end = self._terminate(physics, step_count)
-        scaled = rewards.compute(self._reward_inputs(state, sd, action, seen.phase, feet, end.failed, step_count),
+        scaled = rewards.compute(self._reward_inputs(state, sd, action, seen.phase, push_timer > 0, feet, end.failed,
+                                                     step_count),
                                  cfg.reward_scales, cfg.reward_shape, cfg.episode_steps)
         reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
         metrics = {f"reward/{k}": v for k, v in scaled.items()}
@@ -481,13 +499,18 @@ class LocomotionEnv:
         # set on the step an episode ends (zero otherwise), for episode statistics
         metrics["episode_length"] = jnp.where(end.done, step_count, 0).astype(jnp.float32)
         metrics["fell"] = (end.done & end.failed).astype(jnp.float32)
+        metrics["gait/ordered"] = self._ordered(state).astype(jnp.float32)
+        metrics["gait/pushed"] = (push_timer > 0).astype(jnp.float32)
 
         resample = jnp.mod(step_count, cfg.commands.resample_steps) == 0
-        command = jnp.where(resample, self._sample_command(k_cmd), state.command)
+        new_command = self._sample_command(k_cmd)
+        command = jnp.where(resample, new_command, state.command)
+        step_order = jnp.where(resample, self._sample_order(k_order, new_command), state.step_order)
         new = EnvState(physics, seen.history.reshape(-1),
-                       self._privileged(sd, state.randomized, command, seen.phase, feet.contact, action), seen.history,
+                       self._privileged(sd, state.randomized, command, seen.phase, feet.contact, action, push_timer,
+                                        step_order), seen.history,
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
-                       act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
+                       push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
                        key, reward, end.done, end.truncated, metrics, seen.attitude_error)
         return self._reset_done(new, k_reset)
 
@@ -500,28 +523,37 @@ class LocomotionEnv:
         target = filters.deadband(state.last_target, target, self.cfg.filters.action_deadband_rad)
         return _Act(buffer, filt, target, stride)
 
-    def _kick(self, physics: PhysicsState, step, k_big, k_small) -> PhysicsState:
-        """The stage's kicks that follow control step ``step`` (``kicks.py``), each kind from its key."""
-        dv = jnp.zeros(2)
-        for kick, k in zip(kicks.kinds(self.cfg.disturbances), (k_big, k_small)):
+    def _kick(self, physics: PhysicsState, step, k_big, k_small):
+        """The stage's kicks that follow control step ``step`` (``kicks.py``), each kind from its
+        key; and whether a large one came."""
+        dv, big = jnp.zeros(2), jnp.zeros((), bool)
+        for i, (kick, k) in enumerate(zip(kicks.kinds(self.cfg.disturbances), (k_big, k_small))):
             if kick.enabled:
                 dv = dv + jnp.where(kicks.due(kick, step), kicks.velocity(kick, _uniform(jax.random.split(k)), jnp), 0.0)
+                if i == 0:
+                    big = kicks.due(kick, step)
         qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame
-        return dataclasses.replace(physics, qvel=qvel)
+        return dataclasses.replace(physics, qvel=qvel), big
 
     def _observe(self, state: EnvState, sd, action, k_obs, k_delay) -> "_Seen":
         """The policy's view after the physics: the gait phase advanced, the Madgwick estimate, a
         noisy frame, Butterworth and deadband, the observation delay on the sensor part, the history."""
         cfg = self.cfg
-        phase = jnp.mod(state.phase + 2 * jnp.pi * cfg.reward_shape.gait_frequency_hz * cfg.control_dt_s, 2 * jnp.pi)
+        phase = gait.advance(state.phase[0], cfg.reward_shape.gait_frequency_hz, cfg.control_dt_s, jnp)
         quat, attitude_error = self.imu_estimate(sd, state.randomized, state.attitude_error)
-        raw = self._frame(sd, state.randomized, state.command, action, k_obs, phase, quat)
+        raw = self._frame(sd, state.randomized, state.command, action, k_obs,
+                          gait.shown(phase, self._ordered(state), jnp), quat)
         obs_filter, frame_now = self._filter_frame(state.obs_filter, state.last_frame, raw)
         delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s)
         frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
         # the sensor part only: the robot knows its command, clock and last action without delay
         frame = self.sensor_mask * frame + (1 - self.sensor_mask) * frame_now
-        return _Seen(phase, attitude_error, obs_filter, frame_now, observation.push_history(state.history, frame))
+        return _Seen(jnp.stack([phase, phase + jnp.pi]), attitude_error, obs_filter, frame_now,
+                     observation.push_history(state.history, frame))
+
+    def _ordered(self, state: EnvState):
+        """Whether the step's gait is ordered (``gait.ordered``: a command or stepping in place)."""
+        return gait.ordered(state.command, state.step_order, self.cfg.reward_shape.cmd_epsilon, jnp)
 
     def _feet(self, state: EnvState, sd) -> "_Feet":
         """Foot contacts (touch sensor above 1 N), touchdowns, and air time counted through this step."""
@@ -538,7 +570,8 @@ class LocomotionEnv:
         failed = fell | physics.diverged
         return _End(failed, failed | timeout, timeout & ~fell & ~physics.diverged)
 
-    def _reward_inputs(self, state: EnvState, sd, action, phase, feet: "_Feet", failed, step_count) -> rewards.Inputs:
+    def _reward_inputs(self, state: EnvState, sd, action, phase, pushed, feet: "_Feet", failed,
+                       step_count) -> rewards.Inputs:
         """What the reward terms read, from the sensors after the step."""
         def both(name):
             return jnp.stack([self.sensor(sd, f"{name}_{s}") for s in "rl"])
@@ -549,7 +582,10 @@ class LocomotionEnv:
             q_motor=self._motor_positions(sd), q_nom=self.q_nom, action=action, last_action=state.last_action,
             contact=feet.contact, first_contact=feet.first_contact, air_time=feet.air_time,
             foot_linvel=both("foot_linvel"), foot_angvel=both("foot_angvel"), foot_z=both("foot_pos")[:, 2],
-            phase=phase, failed=failed, step=step_count, balance=self.balance_state(sd))
+            phase=phase, ordered=self._ordered(state), pushed=pushed,
+            foot_force=jnp.stack([self.sensor(sd, f"foot_touch_{s}")[0] for s in "rl"]),
+            weight=9.81 * jnp.sum(state.randomized.body_mass), failed=failed, step=step_count,
+            balance=self.balance_state(sd))
 
     def _reset_done(self, new: EnvState, key) -> EnvState:
         """Environments that ended, fell or diverged start a new episode (new randomisation). The
@@ -611,13 +647,16 @@ def _uniform(keys):
     return lambda lo, hi, shape=(): jax.random.uniform(next(keys), shape, minval=lo, maxval=hi)
 
 
+#: share of steps per iteration (``gait/<name>`` metrics) with the gait ordered, and with stepping allowed by a push
+GAIT_METRICS = ("ordered", "pushed")
+
 _NU = len(ACTUATORS)
 #: The critic's observation (``LocomotionEnv._privileged``), part by part: name -> size.
 PRIVILEGED = (("base_linvel", 3), ("base_angvel", 3), ("gravity", 3), ("base_height", 1), ("q_minus_q_nom", _NU),
               ("qvel", _NU), ("torque", _NU), ("contact", 2), ("foot_z", 2), ("phase_sin", 2), ("phase_cos", 2),
               ("command", 3), ("last_action", _NU), ("base_mass_scale", 1), ("kp_offset", _NU),
               ("base_com_offset", 3), ("action_delay", 1), ("backlash_deg", 1), ("timeconst_scale", 1),
-              ("terrain_height", 1))
+              ("terrain_height", 1), ("gait", 2))
 PRIVILEGED_SIZE = sum(n for _, n in PRIVILEGED)
 
 

@@ -6,13 +6,13 @@ with ``g_proj = R_IMU^{-1} (0, 0, -1)`` (eq. projected_g). ``Layout("xyz")`` put
 rates where the paper has the yaw rate alone (BRUCE's IMU measures them; the roll and pitch rates
 carry the body's sway, which balancing needs: docs/training.md). ``Layout(clock=True)`` adds the
 gait clock ``(sin φ, cos φ)`` after the command (not in the paper: the feet-phase reward of [R]
-follows a clock the paper's policy cannot see; the runtime keeps the same clock), held at φ = π
-while the command is below the rewards' epsilon (``clock_phase``). Every function takes the array
+follows a clock the paper's policy cannot see; the runtime keeps the same clock), at φ = π while
+the clock does not run (``gait.py`` says when it does). Every function takes the array
 module ``xp`` (``jax.numpy`` in the environment, ``numpy`` in the deployment runtime, which runs
 without JAX), so both compute exactly the same thing.
 
-On the robot ``g_proj`` comes from the Madgwick filter's orientation (§IV-B), in training by
-default too: ``madgwick_correct`` is the filter's accelerometer step (``deploy/madgwick.py``
+On the robot ``g_proj`` comes from the Madgwick filter's orientation (§IV-B), in training with
+``gravity_estimate="madgwick"``: ``madgwick_correct`` is the filter's accelerometer step (``deploy/madgwick.py``
 takes it together with the gyro's), ``quat_from_gravity`` its start.
 """
 
@@ -76,14 +76,6 @@ class Layout:
         clock = [xp.stack([xp.sin(phase), xp.cos(phase)], axis=-1)] if self.clock else []
         return xp.concatenate([gyro[..., axes[0]:axes[-1] + 1], projected_gravity(quat_wxyz, xp), command,
                                *clock, q_motor - q_nom, last_action], axis=-1)
-
-
-def clock_phase(phase, command, epsilon, xp=None):
-    """The phase the clock shows: ``phase`` while ``|command| > epsilon`` (the feet-phase reward's
-    gate), else π (both feet in stance). Standing, the clock is then a constant the policy learns
-    nothing from; a running clock there measurably hurt the balancing stages (docs/training.md)."""
-    xp = array_module(xp)
-    return xp.where(xp.linalg.norm(command, axis=-1) > epsilon, phase, xp.pi)
 
 
 def array_module(xp):

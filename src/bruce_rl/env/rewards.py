@@ -8,7 +8,12 @@ eleven rows the text names two more, "penalizing vertical motion" (``lin_vel_z``
 "high-magnitude actions" (``action_magnitude``): thirteen in all.
 A fourteenth, ``capture_point``, stands for the first stages' "penalize deviations in the center of
 mass and body sway" (§IV-E), whose form the paper does not give; the final-stage table has no such
-term, so its default weight is 0.
+term, so its default weight is 0. A fifteenth, ``swing_load`` (not in the paper, weight 0 by
+default), asks for the weight to leave the foot the gait clock swings.
+
+The gait terms' gates (``feet_air_time``, ``feet_phase``, ``stand_still``) are the table's
+``|c| > eps`` generalised by ``gait.py`` (stepping in place ordered; stepping allowed after a push):
+without step orders and with ``gait.push_hold_s`` 0 they are exactly the table's.
 """
 
 from __future__ import annotations
@@ -63,11 +68,11 @@ def action_magnitude(action: jnp.ndarray) -> jnp.ndarray:
 
 
 # ---------------------------------------------------------------------- gait and foot contact
-def feet_air_time(air_time: jnp.ndarray, first_contact: jnp.ndarray, cmd: jnp.ndarray, threshold_s: float,
-                  cmd_epsilon: float) -> jnp.ndarray:
-    """``1[|c| > eps] * sum (t_air - t_thresh) * 1[first contact]``: rewarded at touchdown."""
-    moving = (jnp.linalg.norm(cmd) > cmd_epsilon).astype(air_time.dtype)
-    return moving * jnp.sum((air_time - threshold_s) * first_contact)
+def feet_air_time(air_time: jnp.ndarray, first_contact: jnp.ndarray, gate: jnp.ndarray,
+                  threshold_s: float) -> jnp.ndarray:
+    """``1[|c| > eps] * sum (t_air - t_thresh) * 1[first contact]``: rewarded at touchdown while
+    ``gate`` (the paper's ``|c| > eps``; here the gait ordered or allowed by a push: ``gait.py``)."""
+    return gate.astype(air_time.dtype) * jnp.sum((air_time - threshold_s) * first_contact)
 
 
 def foot_slip(foot_linvel: jnp.ndarray, foot_angvel: jnp.ndarray, contact: jnp.ndarray) -> jnp.ndarray:
@@ -76,11 +81,18 @@ def foot_slip(foot_linvel: jnp.ndarray, foot_angvel: jnp.ndarray, contact: jnp.n
     return -jnp.sum(speed * contact)
 
 
-def feet_phase(foot_z: jnp.ndarray, target_z: jnp.ndarray, cmd: jnp.ndarray, sigma: float,
-               cmd_epsilon: float) -> jnp.ndarray:
-    """``1[|c| > eps] * exp(-|z_foot - r_z|^2 / (2 sigma^2))``: swing height against the gait phase."""
-    moving = (jnp.linalg.norm(cmd) > cmd_epsilon).astype(foot_z.dtype)
-    return moving * jnp.exp(-jnp.sum((foot_z - target_z) ** 2) / (2.0 * sigma**2))
+def feet_phase(foot_z: jnp.ndarray, target_z: jnp.ndarray, ordered: jnp.ndarray, sigma: float) -> jnp.ndarray:
+    """``1[|c| > eps] * exp(-|z_foot - r_z|^2 / (2 sigma^2))``: swing height against the gait phase,
+    while the gait is ``ordered`` (the paper's ``|c| > eps``, or stepping in place: ``gait.ordered``)."""
+    return ordered.astype(foot_z.dtype) * jnp.exp(-jnp.sum((foot_z - target_z) ** 2) / (2.0 * sigma**2))
+
+
+def swing_load(foot_force: jnp.ndarray, phase: jnp.ndarray, ordered: jnp.ndarray, weight: jnp.ndarray) -> jnp.ndarray:
+    """``-1[gait ordered] * sum_f 1[f in swing] * F_f / (m g)``: the load left on a foot the clock
+    swings (not in the paper). It falls as the weight shifts to the stance foot, before the swing
+    foot leaves the floor, where the feet-phase reward still pays nothing."""
+    swing = (jnp.sin(phase) > 0.0).astype(foot_force.dtype)
+    return -ordered.astype(foot_force.dtype) * jnp.sum(swing * foot_force) / weight
 
 
 def phase_swing_height(phase: jnp.ndarray, swing_height_m: float) -> jnp.ndarray:
@@ -93,10 +105,10 @@ def phase_swing_height(phase: jnp.ndarray, swing_height_m: float) -> jnp.ndarray
 
 
 # ---------------------------------------------------------------------- posture and termination
-def stand_still(q: jnp.ndarray, q_default: jnp.ndarray, cmd: jnp.ndarray, cmd_epsilon: float) -> jnp.ndarray:
-    """``-1[|c| < eps] * |q - q_default|_1`` (the table's magnitude, with the penalty's sign)."""
-    idle = (jnp.linalg.norm(cmd) < cmd_epsilon).astype(q.dtype)
-    return -idle * jnp.sum(jnp.abs(q - q_default))
+def stand_still(q: jnp.ndarray, q_default: jnp.ndarray, idle: jnp.ndarray) -> jnp.ndarray:
+    """``-1[|c| < eps] * |q - q_default|_1`` (the table's magnitude, with the penalty's sign), while
+    ``idle``: the paper's ``|c| < eps``; here, no gait ordered and no push allowing steps (``gait.py``)."""
+    return -idle.astype(q.dtype) * jnp.sum(jnp.abs(q - q_default))
 
 
 def capture_point(com_xy: jnp.ndarray, com_vel_xy: jnp.ndarray, com_height: jnp.ndarray,
@@ -124,7 +136,7 @@ def termination(done: jnp.ndarray, step: jnp.ndarray, max_steps: int) -> jnp.nda
 
 TERMS = ("tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "orientation", "torques",
          "action_rate", "action_magnitude", "feet_air_time", "foot_slip", "feet_phase", "stand_still", "termination",
-         "capture_point")
+         "capture_point", "swing_load")
 
 
 class Inputs(NamedTuple):
@@ -146,6 +158,10 @@ class Inputs(NamedTuple):
     foot_angvel: jnp.ndarray    # [2, 3]
     foot_z: jnp.ndarray         # [2]
     phase: jnp.ndarray          # [2] gait phase of each foot after the step, rad
+    ordered: jnp.ndarray        # the gait ordered: command above epsilon or stepping in place (gait.ordered)
+    pushed: jnp.ndarray         # a large kick allows stepping (gait.push_timer)
+    foot_force: jnp.ndarray     # [2] normal force on each sole, N (touch sensors)
+    weight: jnp.ndarray         # the robot's weight m g, N
     failed: jnp.ndarray         # fell or diverged
     step: jnp.ndarray           # steps of the episode, this one included
     balance: tuple              # (com_xy, com_vel_xy, com_height, support_xy): ``LocomotionEnv.balance_state``
@@ -153,7 +169,6 @@ class Inputs(NamedTuple):
 
 def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: int) -> dict:
     """Every term of ``TERMS`` (in that order) times its scale."""
-    eps = shape.cmd_epsilon
     terms = {
         "tracking_lin_vel": tracking_lin_vel(x.command[:2], x.base_linvel[:2], shape.tracking_sigma),
         "tracking_ang_vel": tracking_ang_vel(x.command[2], x.base_angvel[2], shape.tracking_sigma),
@@ -163,12 +178,13 @@ def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: 
         "torques": torques(x.motor_forces),
         "action_rate": action_rate(x.action, x.last_action),
         "action_magnitude": action_magnitude(x.action),
-        "feet_air_time": feet_air_time(x.air_time, x.first_contact, x.command, shape.air_time_threshold_s, eps),
+        "feet_air_time": feet_air_time(x.air_time, x.first_contact, x.ordered | x.pushed, shape.air_time_threshold_s),
         "foot_slip": foot_slip(x.foot_linvel, x.foot_angvel, x.contact),
-        "feet_phase": feet_phase(x.foot_z, phase_swing_height(x.phase, shape.swing_height_m), x.command,
-                                 shape.feet_phase_sigma, eps),
-        "stand_still": stand_still(x.q_motor, x.q_nom, x.command, eps),
+        "feet_phase": feet_phase(x.foot_z, phase_swing_height(x.phase, shape.swing_height_m), x.ordered,
+                                 shape.feet_phase_sigma),
+        "stand_still": stand_still(x.q_motor, x.q_nom, ~x.ordered & ~x.pushed),
         "termination": termination(x.failed, x.step, episode_steps),
         "capture_point": capture_point(*x.balance, shape.capture_point_sigma_m),
+        "swing_load": swing_load(x.foot_force, x.phase, x.ordered, x.weight),
     }
     return {k: terms[k] * getattr(scales, k) for k in TERMS}

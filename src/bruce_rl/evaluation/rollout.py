@@ -5,7 +5,8 @@ filters and noise, for training, evaluation and deployment): the jobs share one 
 "slots", each slot running its jobs one after the other, so the whole suite costs one compile of
 the batched step (~20 s here) however many scenarios it holds. Per job, on top of the env:
 
-* the command is written into ``EnvState.command`` before every step (the env would resample it);
+* the command (and the order to step in place) is written into ``EnvState`` before every step
+  (the env would resample it);
 * pushes are added to the free joint's linear velocity after the step that ends at their time;
 * the floor's contact parameters are per slot, part of the slot's robot
   (``LocomotionEnv.with_floor``), so surfaces run on every engine;
@@ -107,8 +108,8 @@ class Runner:
         base_linvel = jax.vmap(lambda sd: env.sensor(sd, "base_linvel"))
         act = policy if policy is not None else (lambda obs: jnp.zeros((obs.shape[0], env.action_size)))
 
-        def step(state, command, dv):
-            state = dataclasses.replace(state, command=command)
+        def step(state, command, order, dv):
+            state = dataclasses.replace(state, command=command, step_order=order)
             state = jax.vmap(env.step)(state, act(state.obs))
             qvel = state.physics.qvel.at[:, dadr:dadr + 2].add(dv)
             state = dataclasses.replace(state, physics=dataclasses.replace(state.physics, qvel=qvel))
@@ -116,16 +117,16 @@ class Runner:
             sensor_vel = base_linvel(state.physics.sensordata)
             return state, (state.physics.qpos, qvel[:, dadr:dadr + 6], contact, sensor_vel, state.metrics["fell"] > 0)
 
-        def begin_one(key, nominal, floor, command):
+        def begin_one(key, nominal, floor, command, order):
             k_rnd, k_start = jax.random.split(key)
             drawn = env.randomize(k_rnd)
             rnd = jax.tree_util.tree_map(lambda n, r: jnp.where(nominal, n, r), env.nominal_randomization(), drawn)
             custom = env.with_floor(rnd, floor[:3], floor[3:5], floor[5:])
             rnd = jax.tree_util.tree_map(lambda c, r: jnp.where(floor_is_custom(floor), c, r), custom, rnd)
-            return env.start(k_start, rnd, command)
+            return env.start(k_start, rnd, command, order)
 
-        def restart(state, mask, keys, nominal, floors, command):
-            fresh = jax.vmap(begin_one)(keys, nominal, floors, command)
+        def restart(state, mask, keys, nominal, floors, command, order):
+            fresh = jax.vmap(begin_one)(keys, nominal, floors, command, order)
             return jax.tree_util.tree_map(
                 lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
 
@@ -173,6 +174,7 @@ class _Batch:
         self.bufs: dict[int, dict] = {}
         self.state = runner.reset(jax.random.split(jax.random.PRNGKey(0), n))
         self.command = np.zeros((n, 3), np.float32)
+        self.order = np.zeros(n, bool)              # stepping in place ordered
         self.floors = np.zeros((n, FLOOR_SIZE), np.float32)
         self.g = 0                          # global control steps so far
         self.done = 0
@@ -196,6 +198,7 @@ class _Batch:
             keys[s] = np.asarray(jax.random.PRNGKey(j.seed))
             nominal[s] = not j.randomized
             self.command[s] = j.command
+            self.order[s] = j.step_in_place
             self.floors[s] = floor_row(j.surface)
             T = j.steps(self.dt) + 1
             self.bufs[i] = {"qpos": np.zeros((T, env.model.nq), np.float32), "vel": np.zeros((T, 6), np.float32),
@@ -203,7 +206,8 @@ class _Batch:
                             "fell": None, "push": j.push_steps(self.dt)}
         if mask.any():
             self.state = self.runner.restart(self.state, jnp.asarray(mask), jnp.asarray(keys), jnp.asarray(nominal),
-                                             jnp.asarray(self.floors), jnp.asarray(self.command))
+                                             jnp.asarray(self.floors), jnp.asarray(self.command),
+                                             jnp.asarray(self.order))
             q = np.asarray(self.state.physics.qpos)
             for s in np.flatnonzero(mask):
                 b = self.bufs[self.current[s]]
@@ -217,7 +221,8 @@ class _Batch:
         for s in range(n):
             if self.current[s] >= 0:
                 dv[s] = self.bufs[self.current[s]]["push"].get(self.g - self.start[s] + 1, 0.0)
-        self.state, rec = self.runner.step(self.state, jnp.asarray(self.command), jnp.asarray(dv))
+        self.state, rec = self.runner.step(self.state, jnp.asarray(self.command), jnp.asarray(self.order),
+                                           jnp.asarray(dv))
         qpos, vel, contact, svel, fell = map(np.asarray, rec)
         self.g += 1
         ended = []

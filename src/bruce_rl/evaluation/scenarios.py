@@ -22,11 +22,17 @@ SCENARIOS = ("surfaces", "push", "one_leg", "walking", "sweep", "robustness")
 
 @dataclasses.dataclass(frozen=True)
 class SurfaceStepping:
-    """Table "In-place stepping success" (§V-C-3): stepping in place on each surface, success = no fall."""
+    """Table "In-place stepping success" (§V-C-3): stepping in place on each surface (the policy's
+    order to step in place: zero velocity, the gait clock running, ``env/gait.py``), success = no
+    fall and at least ``min_step_share`` of the clock's touchdowns; and standing at zero command on
+    each surface and on the training floor, success = no fall (touchdowns per 10 s reported: a
+    policy that stands still makes none)."""
 
     duration_s: float = 60.0                      # ASSUMED: the paper's MPC lasted 15 min on grass; 60 s here
     surfaces: tuple[str, ...] = ("synthetic_grass", "foam", "smooth_concrete")  # the table's columns
     command: tuple[float, float, float] = (0.0, 0.0, 0.0)   # in place
+    min_step_share: float = 0.5                   # ASSUMED: half the 2 x 1.9 touchdowns a second of the clock
+    standing_s: float = 20.0                      # ASSUMED: one training episode
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,8 +46,10 @@ class Push:
     settle_threshold_mps: float = 0.05            # ASSUMED: "steady state" = 0.2-s mean speed below this
 
 
-#: The forward push of the paper and two sideways pushes (magnitude ASSUMED: the paper gives none).
-PUSHES = (Push(), Push("left", (0.0, 0.3)), Push("right", (0.0, -0.3)))
+#: The forward push of the paper, a backward and two sideways pushes (magnitudes ASSUMED: the paper
+#: gives none) and a stronger forward one (beyond the paper).
+PUSHES = (Push(), Push("backward", (-0.3, 0.0)), Push("left", (0.0, 0.3)), Push("right", (0.0, -0.3)),
+          Push("forward_0.5", (0.5, 0.0)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +117,7 @@ def suite(name: str, episodes: int | None = None) -> Suite:
     if name == "paper":
         s = Suite()
     elif name == "quick":
-        s = Suite(name="quick", episodes=1, surfaces=SurfaceStepping(duration_s=10.0),
+        s = Suite(name="quick", episodes=1, surfaces=SurfaceStepping(duration_s=10.0, standing_s=10.0),
                   pushes=tuple(dataclasses.replace(p, duration_s=5.0) for p in PUSHES),
                   one_leg=OneLeg(duration_s=4.0), walking=Walking(settle_s=1.0, measure_s=5.0),
                   sweep=Sweep(commands=((0.0, 0.0, 0.0), (0.1, 0.0, 0.0), (0.2, 0.0, 0.0)), duration_s=5.0,
@@ -136,6 +144,7 @@ class Job:
     surface: surf.Surface = surf.TRAINING
     command: tuple[float, float, float] = (0.0, 0.0, 0.0)
     pushes: tuple[tuple[float, float, float], ...] = ()   # (time s, dvx, dvy)
+    step_in_place: bool = False                   # the order to step in place (gait clock at zero velocity)
     randomized: bool = False                      # the training randomisation, else the nominal robot
     seed: int = 0
     video: bool = False
@@ -181,7 +190,12 @@ def jobs(s: Suite, walk_vx: float, disturbances: Disturbances, dt: float, only: 
         for name in s.surfaces.surfaces:
             for e in range(n):
                 add(scenario="surfaces", label=f"surfaces/{name}", episode=e, duration_s=s.surfaces.duration_s,
-                    surface=surf.SURFACES[name], command=s.surfaces.command, video=s.videos and e == 0 and s.name == "paper")
+                    surface=surf.SURFACES[name], command=s.surfaces.command, step_in_place=True,
+                    video=s.videos and e == 0 and s.name == "paper")
+        for name in (surf.TRAINING.name, *s.surfaces.surfaces):
+            for e in range(n):
+                add(scenario="surfaces", label=f"standing/{name}", episode=e, duration_s=s.surfaces.standing_s,
+                    surface=surf.SURFACES[name])
     if "push" in only:
         for p in s.pushes:
             for e in range(n):

@@ -75,7 +75,7 @@ def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
     """Every scenario's figures from its trajectories (plain numbers, JSON-ready); a scenario
     without runs is left out."""
     lab = _by_label(trajs)
-    parts = {"surfaces": _surfaces(lab, s), "push": _pushes(lab, s), "one_leg": _one_leg(lab, s),
+    parts = {"surfaces": _surfaces(lab, s, gait_hz), "standing": _standing(lab, s), "push": _pushes(lab, s), "one_leg": _one_leg(lab, s),
              "walking": _walking(lab, s, gait_hz), "sweep": _sweep(lab, s), "robustness": _robustness(lab)}
     return {k: v for k, v in parts.items() if v}
 
@@ -84,17 +84,35 @@ def _success_rate(tr) -> float:
     return float(np.mean([metrics.survived(t.fell_at) for t in tr]))
 
 
-def _surfaces(lab, s: scenarios.Suite) -> dict:
+def _surfaces(lab, s: scenarios.Suite, gait_hz: float | None) -> dict:
+    """In-place stepping: success = no fall and at least ``min_step_share`` of the touchdowns of a
+    gait at the clock's frequency (both feet) over the run."""
     sc = {}
     for name in s.surfaces.surfaces:
         tr = lab.get(f"surfaces/{name}", [])
         if tr:
-            sc[name] = {"episodes": len(tr), "success_rate": _success_rate(tr),
-                        "seconds": float(np.mean([t.t[-1] for t in tr])),
-                        "fell_at_s": [t.fell_at for t in tr],
-                        "steps_taken_mean": _mean([metrics.steps_taken(t.contact, t.dt) for t in tr]),
+            steps = [metrics.steps_taken(t.contact, t.dt) for t in tr]
+            needed = s.surfaces.min_step_share * 2 * (gait_hz or 0.0) * s.surfaces.duration_s
+            ok = [metrics.survived(t.fell_at) and n >= needed for t, n in zip(tr, steps)]
+            sc[name] = {"episodes": len(tr), "success_rate": float(np.mean(ok)), "survival": _success_rate(tr),
+                        "seconds": float(np.mean([t.t[-1] for t in tr])), "steps_needed": needed,
+                        "fell_at_s": [t.fell_at for t in tr], "steps_taken": steps,
+                        "steps_taken_mean": _mean(steps),
                         "gait_frequency_hz": _mean([metrics.gait_frequency_both(t.contact, t.dt) for t in tr])}
     return sc
+
+
+def _standing(lab, s: scenarios.Suite) -> dict:
+    """Zero command, no push: success = no fall; a policy that stands still makes no touchdowns."""
+    out = {}
+    for label, tr in lab.items():
+        if label.startswith("standing/"):
+            per10 = [10.0 * metrics.steps_taken(t.contact, t.dt) / max(float(t.t[-1]), t.dt) for t in tr]
+            out[label.split("/", 1)[1]] = {"episodes": len(tr), "success_rate": _success_rate(tr),
+                                           "seconds": float(np.mean([t.t[-1] for t in tr])),
+                                           "touchdowns_per_10s_mean": _mean(per10),
+                                           "touchdowns_per_10s_max": float(max(per10))}
+    return out
 
 
 def _pushes(lab, s: scenarios.Suite) -> dict:
@@ -221,7 +239,7 @@ def markdown(results: dict) -> str:
     lines = [f"# Evaluation: {r['policy']} ({r['controller']}, stage {r['stage']}), suite {r['suite']}, "
              f"engine {r['engine']}", "",
              f"{r['episodes']} episode(s) per scenario; wall time {r['wall_s']:.0f} s; {r['host']}.", ""]
-    sections = (("surfaces", lambda v: _md_surfaces(v, who)), ("push", _md_pushes), ("one_leg", _md_one_leg),
+    sections = (("surfaces", lambda v: _md_surfaces(v, who)), ("standing", _md_standing), ("push", _md_pushes), ("one_leg", _md_one_leg),
                 ("walking", _md_walking), ("sweep", _md_sweep), ("robustness", _md_robustness))
     for key, section in sections:
         if key in sc:
@@ -235,11 +253,24 @@ def markdown(results: dict) -> str:
 
 def _md_surfaces(surfaces: dict, who: str) -> list[str]:
     lines = ["## In-place stepping success (paper: Table \"In-place stepping success\")", "",
-             "| surface | success rate | seconds | steps taken | paper (hardware) |", "|---|---|---|---|---|"]
+             "Ordered to step in place (zero velocity, the gait clock running); success = no fall and at least "
+             "the steps given.", "",
+             "| surface | success rate | no fall | seconds | steps taken (needed) | gait (Hz) | paper (hardware) |",
+             "|---|---|---|---|---|---|---|"]
     for name, v in surfaces.items():
         paper = PAPER["surfaces"][who].get(name)
+        lines.append(f"| {name} | {v['success_rate']:.0%} ({v['episodes']}) | {v['survival']:.0%} | {v['seconds']:.0f} | "
+                     f"{_f(v['steps_taken_mean'], '{:.1f}')} ({v['steps_needed']:.0f}) | "
+                     f"{_f(v['gait_frequency_hz'])} | {'✓' if paper else '✗'} |")
+    return lines
+
+
+def _md_standing(standing: dict) -> list[str]:
+    lines = ["## Standing at zero command (no push)", "",
+             "| surface | no fall | seconds | touchdowns per 10 s: mean | max |", "|---|---|---|---|---|"]
+    for name, v in standing.items():
         lines.append(f"| {name} | {v['success_rate']:.0%} ({v['episodes']}) | {v['seconds']:.0f} | "
-                     f"{_f(v['steps_taken_mean'], '{:.1f}')} | {'✓' if paper else '✗'} |")
+                     f"{_f(v['touchdowns_per_10s_mean'], '{:.1f}')} | {_f(v['touchdowns_per_10s_max'], '{:.1f}')} |")
     return lines
 
 
@@ -392,7 +423,7 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
         trajectories.extend(trajs)
     if act is None and controller == "rl":
         notes.append("policy 'zero': the servos hold the nominal pose (a fresh policy's behaviour)")
-    if act is not None and meta.get("stage") in ("stand", "kicks"):
+    if act is not None and meta.get("stage") in ("stand", "kicks", "terrain") and cfg.commands.step_probability == 0:
         notes.append(f"stage-{meta.get('stage')} policy: trained with zero commands and no stepping reward, so the "
                      f"walking, sweep and in-place stepping scenarios measure what it does (it may not step)")
     results = {"policy": str(policy), "controller": controller, "stage": meta.get("stage"), "engine": engine if controller == "rl" else "mujoco",

@@ -52,10 +52,12 @@ class Stage:
 
 
 CURRICULUM: dict[str, Stage] = {s.name: s for s in (
-    Stage("stand", StageGoal(survival=0.9)),
-    Stage("kicks", StageGoal(survival=0.95)),
-    Stage("terrain", StageGoal(max_steps=10_000_000)),
-    Stage("walk", StageGoal(min_steps=5_000_000, max_steps=50_000_000, survival=0.9, tracking=0.6)),
+    # ASSUMED budget: stepping in place on order is learnt here too, on flat ground (docs/training.md)
+    Stage("stand", StageGoal(min_steps=3_000_000, max_steps=6_000_000, survival=0.9)),
+    # ASSUMED budgets: stepping in place and the large kicks are learnt here (docs/training.md)
+    Stage("kicks", StageGoal(min_steps=4_000_000, max_steps=12_000_000, survival=0.95)),
+    Stage("terrain", StageGoal(max_steps=8_000_000)),
+    Stage("walk", StageGoal(min_steps=5_000_000, max_steps=40_000_000, survival=0.9, tracking=0.6)),
 )}
 if tuple(CURRICULUM) != STAGES:
     raise RuntimeError(f"the curriculum's goals ({', '.join(CURRICULUM)}) and env/config.py's stage environments "
