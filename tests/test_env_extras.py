@@ -407,9 +407,9 @@ def test_a_kick_adds_the_same_velocity_to_every_body():
 
 
 def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
-    """``gait.py``: at zero command with no order, the stand-still penalty acts until a large kick;
-    then it is off (the air-time reward on) for ``push_hold_s``; an order to step in place turns
-    on the feet-phase and swing-load terms instead."""
+    """``gait.py``: at zero command with no order, the stand-still penalty (and the capture point)
+    acts until a large kick; then it is off (the air-time reward on) for ``push_hold_s``; an order
+    to step in place turns on the feet-phase and swing-load terms instead."""
     cfg = dataclasses.replace(stage("kicks"), disturbances=dataclasses.replace(stage("kicks").disturbances,
                                                                                small_kicks=False))
     env = LocomotionEnv.from_config(cfg)
@@ -427,3 +427,7 @@ def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
     ordered = step(dataclasses.replace(s0, step_order=jnp.array(True)), a)
     assert float(ordered.metrics["reward/stand_still"]) == 0.0 and float(ordered.metrics["gait/ordered"]) == 1.0
     assert float(ordered.metrics["reward/feet_phase"]) > 0.0 and float(ordered.metrics["reward/swing_load"]) < 0.0
+    # the capture point (CoM over the feet's midpoint) pays only while standing
+    assert float(quiet.metrics["reward/capture_point"]) > 0.0
+    assert float(kicked.metrics["reward/capture_point"]) == float(ordered.metrics["reward/capture_point"]) == 0.0
+

@@ -68,6 +68,11 @@ def shrink(args: argparse.Namespace) -> argparse.Namespace:
         a.minutes = a.steps = None          # the stages' step budgets below end the run
         if not a.resume:                    # a resumed run keeps the settings it was started with
             a.set = [*(a.set or []), *TRAIN_SETTINGS]
+    elif group == "ablation":
+        a.minutes = a.steps = None
+        a.set = [*(a.set or []), *TRAIN_SETTINGS]
+        a.episodes, a.seconds = min(a.episodes, 2), min(a.seconds, SECONDS)
+        a.seeds, a.variants = a.seeds.split(",")[0], ",".join(a.variants.split(",")[:2])
     elif group == "play":
         a.seconds = min(a.seconds, SECONDS)
     elif group == "mpc":

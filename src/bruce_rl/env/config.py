@@ -254,8 +254,10 @@ def _stage_configs() -> dict[str, EnvConfig]:
     standing = dataclasses.replace(base.commands, zero_probability=1.0)
     stepping = dataclasses.replace(standing, step_probability=0.5)
     # §IV-E: the balancing stages reward the CoM over the feet and little sway (ASSUMED weight).
-    balance = dataclasses.replace(base.reward_scales, capture_point=2.0, swing_load=1.0)
-    walking = dataclasses.replace(base.reward_scales, swing_load=1.0)
+    # ours: swing load 5 and feet phase 3 unloaded the swinging foot faster than 2 and 1 (measured:
+    # docs/training.md, "An end-to-end policy")
+    balance = dataclasses.replace(base.reward_scales, capture_point=2.0, swing_load=5.0, feet_phase=3.0)
+    walking = dataclasses.replace(base.reward_scales, swing_load=5.0, feet_phase=3.0)
     d = base.disturbances
     return {
         # ours: stepping in place is ordered from the first stage on, where the policy learns it on

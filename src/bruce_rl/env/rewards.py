@@ -11,7 +11,8 @@ mass and body sway" (§IV-E), whose form the paper does not give; the final-stag
 term, so its default weight is 0. A fifteenth, ``swing_load`` (not in the paper, weight 0 by
 default), asks for the weight to leave the foot the gait clock swings.
 
-The gait terms' gates (``feet_air_time``, ``feet_phase``, ``stand_still``) are the table's
+The gait terms' gates (``feet_air_time``, ``feet_phase``, ``stand_still``, and ``capture_point``'s,
+which pays only while standing) are the table's
 ``|c| > eps`` generalised by ``gait.py`` (stepping in place ordered; stepping allowed after a push):
 without step orders and with ``gait.push_hold_s`` 0 they are exactly the table's.
 """
@@ -184,7 +185,8 @@ def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: 
                                  shape.feet_phase_sigma),
         "stand_still": stand_still(x.q_motor, x.q_nom, ~x.ordered & ~x.pushed),
         "termination": termination(x.failed, x.step, episode_steps),
-        "capture_point": capture_point(*x.balance, shape.capture_point_sigma_m),
+        # standing only: stepping moves the CoM over one foot, away from the feet's midpoint
+        "capture_point": (~x.ordered & ~x.pushed) * capture_point(*x.balance, shape.capture_point_sigma_m),
         "swing_load": swing_load(x.foot_force, x.phase, x.ordered, x.weight),
     }
     return {k: terms[k] * getattr(scales, k) for k in TERMS}

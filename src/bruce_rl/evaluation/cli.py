@@ -1,4 +1,4 @@
-"""``bruce-rl eval`` and ``bruce-rl report`` (registered by ``add_cli(subparsers)``)."""
+"""``bruce-rl eval``, ``bruce-rl report`` and ``bruce-rl ablation`` (registered by ``add_cli(subparsers)``)."""
 
 from __future__ import annotations
 
@@ -33,6 +33,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ablation(args: argparse.Namespace) -> int:
+    from bruce_rl.env.config import STAGES
+    from bruce_rl.evaluation import ablation
+
+    variants = ablation.parse_list(args.variants, ablation.VARIANTS, "--variants")
+    stages = ablation.parse_list(args.stage, STAGES, "--stage")
+    try:
+        seeds = [int(s) for s in ablation.parse_list(args.seeds, None, "--seeds")]
+    except ValueError:
+        from bruce_rl.files import UserError
+
+        raise UserError(f"--seeds takes a comma list of integers, got {args.seeds!r}") from None
+    minutes = None if args.steps is not None else args.minutes
+    ablation.run(args.out, variants, seeds, stages, tuple(args.set or ()), minutes=minutes, steps=args.steps,
+                 episodes=args.episodes, seconds=args.seconds, say=lambda m: print(m, flush=True))
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -59,6 +77,19 @@ def add_cli(subparsers) -> None:
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--out", default="eval", help="output folder (results.json, results.md, runs.csv, PNG, MP4)")
     p.set_defaults(func=cmd_eval)
+    a = subparsers.add_parser("ablation", help="train the same stages on each training model (serial, closed, "
+                                               "backlash, poly) and evaluate every policy on the closed-chain test robot")
+    a.add_argument("--out", default="runs/ablation", help="folder of the runs and the results")
+    a.add_argument("--variants", default="serial,closed,backlash,poly", help="comma list of training models")
+    a.add_argument("--seeds", default="0,1,2", help="comma list of PPO seeds (one run per variant and seed)")
+    a.add_argument("--stage", default="stand,kicks", help="comma list of the stages every run trains")
+    budget = a.add_mutually_exclusive_group()
+    budget.add_argument("--minutes", type=float, default=15.0, help="wall time per run (default 15)")
+    budget.add_argument("--steps", type=int, default=None, help="env steps per run instead of minutes")
+    a.add_argument("--episodes", type=int, default=100, help="evaluation episodes per policy and robot")
+    a.add_argument("--seconds", type=float, default=20.0, help="length of an evaluation episode")
+    a.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting for every run")
+    a.set_defaults(func=cmd_ablation)
     r = subparsers.add_parser("report", help="one self-contained HTML page of an evaluation or a training run")
     r.add_argument("dir", help="an eval folder (results.json) or a run folder (runs/NAME)")
     r.add_argument("--output", default=None, help="HTML file (default DIR/report.html)")

@@ -52,8 +52,9 @@ class Stage:
 
 
 CURRICULUM: dict[str, Stage] = {s.name: s for s in (
-    # ASSUMED budget: stepping in place on order is learnt here too, on flat ground (docs/training.md)
-    Stage("stand", StageGoal(min_steps=3_000_000, max_steps=6_000_000, survival=0.9)),
+    # ASSUMED budget: with orders to step in place the stand stage trades survival for weight
+    # shifts (docs/training.md, "An end-to-end policy"), so its budget, not 0.9, usually ends it
+    Stage("stand", StageGoal(max_steps=1_000_000, survival=0.9)),
     # ASSUMED budgets: stepping in place and the large kicks are learnt here (docs/training.md)
     Stage("kicks", StageGoal(min_steps=4_000_000, max_steps=12_000_000, survival=0.95)),
     Stage("terrain", StageGoal(max_steps=8_000_000)),

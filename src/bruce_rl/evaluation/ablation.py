@@ -1,0 +1,229 @@
+"""``bruce-rl ablation``: does training on the closed chains (and their backlash) make a better
+policy? The paper's thesis (its controlled comparison is left to future work, §V), measured in
+simulation, where the "real robot" is the highest-fidelity model.
+
+Each training model (``VARIANTS``, a set of ``--set`` overrides of the one training
+configuration: the robot is part of it and of every policy's metadata) trains the same stages
+with the same seeds and the same budget; every policy is then evaluated, in MuJoCo C, on
+
+* the **test robot**: all chains closed (the loop / point constraints), the backlash of every
+  mechanism fixed at each of ``TEST_BACKLASH_DEG``, the rest of the training randomisation and
+  the stage's kicks;
+* its **own training model** (its training randomisation as it was): the gap between the two is
+  the sim-to-"real" gap of the paper.
+
+Results: ``OUT/ablation.json`` (every run), ``ablation.csv``, ``ablation.md`` (the table, survival
+with 95 % Wilson intervals over the pooled episodes of the seeds) and ``ablation.png`` (survival vs
+the test robot's backlash, one line per training model). A run folder ``OUT/<variant>/seed<k>``
+that already holds a finished run is evaluated as it is; an unfinished one is resumed.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from bruce_rl.files import UserError, atomic_path, atomic_write
+
+#: training model -> its overrides of the training configuration (``--set`` syntax)
+VARIANTS = {
+    "serial": ("env.model.mechanisms=none", "env.randomization.backlash_deg=[0.0, 0.0]"),
+    "closed": ("env.randomization.backlash_deg=[0.0, 0.0]",),
+    "backlash": (),                              # closed chains, backlash randomised as in training
+    "poly": ("env.model.four_bar=poly", "env.model.five_bar=poly"),
+}
+DESCRIPTIONS = {
+    "serial": "serial robot (every mechanism open: the ideal serial mappings)",
+    "closed": "closed chains, no backlash",
+    "backlash": "closed chains, backlash randomised 0-1 deg (today's training)",
+    "poly": "closed chains, polynomial four-bar and five-bar couplings, backlash randomised",
+}
+TEST_BACKLASH_DEG = (0.5, 1.0)
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def parse_list(text: str, allowed=None, what: str = "") -> list[str]:
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        raise UserError(f"{what}: give a comma list")
+    if allowed is not None:
+        bad = [x for x in items if x not in allowed]
+        if bad:
+            raise UserError(f"{what}: unknown {bad}; choose from {', '.join(allowed)}")
+    return items
+
+
+def train_runs(out: Path, variants, seeds, stages, settings=(), minutes: float | None = None,
+               steps: int | None = None, say: Callable[[str], None] = print) -> dict[tuple[str, int], Path]:
+    """Train (or resume) every variant x seed; returns their run folders."""
+    from bruce_rl.training import config as tconfig
+    from bruce_rl.training.run import train
+
+    runs = {}
+    for v in variants:
+        for seed in seeds:
+            run_dir = out / v / f"seed{seed}"
+            runs[(v, seed)] = run_dir
+            progress = run_dir / "progress.json"
+            if progress.is_file() and all(r.get("status") == "done"
+                                          for r in json.loads(progress.read_text())["stages"].values()):
+                say(f"[ablation] {v} seed {seed}: trained ({run_dir})")
+                continue
+            resume = (run_dir / "config.json").is_file()
+            say(f"[ablation] {v} seed {seed}: {'resuming' if resume else 'training'} {','.join(stages)} in {run_dir}")
+            # the run's own end-of-stage evaluation is the ablation's job, on the test robot
+            cfg = tconfig.load(None, [*settings, *VARIANTS[v], f"ppo.seed={seed}", "stages=" + json.dumps(list(stages)),
+                                      "eval_episodes=0", "video_seconds=0"])
+            train(cfg, run_dir, resume=resume, minutes=minutes, steps=steps, say=say)
+    return runs
+
+
+def test_config(policy_cfg, backlash_deg: float | None, seconds: float):
+    """The policy's environment on the test robot (all chains closed, every mechanism's backlash
+    ``backlash_deg``; None: the policy's own training model and randomisation), ``seconds`` long."""
+    from bruce_rl.env.config import ModelConfig
+
+    cfg = dataclasses.replace(policy_cfg, episode_steps=max(1, int(round(seconds / policy_cfg.control_dt_s))))
+    if backlash_deg is None:
+        return cfg
+    rnd = dataclasses.replace(cfg.randomization, backlash_deg=(backlash_deg, backlash_deg))
+    return dataclasses.replace(cfg, model=ModelConfig(), randomization=rnd)
+
+
+def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str], None] = print) -> list[dict]:
+    """Every run's last finished (or exported) stage policy on the test robots and on its own model."""
+    from bruce_rl.env.locomotion import LocomotionEnv
+    from bruce_rl.policy import load
+    from bruce_rl.training.survival import survival
+
+    rows = []
+    for (v, seed), run_dir in runs.items():
+        progress = json.loads((run_dir / "progress.json").read_text())["stages"]
+        stage = [s for s, r in progress.items() if (run_dir / s / "policy" / "policy.json").is_file()][-1]
+        trained = load(run_dir / stage / "policy")
+        rec = progress[stage]
+        for where, backlash in [*(("test", b) for b in TEST_BACKLASH_DEG), ("own", None)]:
+            env = LocomotionEnv.from_config(test_config(trained.env_config, backlash, seconds))
+            r = survival(env, trained.act, episodes)
+            ok = episodes - r["falls"]
+            lo, hi = wilson(ok, episodes)
+            o = env.bm.options
+            rows.append({"variant": v, "seed": seed, "stage": stage, "where": where,
+                         "test_backlash_deg": backlash, "model": o.variant, "four_bar": o.four_bar, "five_bar": o.five_bar,
+                         "backlash_range_deg": list(env.cfg.randomization.backlash_deg),
+                         "episodes": episodes, "seconds": seconds, "survival": r["survival"], "ci95": [lo, hi],
+                         "mean_time_to_fall_s": r["mean_time_to_fall_s"],
+                         "train_steps": rec.get("steps", rec.get("eval_steps")), "train_wall_s": rec.get("wall_s")})
+            say(f"[ablation] {v} seed {seed} on {where}"
+                + (f" (backlash {backlash} deg)" if backlash is not None else "")
+                + f": survival {r['survival']:.0%} [{lo:.0%}, {hi:.0%}]")
+    return rows
+
+
+def pooled(rows: list[dict]) -> list[dict]:
+    """Per variant and evaluation robot: the seeds' episodes pooled (survival, Wilson interval),
+    the spread of the seeds' survivals, and the training cost."""
+    out = []
+    keys = sorted({(r["variant"], r["where"], r["test_backlash_deg"] if r["test_backlash_deg"] is not None else -1.0)
+                   for r in rows}, key=lambda k: (list(VARIANTS).index(k[0]), k[1] != "test", k[2]))
+    for v, where, b in keys:
+        sel = [r for r in rows if r["variant"] == v and r["where"] == where
+               and (r["test_backlash_deg"] if r["test_backlash_deg"] is not None else -1.0) == b]
+        n = sum(r["episodes"] for r in sel)
+        ok = sum(round(r["survival"] * r["episodes"]) for r in sel)
+        falls = [r["mean_time_to_fall_s"] for r in sel if r["mean_time_to_fall_s"] is not None]
+        out.append({"variant": v, "where": where, "test_backlash_deg": None if b < 0 else b, "seeds": len(sel),
+                    "episodes": n, "survival": ok / max(n, 1), "ci95": list(wilson(ok, n)),
+                    "seed_survivals": [r["survival"] for r in sel],
+                    "mean_time_to_fall_s": sum(falls) / len(falls) if falls else None,
+                    "train_steps_mean": sum(r["train_steps"] or 0 for r in sel) / len(sel),
+                    "train_wall_s_mean": sum(r["train_wall_s"] or 0.0 for r in sel) / len(sel)})
+    return out
+
+
+def markdown(summary: list[dict], stages, budget: str) -> str:
+    lines = [f"# Ablation: the training model ({','.join(stages)}, {budget} per run)", "",
+             "Survival over 20-s episodes in MuJoCo C, the seeds' episodes pooled (95 % Wilson interval); "
+             "test robot = all chains closed, every mechanism's backlash fixed, the rest of the training "
+             "randomisation and the stage's kicks; own = the policy's training model.", "",
+             "| training model | evaluated on | seeds x episodes | survival [95 % CI] | seeds | mean fall (s) | "
+             "steps | wall (min) |", "|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        on = f"test, backlash {s['test_backlash_deg']:g} deg" if s["where"] == "test" else "own training model"
+        fall = "-" if s["mean_time_to_fall_s"] is None else f"{s['mean_time_to_fall_s']:.1f}"
+        lines.append(f"| {s['variant']} | {on} | {s['seeds']} x {s['episodes'] // max(s['seeds'], 1)} | "
+                     f"{s['survival']:.0%} [{s['ci95'][0]:.0%}, {s['ci95'][1]:.0%}] | "
+                     f"{', '.join(f'{x:.0%}' for x in s['seed_survivals'])} | {fall} | "
+                     f"{s['train_steps_mean']:,.0f} | {s['train_wall_s_mean'] / 60:.1f} |")
+    lines += ["", *(f"* **{v}**: {DESCRIPTIONS[v]}" for v in dict.fromkeys(s["variant"] for s in summary))]
+    return "\n".join(lines) + "\n"
+
+
+def plot(summary: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for v in dict.fromkeys(s["variant"] for s in summary):
+        pts = [s for s in summary if s["variant"] == v and s["where"] == "test"]
+        x = [s["test_backlash_deg"] for s in pts]
+        y = [s["survival"] for s in pts]
+        err = [[s["survival"] - s["ci95"][0] for s in pts], [s["ci95"][1] - s["survival"] for s in pts]]
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=4, label=v)
+    ax.set_xlabel("test robot backlash (deg, every mechanism)")
+    ax.set_ylabel("survival, 20 s (95 % CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(title="training model")
+    ax.set_title("Closed-chain test robot: survival by training model")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+
+
+def run(out: str | Path, variants=tuple(VARIANTS), seeds=(0, 1, 2), stages=("stand", "kicks"), settings=(),
+        minutes: float | None = 15.0, steps: int | None = None, episodes: int = 100, seconds: float = 20.0,
+        say: Callable[[str], None] = print) -> dict:
+    if minutes is not None and steps is not None:
+        raise UserError("give --minutes or --steps per run, not both")
+    if episodes < 1 or seconds <= 0:
+        raise UserError(f"--episodes must be >= 1 and --seconds > 0, got {episodes}, {seconds}")
+    out = Path(out)
+    t0 = time.time()
+    runs = train_runs(out, variants, seeds, stages, settings, minutes, steps, say)
+    rows = evaluate_runs(runs, episodes, seconds, say)
+    summary = pooled(rows)
+    budget = f"{minutes:g} min" if minutes is not None else (f"{steps:,} steps" if steps else "the stages' budgets")
+    result = {"variants": list(variants), "seeds": list(seeds), "stages": list(stages), "settings": list(settings),
+              "budget": budget, "test_backlash_deg": list(TEST_BACKLASH_DEG), "runs": rows, "summary": summary,
+              "wall_s": time.time() - t0}
+    atomic_write(out / "ablation.json", json.dumps(result, indent=1))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(out / "ablation.csv", buf.getvalue())
+    md = markdown(summary, stages, budget)
+    atomic_write(out / "ablation.md", md)
+    plot(summary, out / "ablation.png")
+    say(md)
+    say(f"[ablation] wrote {out}/ablation.json, ablation.csv, ablation.md, ablation.png")
+    return result

@@ -1,0 +1,46 @@
+"""``bruce-rl ablation`` at a tiny size: each policy is trained on the model its variant names and
+evaluated on the closed-chain test robot with the backlash fixed."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bruce_rl.evaluation import ablation
+from bruce_rl.smoke import TRAIN_SETTINGS
+
+
+def test_wilson_interval_by_hand():
+    # 8 of 10: centre (0.8 + 1.96^2 / 20) / (1 + 1.96^2 / 10) = 0.7225, half-width 0.2324
+    lo, hi = ablation.wilson(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
+    assert ablation.wilson(0, 5)[0] == 0.0 and ablation.wilson(5, 5)[1] == 1.0
+
+
+def test_two_variants_train_on_their_models_and_meet_the_test_robot(tmp_path, monkeypatch):
+    from bruce_rl.policy import load
+
+    monkeypatch.setattr(ablation, "TEST_BACKLASH_DEG", (1.0,))   # one test robot: each costs a compile
+    result = ablation.run(tmp_path, variants=("serial", "backlash"), seeds=(0,), stages=("stand",),
+                          settings=TRAIN_SETTINGS, minutes=None, episodes=2, seconds=0.1, say=lambda _m: None)
+    serial = load(tmp_path / "serial" / "seed0" / "stand" / "policy")
+    closed = load(tmp_path / "backlash" / "seed0" / "stand" / "policy")
+    assert serial.meta["env"]["model"]["mechanisms"] == "none" and serial.env_config.randomization.backlash_deg == (0, 0)
+    assert closed.meta["env"]["model"]["mechanisms"] == "all" and closed.env_config.randomization.backlash_deg == (0, 1)
+    rows = result["runs"]
+    assert len(rows) == 2 * 2
+    for r in rows:
+        if r["where"] == "test":       # every policy meets the same robot: closed loops, fixed backlash
+            assert (r["model"], r["four_bar"], r["five_bar"]) == ("all", "loop", "loop"), r
+            assert r["backlash_range_deg"] == [r["test_backlash_deg"]] * 2
+        else:                          # and its own training model
+            assert r["model"] == ("serial" if r["variant"] == "serial" else "all"), r
+    assert json.loads((tmp_path / "ablation.json").read_text())["summary"]
+    for name in ("ablation.md", "ablation.csv", "ablation.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    # a second call finds the finished runs and does not train them again
+    before = (tmp_path / "serial" / "seed0" / "progress.json").read_text()
+    said: list[str] = []
+    ablation.train_runs(tmp_path, ("serial",), (0,), ("stand",), TRAIN_SETTINGS, say=said.append)
+    assert (tmp_path / "serial" / "seed0" / "progress.json").read_text() == before and "trained" in said[0]
