@@ -26,7 +26,7 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
     """A policy folder as training writes it (``save_policy``), without training. ``out_bias``:
     added to the output layer's bias (a constant action); ``edit(params)``: sets the parameters by hand."""
     from bruce_rl.env import observation
-    from bruce_rl.env.config import stage
+    from bruce_rl.env.config import paper_stage
     from bruce_rl.env.locomotion import PRIVILEGED_SIZE
     from bruce_rl.model import ACTUATORS
     from bruce_rl.training.checkpoint import save_policy
@@ -35,7 +35,7 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(policy_hidden=hidden, distribution=distribution)
-    env_cfg = dataclasses.replace(stage("stand"), gyro=gyro, gait_clock=gait_clock, gait_reference=gait_reference)
+    env_cfg = dataclasses.replace(paper_stage("stand"), gyro=gyro, gait_clock=gait_clock, gait_reference=gait_reference)
     n = env_cfg.history * observation.Layout(gyro, gait_clock).size
     net = make_networks(cfg, n, PRIVILEGED_SIZE, ACT)
     tree = fresh_policy_tree(net, n, PRIVILEGED_SIZE)
@@ -107,12 +107,12 @@ def test_tanh_normal_policy_exports_its_mode(tmp_path):
 def test_metadata_describes_the_training_setup(exported):
     import onnx
 
-    from bruce_rl.env.config import stage
+    from bruce_rl.env.config import paper_stage
     from bruce_rl.model import ACTUATORS, build
 
     _, path, _ = exported
     meta = {p.key: json.loads(p.value) for p in onnx.load(str(path)).metadata_props}
-    cfg = stage("stand")
+    cfg = paper_stage("stand")
     assert meta["observation"]["history"] == cfg.history == 5
     assert meta["observation"]["size"] == 5 * (1 + 3 + 3 + 16 + 16)
     assert meta["action"]["scale"] == cfg.action_scale
@@ -621,11 +621,11 @@ def _linear_onnx(path, kernel, action_space="residual_previous"):
 
     from bruce_rl.deploy.export import build_model
     from bruce_rl.env import observation
-    from bruce_rl.env.config import stage
+    from bruce_rl.env.config import paper_stage
     from bruce_rl.model import ACTUATORS, build
     from bruce_rl.config_io import to_dict
 
-    env_cfg = dataclasses.replace(stage("stand"), gyro="xyz", action_space=action_space)
+    env_cfg = dataclasses.replace(paper_stage("stand"), gyro="xyz", action_space=action_space)
     n = env_cfg.history * observation.Layout("xyz", False).size
     assert kernel.shape == (n, ACT)
     bm = build()
@@ -707,11 +707,11 @@ def _posture_feedback(kg, kw, kq):
     Positive forward pitch is +x gravity, +y rate (``test_projected_gravity_signs_match_the_environment``);
     a positive ankle action pitches the body back (measured: +0.05 rad tips it backwards)."""
     from bruce_rl.env import observation
-    from bruce_rl.env.config import stage
+    from bruce_rl.env.config import paper_stage
     from bruce_rl.model import ACTUATORS
 
     at = _offsets(observation.Layout("xyz", False))
-    scale = stage("stand").action_scale
+    scale = paper_stage("stand").action_scale
     k = np.zeros((5 * 41, ACT))
     for j, name in enumerate(ACTUATORS):
         if name.startswith("ankle_motor"):

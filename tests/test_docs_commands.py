@@ -30,6 +30,7 @@ its reason and what is checked instead; any other command that is not ``bruce-rl
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import importlib.util
 import re
 import shlex
@@ -141,6 +142,19 @@ def _check_train_parses(argv: list[str], cwd: Path) -> None:
     assert importlib.util.find_spec("mujoco.mjx") is not None
 
 
+def _check_ablation_configs(argv: list[str], cwd: Path) -> None:
+    from bruce_rl.evaluation import ablation
+    from bruce_rl.training import config as tconfig
+    from bruce_rl.training.config import env_config
+
+    args = build_parser().parse_args(argv[1:])
+    stages = ablation.parse_list(args.stage, None, "--stage")
+    for v in ablation.parse_list(args.variants, ablation.VARIANTS, "--variants"):   # each run's configuration
+        cfg = tconfig.load(None, [*(args.set or []), *ablation.VARIANTS[v], "stages=" + json.dumps(stages)])
+        for stage in cfg.stages:
+            env_config(cfg, stage)
+
+
 @dataclass(frozen=True)
 class NotRun:
     matches: Callable[[list[str]], bool]
@@ -164,6 +178,11 @@ NOT_RUN = {
                            "smoke run takes ~100 s a stage, ~6 min for all four; its arguments and configuration "
                            "must load",
                            _check_train_parses),
+    "ablation": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["ablation"],
+                       "even smoke-sized it trains two runs of two stages and compiles six evaluations, ~7 min "
+                       "here; tests/test_ablation.py runs the same machinery on one stage and one test robot and "
+                       "checks what it trains and evaluates; every variant's configuration must load",
+                       _check_ablation_configs),
 }
 
 
@@ -339,7 +358,7 @@ def test_every_not_run_entry_is_used():
 
 def test_smoke_mode_shrinks_only_when_asked(monkeypatch):
     from bruce_rl import smoke
-    from bruce_rl.evaluation.scenarios import Suite
+    from bruce_rl.evaluation.scenarios import PUSHES, Suite
 
     parse = build_parser().parse_args
     monkeypatch.delenv("BRUCE_RL_SMOKE", raising=False)
@@ -353,6 +372,6 @@ def test_smoke_mode_shrinks_only_when_asked(monkeypatch):
     assert smoke.shrink(parse(["train", "--resume"])).set is None    # --resume refuses --set
     suite = smoke.shrink(parse(["eval", "--suite", "paper"])).suite
     assert isinstance(suite, Suite) and suite.name == "paper" and suite.episodes == 1
-    assert len(suite.pushes) == 3 and max(p.duration_s for p in suite.pushes) == 1.0
+    assert len(suite.pushes) == len(PUSHES) and max(p.duration_s for p in suite.pushes) == 1.0
     args = smoke.shrink(parse(["bench", "formulations", "--callgrind"]))
     assert (args.envs, args.steps, args.repeats, args.only, args.callgrind) == (2, 10, 1, "serial", True)

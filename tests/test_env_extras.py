@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from bruce_rl.env.config import EnvConfig, Filters, stage
+from bruce_rl.env.config import EnvConfig, Filters, stage, paper_stage
 from bruce_rl.env.locomotion import PRIVILEGED_SIZE, LocomotionEnv
 from bruce_rl.model import BuildOptions, build
 
@@ -149,7 +149,7 @@ def test_displaced_accelerometer_biases_the_observed_gravity_as_the_filter_does(
 
     from bruce_rl.deploy.madgwick import Madgwick
 
-    base = dataclasses.replace(stage("stand"), gravity_estimate="madgwick")
+    base = dataclasses.replace(paper_stage("stand"), gravity_estimate="madgwick")
     cfg = dataclasses.replace(base, disturbances=dataclasses.replace(base.disturbances, obs_noise=0.0),
                               latency=dataclasses.replace(base.latency, obs_delay_std_s=0.0))
     bm = build()
@@ -336,7 +336,7 @@ def test_observation_filter_is_scipy_butterworth_on_the_sensor_part_only():
 
 
 def test_time_limit_truncates_and_a_fall_terminates():
-    cfg = dataclasses.replace(stage("stand"), episode_steps=3)
+    cfg = dataclasses.replace(paper_stage("stand"), episode_steps=3)
     env = LocomotionEnv(build(), cfg)
     step = jax.jit(env.step)
     s = env.reset(jax.random.PRNGKey(0))

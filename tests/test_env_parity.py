@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from bruce_rl.env.config import stage
+from bruce_rl.env.config import paper_stage
 from bruce_rl.env.locomotion import LocomotionEnv
 from bruce_rl.evaluation import surfaces
 from bruce_rl.model import build
@@ -21,7 +21,7 @@ B, STEPS = 2, 50  # 50 control steps of 20 ms
 @pytest.fixture(scope="module")
 def envs():
     bm = build()
-    return {name: LocomotionEnv(bm, stage("stand"), engine=name) for name in ("mujoco", "mjx")}
+    return {name: LocomotionEnv(bm, paper_stage("stand"), engine=name) for name in ("mujoco", "mjx")}
 
 
 def test_same_actions_give_close_trajectories_on_mujoco_and_mjx(envs):

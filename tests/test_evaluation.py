@@ -215,7 +215,7 @@ def test_figures_and_videos_are_written_whole_or_not_at_all(tmp_path):
 def _make_policy(path):
     """A fresh stand policy folder as training writes it (near-zero actions)."""
     from bruce_rl.env import observation
-    from bruce_rl.env.config import stage
+    from bruce_rl.env.config import paper_stage
     from bruce_rl.env.locomotion import PRIVILEGED_SIZE
     from bruce_rl.model import ACTUATORS
     from bruce_rl.training.checkpoint import save_policy
@@ -224,7 +224,7 @@ def _make_policy(path):
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(num_envs=8, batch_size=8, num_minibatches=1, policy_hidden=(16, 16), value_hidden=(16, 16))
-    env_cfg = stage("stand")
+    env_cfg = paper_stage("stand")
     n = env_cfg.history * observation.Layout(env_cfg.gyro).size
     net = make_networks(cfg, n, PRIVILEGED_SIZE, len(ACTUATORS))
     tree = fresh_policy_tree(net, n, PRIVILEGED_SIZE)

@@ -213,11 +213,11 @@ def test_walks_in_place_for_three_seconds(bruce):
 
 def test_the_evaluation_runs_several_mpc_jobs_one_after_another():
     """Each job gets its own copy of the model (its floor); the second must not fail on the first's state."""
-    from bruce_rl.env.config import stage
+    from bruce_rl.env.config import paper_stage
     from bruce_rl.evaluation import rollout, surfaces
     from bruce_rl.evaluation.scenarios import Job
 
     jobs = [Job("surfaces", f"surfaces/{s.name}", 0, 0.1, surface=s) for s in (surfaces.FOAM, surfaces.CONCRETE)]
-    trajs = rollout.run_mpc(jobs, 1.0, stage("stand"), progress=lambda _m: None)
+    trajs = rollout.run_mpc(jobs, 1.0, paper_stage("stand"), progress=lambda _m: None)
     assert [t.job.label for t in trajs] == [j.label for j in jobs]
     assert all(t.fell_at is None and len(t.qpos) == 6 for t in trajs)

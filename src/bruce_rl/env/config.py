@@ -289,6 +289,21 @@ _STAGES = _stage_configs()   # frozen, so one instance each serves every caller
 STAGES = tuple(_STAGES)
 
 
+def paper_stage(name: str) -> EnvConfig:
+    """The stage ``name`` as the paper has it: every addition of ``_stage_configs`` undone (the
+    paper's observation, no orders to step in place, no push allowance, no swing load, the
+    feet-phase defaults, the paper's kicks per stage); the balancing stages' capture point stays."""
+    cfg, base = stage(name), EnvConfig()
+    d = dataclasses.replace(cfg.disturbances, kicks=name in ("terrain", "walk"),
+                            kick_interval_steps=base.disturbances.kick_interval_steps,
+                            kick_speed_mps=base.disturbances.kick_speed_mps)
+    return dataclasses.replace(
+        cfg, gyro=base.gyro, gait_clock=base.gait_clock, gait=base.gait, disturbances=d,
+        commands=dataclasses.replace(cfg.commands, step_probability=0.0),
+        reward_scales=dataclasses.replace(cfg.reward_scales, swing_load=0.0, feet_phase=base.reward_scales.feet_phase),
+        reward_shape=dataclasses.replace(cfg.reward_shape, feet_phase_sigma=base.reward_shape.feet_phase_sigma))
+
+
 def stage(name: str) -> EnvConfig:
     """The environment of the curriculum stage ``name`` (one of ``STAGES``)."""
     if name not in _STAGES:
