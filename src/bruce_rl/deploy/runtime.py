@@ -88,7 +88,6 @@ class PolicyRuntime:
         cfg = self.cfg
         self.madgwick.reset(r.acc if gravity is None else gravity)
         self.last_action = np.zeros(cfg.action_size, np.float32)
-        self.ticks = 0
         self.stride = 0.0
         self.phase = 0.0
         frame = self._raw_frame(r)
@@ -111,7 +110,6 @@ class PolicyRuntime:
 
     def observe(self, r: SensorReading) -> np.ndarray:
         """The policy input ``O_t`` (newest frame first), advancing the clock, the filters and the history."""
-        self.ticks += 1
         if self.layout.clock:
             self.phase = float(gait.advance(self.phase, self.cfg.gait_clock_hz, self.cfg.control_dt_s, np))
         raw = self._raw_frame(r)
