@@ -385,8 +385,9 @@ def test_a_kick_adds_the_same_velocity_to_every_body():
     cfg = stage("kicks")
     env = LocomotionEnv(build(), cfg)
     state = env.reset(jax.random.PRNGKey(0))
+    one = jnp.ones(())
     kicked, big = env._kick(state.physics, cfg.disturbances.small_kick_interval_steps, jax.random.PRNGKey(1),
-                            jax.random.PRNGKey(2))
+                            jax.random.PRNGKey(2), one)
     assert not bool(big)         # a small kick only
     m = env.model
     vel = []
@@ -399,11 +400,33 @@ def test_a_kick_adds_the_same_velocity_to_every_body():
     lo, hi = cfg.disturbances.small_kick_speed_mps
     assert lo - 1e-6 <= np.linalg.norm(dv[:2]) <= hi + 1e-6 and abs(dv[2]) < 1e-9
     # off the kick interval nothing happens
-    same, big = env._kick(state.physics, 3, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
+    same, big = env._kick(state.physics, 3, jax.random.PRNGKey(1), jax.random.PRNGKey(2), one)
     np.testing.assert_array_equal(np.asarray(same.qvel), np.asarray(state.physics.qvel))
     assert not bool(big)
-    _, big = env._kick(state.physics, cfg.disturbances.kick_interval_steps, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
-    assert bool(big)
+    # a large kick alone (a step that is a multiple of its interval, not of the small kicks')
+    at = cfg.disturbances.kick_interval_steps
+    assert at % cfg.disturbances.small_kick_interval_steps == 0
+    at_large = dataclasses.replace(cfg.disturbances, small_kicks=False)
+    env_large = LocomotionEnv(env.bm, dataclasses.replace(cfg, disturbances=at_large))
+    planar = []
+    for scale in (1.0, 0.5, 0.0):
+        k, big = env_large._kick(state.physics, at, jax.random.PRNGKey(1), jax.random.PRNGKey(2), jnp.asarray(scale))
+        planar.append(np.asarray(k.qvel - state.physics.qvel)[env.base_dadr:env.base_dadr + 2])
+        assert bool(big) == (scale > 0)
+    lo, hi = cfg.disturbances.kick_speed_mps
+    assert lo - 1e-6 <= np.linalg.norm(planar[0]) <= hi + 1e-6
+    # the push curriculum's scale: half the speed, same direction; 0, no kick at all
+    np.testing.assert_allclose(planar[1], 0.5 * planar[0], rtol=1e-6)
+    np.testing.assert_array_equal(planar[2], 0.0)
+
+
+def test_a_new_episode_keeps_the_push_curriculums_kick_scale():
+    env = LocomotionEnv(build(), stage("kicks"))
+    s = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), kick_scale=jnp.asarray(0.3))
+    last = dataclasses.replace(s, step=jnp.asarray(env.cfg.episode_steps - 1, jnp.int32))
+    after = jax.jit(env.step)(last, jnp.zeros(env.action_size))
+    assert bool(after.truncated) and int(after.step) == 0        # the time limit started a new episode
+    assert float(after.kick_scale) == pytest.approx(0.3)
 
 
 def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
@@ -431,3 +454,38 @@ def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
     assert float(quiet.metrics["reward/capture_point"]) > 0.0
     assert float(kicked.metrics["reward/capture_point"]) == float(ordered.metrics["reward/capture_point"]) == 0.0
 
+
+
+def test_random_floors_are_drawn_in_range_in_their_share_and_leave_the_papers_draws_alone(rough):
+    """The terrain stage puts half its episodes on a random foot-floor contact; every drawn
+    parameter lies in its configured range, the share is binomial, and turning floors off (the
+    paper) leaves every other draw of the same key unchanged."""
+    r = rough.cfg.randomization
+    assert r.floor_probability == 0.5
+    n = 512
+    keys = jax.random.split(jax.random.PRNGKey(3), n)
+    rnd = jax.vmap(rough.randomize)(keys)
+    custom = np.asarray(rnd.floor_custom)
+    assert abs(custom.mean() - 0.5) < 4 * np.sqrt(0.25 / n)
+    f, sr, si = (np.asarray(x)[custom] for x in (rnd.floor_friction, rnd.floor_solref, rnd.floor_solimp))
+    for values, (lo, hi) in ((f[:, 0], r.floor_friction), (f[:, 1], r.floor_torsional), (f[:, 2], r.floor_rolling),
+                             (sr[:, 0], r.floor_timeconst_s), (sr[:, 1], r.floor_dampratio),
+                             (si[:, 0], r.floor_d0), (si[:, 2], r.floor_width_m)):
+        assert values.min() >= lo - 1e-7 and values.max() <= hi + 1e-7
+        assert values.max() - values.min() > 0.8 * (hi - lo)      # the whole range is used
+    np.testing.assert_allclose(si[:, [1, 3, 4]], np.tile([0.95, 0.5, 2.0], (len(si), 1)))
+    paper = LocomotionEnv(rough.bm, dataclasses.replace(
+        rough.cfg, randomization=dataclasses.replace(r, floor_probability=0.0)))
+    plain = jax.vmap(paper.randomize)(keys)
+    assert not np.asarray(plain.floor_custom).any()
+    for name in ("body_mass", "kp", "base_com", "foot_pos", "eq_solimp", "terrain_pos", "imu_offset"):
+        np.testing.assert_array_equal(np.asarray(getattr(plain, name)), np.asarray(getattr(rnd, name)), err_msg=name)
+
+
+def test_floor_randomisation_refuses_a_contact_mujoco_would_stiffen():
+    from bruce_rl.env.config import Randomization
+
+    with pytest.raises(ValueError, match="0.004"):
+        Randomization(floor_timeconst_s=(0.002, 0.05))
+    with pytest.raises(ValueError, match="floor_probability"):
+        Randomization(floor_probability=1.5)

@@ -18,7 +18,7 @@ import pytest
 
 from bruce_rl.config_io import from_dict, to_dict
 from bruce_rl.files import UserError
-from bruce_rl.training import checkpoint
+from bruce_rl.training import checkpoint, curves
 from bruce_rl.training.config import TrainConfig, apply_overrides, env_config
 from bruce_rl.training.run import stage_env, train
 
@@ -89,8 +89,10 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
 
 def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_path):
     run = tmp_path / "run"
+    # the kicks stage's push curriculum grows at every iteration here (a window of 1, any survival)
     cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={2 * ITER}",
-               "stand.min_steps=0", "kicks.min_steps=0", "eval_episodes=2", "video_seconds=0.1")
+               "stand.min_steps=0", "kicks.min_steps=0", "eval_episodes=2", "video_seconds=0.1",
+               "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5")
     logs = []
     result = train(cfg, run, say=logs.append)
     assert [result["stages"][s]["status"] for s in ("stand", "kicks")] == ["done", "done"]
@@ -113,6 +115,11 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
         assert (d / "policy" / "policy.json").is_file()
         ev = result["stages"][stage]["eval"]
         assert ev["policy"]["episodes"] == 2 and ev["zero_action"]["episodes"] == 2
+    # the push curriculum: the stand stage (no curriculum) at full speed; kicks from 0, then 50 %
+    scales = {st: [float(r["kick_scale"]) for r in curves.read_rows(run / st / "metrics.csv")] for st in ("stand", "kicks")}
+    assert scales == {"stand": [1.0], "kicks": [0.0, 0.5]}
+    assert "large kicks at 50% of their speed" in result["stages"]["kicks"]["reason"]
+    assert "large kicks" not in result["stages"]["stand"]["reason"]
     # servos holding the nominal pose stand through a 0.8 s episode without kicks
     assert result["stages"]["stand"]["eval"]["zero_action"]["survival"] == 1.0
     assert (run / "kicks" / "video.mp4").stat().st_size > 1000

@@ -32,6 +32,29 @@ class Randomization:
     constraint_timeconst_scale: tuple[float, float] = (1.0, 1.25)
     terrain_height_m: tuple[float, float] = (0.0, 0.02)  # [P] height map Δh in [0, 0.02] m
     terrain_shift_m: float = 2.0                  # ASSUMED: patch of the 8 m x 8 m field, ±x, ±y
+    # ours (paper: the model's floor in every episode): a share of episodes on a foot-floor contact
+    # drawn from hard and slippery to soft and sinking (each parameter uniform; MuJoCo's terms, see
+    # evaluation/surfaces.py); 0 = the paper. ASSUMED ranges, spanning the evaluation's surfaces
+    floor_probability: float = 0.0
+    floor_friction: tuple[float, float] = (0.4, 1.2)          # sliding
+    floor_torsional: tuple[float, float] = (0.005, 0.05)      # torsional friction (grass pile: high)
+    floor_rolling: tuple[float, float] = (0.0001, 0.005)
+    floor_timeconst_s: tuple[float, float] = (0.006, 0.05)    # solref time constant: hard .. soft
+    floor_dampratio: tuple[float, float] = (0.6, 1.5)         # bouncing .. absorbing
+    floor_width_m: tuple[float, float] = (0.0005, 0.015)      # solimp width: how far a foot sinks
+    floor_d0: tuple[float, float] = (0.8, 0.95)               # solimp d0 (dwidth 0.95, midpoint 0.5, power 2)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.floor_probability <= 1.0:
+            raise ValueError(f"randomization.floor_probability must be in [0, 1], got {self.floor_probability}")
+        if self.floor_timeconst_s[0] < 0.004:
+            raise ValueError(f"randomization.floor_timeconst_s starts at {self.floor_timeconst_s[0]} s, below 2 physics "
+                             f"steps (0.004 s), where MuJoCo silently stiffens the contact: raise it to >= 0.004")
+        for name in ("floor_friction", "floor_torsional", "floor_rolling", "floor_timeconst_s", "floor_dampratio",
+                     "floor_width_m", "floor_d0"):
+            lo, hi = getattr(self, name)
+            if not 0.0 < lo <= hi:
+                raise ValueError(f"randomization.{name} must be a range 0 < lo <= hi, got ({lo}, {hi})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,8 +268,9 @@ def _stage_configs() -> dict[str, EnvConfig]:
     Beyond the paper, every stage (``_STEPPING``, each a flag away, docs/training.md "An
     end-to-end policy"): all three gyro rates, the gait clock in the observation, stepping allowed
     for 0.6 s after a large kick (``gait.py``), the ``swing_load`` term, feet-phase sigma 0.02;
-    in every stage, orders to step in place (half the zero commands) and, in the kicks
-    stage, large kicks of 0.1-0.3 m/s at a third of the paper's rate.
+    in every stage, orders to step in place (half the zero commands); in the kicks
+    stage, large kicks of 0.1-0.3 m/s at a third of the paper's rate; on rough ground, half the
+    episodes on a random foot-floor contact (``Randomization.floor_probability``).
     training/curriculum.py pairs each with the goal that ends it.
     """
     base = EnvConfig(**_STEPPING)
@@ -259,6 +283,8 @@ def _stage_configs() -> dict[str, EnvConfig]:
     balance = dataclasses.replace(base.reward_scales, capture_point=2.0, swing_load=5.0, feet_phase=3.0)
     walking = dataclasses.replace(base.reward_scales, swing_load=5.0, feet_phase=3.0)
     d = base.disturbances
+    # ours: half the rough-ground episodes on a random foot-floor contact (soft, sinking, slippery)
+    floors = dataclasses.replace(base.randomization, floor_probability=0.5)
     return {
         # ours: stepping in place is ordered from the first stage on, where the policy learns it on
         # flat ground without kicks (docs/training.md, "An end-to-end policy")
@@ -271,10 +297,10 @@ def _stage_configs() -> dict[str, EnvConfig]:
                                                                       kick_interval_steps=150,
                                                                       kick_speed_mps=(0.1, 0.3))),
         "terrain": dataclasses.replace(base, commands=stepping, terrain="rough", reward_scales=balance,
-                                       reward_shape=shape),
+                                       reward_shape=shape, randomization=floors),
         # ASSUMED sigma: the default 0.25 pays standing still at a walking command nearly the whole
         # tracking reward (docs/training.md, "Settings"); the balancing stages keep 0.25
-        "walk": dataclasses.replace(base, terrain="rough", reward_scales=walking,
+        "walk": dataclasses.replace(base, terrain="rough", reward_scales=walking, randomization=floors,
                                     commands=dataclasses.replace(base.commands, zero_probability=0.3,
                                                                  step_probability=0.5),
                                     reward_shape=dataclasses.replace(shape, tracking_sigma=0.1)),
@@ -299,6 +325,7 @@ def paper_stage(name: str) -> EnvConfig:
                             kick_speed_mps=base.disturbances.kick_speed_mps)
     return dataclasses.replace(
         cfg, gyro=base.gyro, gait_clock=base.gait_clock, gait=base.gait, disturbances=d,
+        randomization=dataclasses.replace(cfg.randomization, floor_probability=0.0),
         commands=dataclasses.replace(cfg.commands, step_probability=0.0),
         reward_scales=dataclasses.replace(cfg.reward_scales, swing_load=0.0, feet_phase=base.reward_scales.feet_phase),
         reward_shape=dataclasses.replace(cfg.reward_shape, feet_phase_sigma=base.reward_shape.feet_phase_sigma))

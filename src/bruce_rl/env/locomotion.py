@@ -102,6 +102,9 @@ class EnvState:
     # [4] wxyz: the Madgwick filter's orientation of the IMU = this x the true one (a world-frame
     # rotation; about the vertical alone while the filter's gravity is exact): ``imu_estimate``
     attitude_error: jax.Array
+    # [] the large kicks' speed relative to the stage's (1 = as configured): a push curriculum
+    # sets it between training iterations; a new episode keeps it
+    kick_scale: jax.Array
 
 
 class LocomotionEnv:
@@ -247,9 +250,23 @@ class LocomotionEnv:
             height = jnp.minimum(jax.random.uniform(k[9], minval=r.terrain_height_m[0], maxval=r.terrain_height_m[1]), top)
             shift = jax.random.uniform(k[10], (2,), minval=-r.terrain_shift_m, maxval=r.terrain_shift_m)
             terrain = jnp.concatenate([shift, (height - top)[None]])
+        # its own stream (fold_in), so the draws above stay those of the paper's randomisation
+        floor = self._random_floor(jax.random.fold_in(key, 11)) if r.floor_probability > 0 else self._model_floor()
         return Randomized(mass, kp, com, feet, delay, tilt, solref,
                           self.solimp_table[row], jnp.asarray(self.backlash_grid, jnp.float32)[row], tc, terrain,
-                          imu_offset, *self._model_floor())
+                          imu_offset, *floor)
+
+    def _random_floor(self, key):
+        """A foot-floor contact drawn from ``Randomization.floor_*`` in a share ``floor_probability``
+        of the episodes (the model's floor in the others)."""
+        r = self.cfg.randomization
+        k = jax.random.split(key, 8)
+        u = _uniform(k[:7])
+        friction = jnp.stack([u(*r.floor_friction), u(*r.floor_torsional), u(*r.floor_rolling)])
+        solref = jnp.stack([u(*r.floor_timeconst_s), u(*r.floor_dampratio)])
+        solimp = jnp.stack([u(*r.floor_d0), jnp.asarray(0.95), u(*r.floor_width_m), jnp.asarray(0.5), jnp.asarray(2.0)])
+        custom = jax.random.uniform(k[7]) < r.floor_probability
+        return friction, solref, solimp, custom
 
     def _model_floor(self):
         """The model's own floor contact parameters (not applied: ``floor_custom`` false)."""
@@ -435,7 +452,7 @@ class LocomotionEnv:
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, timer, step_order,
                         jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
-                        attitude_error)
+                        attitude_error, jnp.ones(()))
 
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):
@@ -484,7 +501,7 @@ class LocomotionEnv:
         step_count = state.step + 1
         act = self._act(state, action)
         physics = self.engine.step(state.physics, act.target, self._fields(state.randomized))
-        physics, kicked = self._kick(physics, step_count, k_kick, k_small)
+        physics, kicked = self._kick(physics, step_count, k_kick, k_small, state.kick_scale)
         push_timer = gait.push_timer(state.push_timer, kicked, cfg.gait, cfg.control_dt_s, jnp)
         sd = physics.sensordata
         seen = self._observe(state, sd, action, k_obs, k_delay)
@@ -511,7 +528,7 @@ class LocomotionEnv:
                                         step_order), seen.history,
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
                        push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
-                       key, reward, end.done, end.truncated, metrics, seen.attitude_error)
+                       key, reward, end.done, end.truncated, metrics, seen.attitude_error, state.kick_scale)
         return self._reset_done(new, k_reset)
 
     def _act(self, state: EnvState, action) -> "_Act":
@@ -523,15 +540,16 @@ class LocomotionEnv:
         target = filters.deadband(state.last_target, target, self.cfg.filters.action_deadband_rad)
         return _Act(buffer, filt, target, stride)
 
-    def _kick(self, physics: PhysicsState, step, k_big, k_small):
+    def _kick(self, physics: PhysicsState, step, k_big, k_small, scale):
         """The stage's kicks that follow control step ``step`` (``kicks.py``), each kind from its
-        key; and whether a large one came."""
+        key, the large ones ``scale`` times their drawn speed; and whether a large one came."""
         dv, big = jnp.zeros(2), jnp.zeros((), bool)
         for i, (kick, k) in enumerate(zip(kicks.kinds(self.cfg.disturbances), (k_big, k_small))):
             if kick.enabled:
-                dv = dv + jnp.where(kicks.due(kick, step), kicks.velocity(kick, _uniform(jax.random.split(k)), jnp), 0.0)
+                v = kicks.velocity(kick, _uniform(jax.random.split(k)), jnp)
+                dv = dv + jnp.where(kicks.due(kick, step), v * scale if i == 0 else v, 0.0)
                 if i == 0:
-                    big = kicks.due(kick, step)
+                    big = kicks.due(kick, step) & (scale > 0)
         qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame
         return dataclasses.replace(physics, qvel=qvel), big
 
@@ -591,7 +609,7 @@ class LocomotionEnv:
         """Environments that ended, fell or diverged start a new episode (new randomisation). The
         step's reward, flags and metrics describe the episode that just ended."""
         fresh = dataclasses.replace(self.reset(key), reward=new.reward, done=new.done, truncated=new.truncated,
-                                    metrics=new.metrics)
+                                    metrics=new.metrics, kick_scale=new.kick_scale)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(new.done, a, b), fresh, new)
 
     @property

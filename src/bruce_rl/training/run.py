@@ -295,16 +295,41 @@ class _StageLoop:
         self.wall0, self.t_stage = wall0, time.time()
         self.logger = Logger(run_dir, stage)
         self.window = deque(maxlen=self.goal.window)
-        for r in self.logger.rows[-self.goal.window:]:
-            self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"]})
+        rows = self.logger.rows
+        # the push curriculum's scale: where the logged iterations left it (a resumed stage)
+        self.kick_scale = float(rows[-1].get("kick_scale", self.goal.kick_scale_start)) if rows \
+            else self.goal.kick_scale_start
+        for r in rows[-self.goal.window:]:
+            if float(r.get("kick_scale", self.kick_scale)) == self.kick_scale:
+                self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"]})
         key = jax.random.PRNGKey(cfg.ppo.seed + int(ts.env_steps))
         self.rts = learner.replicate(ts)
         self.env_state = learner.reset_envs(key)
+        self._apply_kick_scale()
         self.steps = int(ts.env_steps)
         self.wall_s = wall0   # the stage's wall time at the last iteration
 
     def current_wall_s(self) -> float:
         return self.wall0 + time.time() - self.t_stage
+
+    def _apply_kick_scale(self) -> None:
+        ps = self.env_state.pipeline_state
+        scale = np.full(np.shape(ps.kick_scale), self.kick_scale, np.float32)
+        self.env_state = self.env_state.replace(pipeline_state=dataclasses.replace(ps, kick_scale=scale))
+
+    def _grow_kicks(self, surv: float) -> None:
+        """The push curriculum (``StageGoal.kick_scale_*``): a full window of iterations at the
+        current scale with the survival asked for raises the large kicks' speed by one step."""
+        goal = self.goal
+        if self.kick_scale >= 1.0 or len(self.window) < self.window.maxlen or surv < goal.kick_scale_survival:
+            return
+        self.kick_scale = min(1.0, round(self.kick_scale + goal.kick_scale_step, 6))
+        self.window.clear()
+        self._apply_kick_scale()
+        from tqdm import tqdm
+
+        tqdm.write(f"[{self.stage}] survival {surv:.2f} >= {goal.kick_scale_survival}: large kicks at "
+                   f"{self.kick_scale:.0%} of their speed from {self.steps:,} steps")
 
     def save(self) -> None:
         cfg = self.cfg
@@ -327,6 +352,7 @@ class _StageLoop:
                 bar.set_postfix(survival=f"{surv:.2f}", reward=f"{stats['reward_per_step']:.3f}",
                                 sps=f"{row['steps_per_s']:.0f}", refresh=False)
                 reason = self.advanced(stats, surv, n_ep)
+                self._grow_kicks(surv)
                 if reason is not None:
                     return reason
                 if time.time() - last_ckpt >= self.cfg.checkpoint_every_s:
@@ -352,7 +378,7 @@ class _StageLoop:
         surv, n_ep = _window_stats(self.window, self.env.cfg.episode_steps)
         self.wall_s = self.current_wall_s()
         row = {"env_steps": self.steps, "wall_s": self.wall_s, "steps_per_s": n / dt, "survival": surv,
-               "window_episodes": n_ep,
+               "window_episodes": n_ep, "kick_scale": self.kick_scale,
                "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
         self.logger.log(row, self.steps)
         return row, stats, surv, n_ep
@@ -361,12 +387,13 @@ class _StageLoop:
         """Why the stage ends after this iteration (its criterion or its step budget), or None."""
         goal, steps = self.goal, self.steps
         tracking = stats.get("reward/tracking_lin_vel", 0.0) / max(cfg_scale(self.env, "tracking_lin_vel"), 1e-9)
-        if steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
+        if self.kick_scale >= 1.0 and steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
                 (goal.tracking <= 0 or tracking >= goal.tracking):
             return (f"criterion: survival {surv:.3f} >= {goal.survival} over {n_ep:.0f} episodes' steps"
                     + (f", tracking {tracking:.2f} >= {goal.tracking}" if goal.tracking > 0 else ""))
         if steps >= goal.max_steps:
-            return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f})"
+            kicks = f", large kicks at {self.kick_scale:.0%} of their speed" if self.kick_scale < 1.0 else ""
+            return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f}{kicks})"
         return None
 
 
