@@ -118,8 +118,8 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     # the push curriculum: the stand stage (no curriculum) at full speed; kicks from 0, then 50 %
     scales = {st: [float(r["kick_scale"]) for r in curves.read_rows(run / st / "metrics.csv")] for st in ("stand", "kicks")}
     assert scales == {"stand": [1.0], "kicks": [0.0, 0.5]}
-    assert "large kicks at 50% of their speed" in result["stages"]["kicks"]["reason"]
-    assert "large kicks" not in result["stages"]["stand"]["reason"]
+    assert "kicks at 50% of their speed" in result["stages"]["kicks"]["reason"]
+    assert "kicks at" not in result["stages"]["stand"]["reason"]
     # servos holding the nominal pose stand through a 0.8 s episode without kicks
     assert result["stages"]["stand"]["eval"]["zero_action"]["survival"] == 1.0
     assert (run / "kicks" / "video.mp4").stat().st_size > 1000

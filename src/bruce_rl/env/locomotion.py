@@ -102,8 +102,8 @@ class EnvState:
     # [4] wxyz: the Madgwick filter's orientation of the IMU = this x the true one (a world-frame
     # rotation; about the vertical alone while the filter's gravity is exact): ``imu_estimate``
     attitude_error: jax.Array
-    # [] the large kicks' speed relative to the stage's (1 = as configured): a push curriculum
-    # sets it between training iterations; a new episode keeps it
+    # [] every kick's speed relative to the stage's (1 = as configured): a push curriculum sets it
+    # between training iterations; a new episode keeps it
     kick_scale: jax.Array
 
 
@@ -542,12 +542,12 @@ class LocomotionEnv:
 
     def _kick(self, physics: PhysicsState, step, k_big, k_small, scale):
         """The stage's kicks that follow control step ``step`` (``kicks.py``), each kind from its
-        key, the large ones ``scale`` times their drawn speed; and whether a large one came."""
+        key and ``scale`` times its drawn speed; and whether a large one came."""
         dv, big = jnp.zeros(2), jnp.zeros((), bool)
         for i, (kick, k) in enumerate(zip(kicks.kinds(self.cfg.disturbances), (k_big, k_small))):
             if kick.enabled:
                 v = kicks.velocity(kick, _uniform(jax.random.split(k)), jnp)
-                dv = dv + jnp.where(kicks.due(kick, step), v * scale if i == 0 else v, 0.0)
+                dv = dv + jnp.where(kicks.due(kick, step), v * scale, 0.0)
                 if i == 0:
                     big = kicks.due(kick, step) & (scale > 0)
         qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame

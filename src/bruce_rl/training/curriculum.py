@@ -38,13 +38,13 @@ class StageGoal:
     # > 0: a warm start sets the policy's action std to this (0 keeps the previous stage's, which
     # balancing has shrunk to ~0.04: too little to find a gait)
     noise_std: float = 0.0
-    # Push curriculum (ours; paper: the stage's kicks at full speed from its start = 1.0): the large
-    # kicks start at ``kick_scale_start`` x their speed and grow by ``kick_scale_step`` each time a
-    # full window at the current scale shows ``kick_scale_survival``; the criterion above counts
-    # only at full speed
+    # Push curriculum (ours; paper: the stage's kicks at full speed from its start = 1.0): the
+    # kicks, large and small, start at ``kick_scale_start`` x their speed and grow by
+    # ``kick_scale_step`` each time a full window at the current scale shows
+    # ``kick_scale_survival``; the criterion above counts only at full speed
     kick_scale_start: float = 1.0
     kick_scale_step: float = 0.1
-    kick_scale_survival: float = 0.6
+    kick_scale_survival: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.kick_scale_start <= 1.0:
@@ -71,7 +71,7 @@ CURRICULUM: dict[str, Stage] = {s.name: s for s in (
     # shifts (docs/training.md, "An end-to-end policy"), so its budget, not 0.9, usually ends it
     Stage("stand", StageGoal(max_steps=1_000_000, survival=0.9)),
     # ASSUMED budgets: stepping in place and the large kicks are learnt here (docs/training.md)
-    # ours: the large kicks grow from nothing (measured: docs/training.md, "An end-to-end policy")
+    # ours: the kicks grow from nothing (measured: docs/training.md, "An end-to-end policy")
     Stage("kicks", StageGoal(min_steps=4_000_000, max_steps=12_000_000, survival=0.95, kick_scale_start=0.0)),
     Stage("terrain", StageGoal(max_steps=8_000_000)),
     Stage("walk", StageGoal(min_steps=5_000_000, max_steps=40_000_000, survival=0.9, tracking=0.6)),

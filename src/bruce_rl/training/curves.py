@@ -40,7 +40,7 @@ def draw(rows: list[dict], stage: str, target, **savefig) -> None:
                 a.plot(steps, [r[k] for r in rows], label=k[cut:])
 
     plot(ax[0, 0], ["survival"])
-    if any(r.get("kick_scale", 1.0) < 1.0 for r in rows):      # the push curriculum's large-kick speed
+    if any(r.get("kick_scale", 1.0) < 1.0 for r in rows):      # the push curriculum's kick speed
         plot(ax[0, 0], ["kick_scale"])
         ax[0, 0].legend(fontsize=7)
     ax[0, 0].set(title="20 s survival (training episodes)", ylim=(0, 1.02))

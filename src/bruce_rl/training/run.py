@@ -319,7 +319,7 @@ class _StageLoop:
 
     def _grow_kicks(self, surv: float) -> None:
         """The push curriculum (``StageGoal.kick_scale_*``): a full window of iterations at the
-        current scale with the survival asked for raises the large kicks' speed by one step."""
+        current scale with the survival asked for raises the kicks' speed by one step."""
         goal = self.goal
         if self.kick_scale >= 1.0 or len(self.window) < self.window.maxlen or surv < goal.kick_scale_survival:
             return
@@ -328,7 +328,7 @@ class _StageLoop:
         self._apply_kick_scale()
         from tqdm import tqdm
 
-        tqdm.write(f"[{self.stage}] survival {surv:.2f} >= {goal.kick_scale_survival}: large kicks at "
+        tqdm.write(f"[{self.stage}] survival {surv:.2f} >= {goal.kick_scale_survival}: kicks at "
                    f"{self.kick_scale:.0%} of their speed from {self.steps:,} steps")
 
     def save(self) -> None:
@@ -392,7 +392,7 @@ class _StageLoop:
             return (f"criterion: survival {surv:.3f} >= {goal.survival} over {n_ep:.0f} episodes' steps"
                     + (f", tracking {tracking:.2f} >= {goal.tracking}" if goal.tracking > 0 else ""))
         if steps >= goal.max_steps:
-            kicks = f", large kicks at {self.kick_scale:.0%} of their speed" if self.kick_scale < 1.0 else ""
+            kicks = f", kicks at {self.kick_scale:.0%} of their speed" if self.kick_scale < 1.0 else ""
             return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f}{kicks})"
         return None
 
