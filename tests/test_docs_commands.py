@@ -289,7 +289,16 @@ def folders(tmp_path_factory):
     return {}, tmp_path_factory.mktemp("doc-folders")
 
 
-@pytest.mark.parametrize("doc", DOCS, ids=[p.name for p in DOCS])
+#: training.md starts from the README's folder (``folders``, per process): one xdist worker runs both
+SAME_WORKER = ("README.md", "training.md")
+
+
+def _doc_param(doc: Path):
+    marks = [pytest.mark.xdist_group("docs-readme")] if doc.name in SAME_WORKER else []
+    return pytest.param(doc, id=doc.name, marks=marks)
+
+
+@pytest.mark.parametrize("doc", [_doc_param(d) for d in DOCS])
 def test_every_command_of_the_doc_runs(doc, tmp_path, monkeypatch, capfd, folders):
     if not commands(doc):
         pytest.skip(f"{doc.name}: no command blocks")

@@ -15,6 +15,9 @@ from bruce_rl.env.locomotion import LocomotionEnv
 from bruce_rl.evaluation import surfaces
 from bruce_rl.model import build
 
+# both tests share the compiled MJX step: one xdist worker runs them
+pytestmark = pytest.mark.xdist_group("mjx-env")
+
 B, STEPS = 2, 50  # 50 control steps of 20 ms
 
 

@@ -17,6 +17,9 @@ import pytest
 
 from bruce_rl.evaluation import metrics
 
+# the module's fixtures (a trained policy's evaluation) are built once: one xdist worker
+pytestmark = pytest.mark.xdist_group("evaluation")
+
 DT = 0.02
 
 

@@ -31,6 +31,7 @@ floor when the field is lowered by max - h); the action delay and the IMU tilt a
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 from typing import NamedTuple
@@ -111,8 +112,17 @@ class LocomotionEnv:
     @classmethod
     def from_config(cls, config: EnvConfig = EnvConfig(), engine: str = "mujoco") -> "LocomotionEnv":
         """The environment of ``config`` on ``engine``, with the robot its ``model`` section and
-        ``terrain`` describe: the one way every command builds an environment."""
-        return cls(robot(config), config, engine=engine)
+        ``terrain`` describe: the one way every command builds an environment. The environment is
+        immutable, so the process keeps the last few built and hands each caller of the same
+        configuration the same one, with the functions it has already compiled (``batched``)."""
+        key = (config, engine)
+        if key in _ENVS:
+            _ENVS.move_to_end(key)
+        else:
+            _ENVS[key] = cls(robot(config), config, engine=engine)
+            while len(_ENVS) > _ENVS_KEPT:
+                _ENVS.popitem(last=False)
+        return _ENVS[key]
 
     def __init__(self, bm: BruceModel, config: EnvConfig = EnvConfig(), engine: str = "mujoco"):
         self.bm, self.cfg = bm, config
@@ -138,9 +148,10 @@ class LocomotionEnv:
         self.ctrl_lo, self.ctrl_hi = jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
         # Sensor slices by name (never by index).
         self._sens = {m.sensor(i).name: (int(m.sensor_adr[i]), int(m.sensor_dim[i])) for i in range(m.nsensor)}
-        self._act_pos = [self._sens[f"{a}_pos"] for a in ACTUATORS]
-        self._act_frc = [self._sens[f"{a}_frc"] for a in ACTUATORS]
-        self._act_vel = [self._sens[f"{a}_vel"] for a in ACTUATORS]
+        # each actuator's scalar reading, by name, as one gather (a stack of 16 slices made the
+        # step's program, and its compile, longer)
+        self._act_pos, self._act_frc, self._act_vel = (
+            np.array([self._sens[f"{a}_{kind}"][0] for a in ACTUATORS]) for kind in ("pos", "frc", "vel"))
         self.body_mass0 = jnp.asarray(m.body_mass, jnp.float32)
         self.kp0 = jnp.asarray(m.actuator_gainprm[:, 0], jnp.float32)
         self.base_id = m.body("base_link").id
@@ -221,13 +232,13 @@ class LocomotionEnv:
         return sensordata[adr:adr + dim]
 
     def _motor_positions(self, sensordata):
-        return jnp.stack([sensordata[a] for a, _ in self._act_pos])
+        return sensordata[self._act_pos]
 
     def _motor_velocities(self, sensordata):
-        return jnp.stack([sensordata[a] for a, _ in self._act_vel])
+        return sensordata[self._act_vel]
 
     def _motor_forces(self, sensordata):
-        return jnp.stack([sensordata[a] for a, _ in self._act_frc])
+        return sensordata[self._act_frc]
 
     # ------------------------------------------------------------------ randomisation
     def randomize(self, key) -> Randomized:
@@ -694,6 +705,8 @@ def robot(config: EnvConfig) -> BruceModel:
 
 
 _SOLIMP_TABLES: dict[str, np.ndarray] = {}
+_ENVS: collections.OrderedDict = collections.OrderedDict()   # (EnvConfig, engine) -> LocomotionEnv
+_ENVS_KEPT = 6
 
 
 def _solimp_table(options, params, lo: float, hi: float, n: int) -> np.ndarray:
@@ -712,11 +725,24 @@ def _solimp_table(options, params, lo: float, hi: float, n: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- quaternion helpers
+def _hamilton_tensor() -> np.ndarray:
+    """``T`` with ``(a b)_i = sum_jk T_ijk a_j b_k`` for wxyz quaternions (the Hamilton product)."""
+    t = np.zeros((4, 4, 4), np.float32)
+    for i, terms in enumerate((((0, 0, 1), (1, 1, -1), (2, 2, -1), (3, 3, -1)),
+                               ((0, 1, 1), (1, 0, 1), (2, 3, 1), (3, 2, -1)),
+                               ((0, 2, 1), (1, 3, -1), (2, 0, 1), (3, 1, 1)),
+                               ((0, 3, 1), (1, 2, 1), (2, 1, -1), (3, 0, 1)))):
+        for j, k, sign in terms:
+            t[i, j, k] = sign
+    return t
+
+
+_HAMILTON = _hamilton_tensor()
+
+
 def _quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    # one contraction: component-wise code made the step's program (and its compile) ~40 % longer
+    return jnp.einsum("ijk,j,k->i", _HAMILTON, a, b)
 
 
 def _quat_conj(q):

@@ -220,13 +220,11 @@ def _warm_started(ts, ppo_cfg, goal):
 def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> bool:
     """Train ``stage`` until its goal, its step budget or this invocation's ``budget``; export its
     policy and curves either way. True when the stage is done."""
-    from bruce_rl.training.ppo import Learner
-
     goal = cfg.goal(stage)
     stage_dir = run_dir / stage
     stage_dir.mkdir(parents=True, exist_ok=True)
     env = stage_env(cfg, stage, run_dir=run_dir)
-    learner = Learner(env, cfg.ppo)
+    learner = _learner(env, cfg.ppo)
     ts, warm_start = _starting_state(cfg, run_dir, stage, previous, learner.init(cfg.ppo.seed), goal, say)
     rec.update(status="running", warm_start=warm_start)
     progress.save()
@@ -258,6 +256,23 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     rec["eval_pending"] = True
     progress.save()
     return done
+
+
+def _learner(env, ppo_cfg):
+    """The learner of ``env`` (an instance ``LocomotionEnv.from_config`` keeps) and ``ppo_cfg``:
+    one per process and pair, so a second run of the same stage in the process (a resumed run,
+    another command) does not compile its training iteration again."""
+    from bruce_rl.training.ppo import Learner
+
+    key = (id(env), ppo_cfg)
+    if key not in _LEARNERS or _LEARNERS[key].env is not env:
+        _LEARNERS[key] = Learner(env, ppo_cfg)
+        while len(_LEARNERS) > 4:
+            _LEARNERS.pop(next(iter(_LEARNERS)))
+    return _LEARNERS[key]
+
+
+_LEARNERS: dict = {}
 
 
 def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, goal, say):
