@@ -16,7 +16,11 @@ import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
 
 from bruce_rl.files import UserError
 from bruce_rl.benchmarks import sim
@@ -62,26 +66,35 @@ def _by_name(name: str) -> Formulation:
     raise ValueError(f"unknown formulation {name!r}")
 
 
-def step_once(name: str, steps: int = 400, hold: int = 10, seed: int = 0) -> None:
-    """One simulation under the protocol: what ``--callgrind`` counts (entry point of the subprocess)."""
+# What valgrind runs: the saved model stepped through the saved targets. It imports mujoco and numpy
+# only (valgrind slows Python ~50x, so importing and building the model there cost a minute).
+_COUNTED = """
+import sys, mujoco, numpy as np
+m = mujoco.MjModel.from_binary_path(sys.argv[1])
+d = mujoco.MjData(m)
+mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+for a in np.load(sys.argv[2]):
+    d.ctrl[:] = a
+    for _ in range(int(sys.argv[3])):
+        mujoco.mj_step(m, d)
+"""
+
+
+def instructions(name: str, steps: int = 400, hold: int = 10, seed: int = 0) -> int:
+    """Instructions executed inside ``mj_step`` for ``steps`` steps of one simulation under the
+    protocol (valgrind's callgrind, counting only inside ``mj_step``)."""
+    if shutil.which("valgrind") is None:
+        raise UserError("--callgrind needs valgrind: apt-get install valgrind")
     import mujoco
 
     m = _by_name(name).model()
-    d = mujoco.MjData(m)
-    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
-    for a in sim.protocol_actions(m, steps, hold, 1, seed):
-        d.ctrl[:] = a[0]
-        for _ in range(hold):
-            mujoco.mj_step(m, d)
-
-
-def instructions(name: str, steps: int = 400) -> int:
-    """Instructions executed inside ``mj_step`` for ``steps`` steps of one simulation (valgrind)."""
-    if shutil.which("valgrind") is None:
-        raise UserError("--callgrind needs valgrind: apt-get install valgrind")
-    cmd = ["valgrind", "--tool=callgrind", "--toggle-collect=mj_step", "--callgrind-out-file=/dev/null",
-           sys.executable, "-c", f"from bruce_rl.benchmarks.formulations import step_once; step_once({name!r}, {steps})"]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        model_path, actions_path = Path(tmp) / "model.mjb", Path(tmp) / "actions.npy"
+        mujoco.mj_saveModel(m, str(model_path), None)
+        np.save(actions_path, sim.protocol_actions(m, steps, hold, 1, seed)[:, 0])
+        cmd = ["valgrind", "--tool=callgrind", "--toggle-collect=mj_step", "--callgrind-out-file=/dev/null",
+               sys.executable, "-c", _COUNTED, str(model_path), str(actions_path), str(hold)]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
     match = re.search(r"Collected\s*:\s*(\d+)", out.stderr)
     if not match:
         raise RuntimeError(f"valgrind printed no instruction count for {name}: {out.stderr[-500:]}")

@@ -111,17 +111,15 @@ def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str]
     from bruce_rl.policy import load
     from bruce_rl.training.survival import survival
 
-    rows, envs = [], {}
+    rows = []
     for (v, seed), run_dir in runs.items():
         progress = json.loads((run_dir / "progress.json").read_text())["stages"]
         stage = [s for s, r in progress.items() if (run_dir / s / "policy" / "policy.json").is_file()][-1]
         trained = load(run_dir / stage / "policy")
         rec = progress[stage]
         for where, backlash in [*(("test", b) for b in TEST_BACKLASH_DEG), ("own", None)]:
-            cfg = test_config(trained.env_config, backlash, seconds)
-            if repr(cfg) not in envs:       # the same test robot for every variant: one compile of its step
-                envs[repr(cfg)] = LocomotionEnv.from_config(cfg)
-            env = envs[repr(cfg)]
+            # the same test robot for every variant: from_config keeps it, one compile of its step
+            env = LocomotionEnv.from_config(test_config(trained.env_config, backlash, seconds))
             r = survival(env, trained.act, episodes)
             ok = episodes - r["falls"]
             lo, hi = wilson(ok, episodes)
