@@ -54,9 +54,10 @@ def test_tiny_mujoco_c_run(tmp_path):
 
 
 def test_tiny_mjx_run_reports_jit_time():
-    cfg = sim.SimBenchConfig(engine="mjx", envs=2, steps=4, hold=2, variants=("serial", "all"), repeats=1)
+    # the differential (a tendon, no loop joints) compiles in MJX in a fraction of the all-closed model's time
+    cfg = sim.SimBenchConfig(engine="mjx", envs=2, steps=4, hold=2, variants=("serial", "differential"), repeats=1)
     result = sim.run(cfg, progress=lambda _: None)
-    _check_rows(result, ("serial", "all"), compiled=True)
+    _check_rows(result, ("serial", "differential"), compiled=True)
     assert "compile_change_pct" in result["rows"][1]
     assert "JIT time" in sim.markdown(result)
 
