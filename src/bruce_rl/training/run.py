@@ -264,8 +264,8 @@ def _learner(env, ppo_cfg):
     another command) does not compile its training iteration again."""
     from bruce_rl.training.ppo import Learner
 
-    key = (id(env), ppo_cfg)
-    if key not in _LEARNERS or _LEARNERS[key].env is not env:
+    key = (env, ppo_cfg)            # the environment by identity: the key keeps it alive
+    if key not in _LEARNERS:
         _LEARNERS[key] = Learner(env, ppo_cfg)
         while len(_LEARNERS) > 4:
             _LEARNERS.pop(next(iter(_LEARNERS)))
