@@ -172,12 +172,17 @@ NOT_RUN = {
     "tensorboard": NotRun(lambda a: a[0] == "tensorboard",
                           "a server that runs until stopped (and not a dependency); its log folder must hold events",
                           _check_tensorboard_logs),
-    "train on mjx": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["train"] and "mjx" in a,
+    "train on mjx": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["train"] and "mjx" in a
+                           and "--coordinator" not in a,
                            "on a 2-core CPU Brax's training step over MJX compiles for > 11 min (tests/"
                            "test_training.py skips it), and even as this test compiles (XLA optimisations off) a "
                            "smoke run takes ~100 s a stage, ~6 min for all four; its arguments and configuration "
                            "must load",
                            _check_train_parses),
+    "train across hosts": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["train"] and "--coordinator" in a,
+                                 "waits for its peer hosts; tests/test_ppo_learns.py joins two processes through "
+                                 "the same code; its arguments and configuration must load",
+                                 _check_train_parses),
     "ablation": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["ablation"],
                        "even smoke-sized it trains two runs of two stages and compiles six evaluations, ~7 min "
                        "here; tests/test_ablation.py runs the same machinery on one stage and one test robot and "

@@ -129,3 +129,105 @@ def test_ppo_learns_the_point_mass_and_fails_with_the_gradient_reversed(monkeypa
     assert after > zero + 0.8 * (best - zero), (before, after, zero, best)
     _, reversed_ = _train(True, monkeypatch)
     assert reversed_ < before, (before, reversed_)         # ascending the loss makes the policy worse
+
+
+_TWO_DEVICES = r"""
+import dataclasses, json, sys
+import jax, numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_ppo_learns import CFG, PointMass
+from bruce_rl.training import ppo
+
+assert len(jax.local_devices()) == 2, jax.local_devices()
+# Brax's loss normalises the advantages over each device's own minibatch: with that on, 2 devices
+# differ from 1 by about the update itself (measured: docs/training.md, "Devices")
+cfg = dataclasses.replace(CFG, num_minibatches=1, num_updates_per_batch=2, normalize_advantage=False)
+params = []
+for devices in (jax.local_devices()[:1], jax.local_devices()):
+    learner = ppo.Learner(PointMass(), cfg, devices=devices)
+    start = learner.init(0)
+    rts, env_state = learner.replicate(start), learner.reset_envs(jax.random.PRNGKey(1))
+    for _ in range(2):
+        rts, env_state, _ = learner.iteration(rts, env_state)
+    params.append(jax.tree_util.tree_leaves(jax.device_get(learner.unreplicate(rts).params)))
+moved = max(float(np.abs(a - b).max()) for a, b in zip(params[0], jax.tree_util.tree_leaves(start.params)))
+print(json.dumps({"diff": max(float(np.abs(a - b).max()) for a, b in zip(*params)), "moved": moved}))
+"""
+
+
+def test_two_devices_make_the_update_one_device_makes_with_the_same_total_batch():
+    """The learner over 2 (forced host) devices, 16 environments each, against 1 device with all 32:
+    the same parameters after two iterations (the action noise drawn per environment, the gradients
+    averaged over devices). Brax's loss normalises the advantages per device, so that is off here."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(Path(__file__).parent)], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["moved"] > 1e-3, out                     # the parameters did change
+    assert out["diff"] < 1e-5, out                      # float32 reduction order only
+
+
+_HOST = r"""
+import argparse, dataclasses, json, sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+from test_ppo_learns import CFG, PointMass
+from bruce_rl.training.cli import _join_hosts
+
+pid = int(sys.argv[3])
+args = argparse.Namespace(coordinator=sys.argv[2], num_processes=2, process_id=pid, minutes=None)
+run_dir = _join_hosts(args, Path("run"))
+import jax, numpy as np
+from bruce_rl.training import ppo
+
+cfg = dataclasses.replace(CFG, num_envs=16, batch_size=16, num_minibatches=1, num_updates_per_batch=2)
+learner = ppo.Learner(PointMass(), cfg)
+rts, env_state = learner.replicate(learner.init(0)), learner.reset_envs(jax.random.PRNGKey(1))
+for _ in range(2):
+    rts, env_state, stats = learner.iteration(rts, env_state)
+leaves = jax.tree_util.tree_leaves(jax.device_get(learner.unreplicate(rts).params))
+x0 = np.asarray(jax.device_get(env_state.pipeline_state.x.addressable_shards[0].data))
+print(json.dumps({"run_dir": str(run_dir), "hosts": jax.process_count(), "devices": len(jax.devices()),
+                  "params": [x.ravel()[:64].tolist() for x in leaves], "x0": x0.ravel().tolist(),
+                  "episodes": float(np.asarray(stats["episodes"])[0])}))
+"""
+
+
+def test_two_hosts_train_one_policy_over_jax_distributed():
+    """Two processes joined by ``train --coordinator`` (``jax.distributed``, gloo on CPU), 16
+    environments each: both end with the same parameters (the gradients were averaged across
+    them), each ran its own environments, and the episode count is the sum over both hosts."""
+    import json
+    import os
+    import socket
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{s.getsockname()[1]}"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    procs = [subprocess.Popen([sys.executable, "-c", _HOST, str(Path(__file__).parent), address, str(i)], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    outs = []
+    for p in procs:
+        stdout, stderr = p.communicate(timeout=300)
+        assert p.returncode == 0, stderr[-3000:]
+        outs.append(json.loads(stdout.strip().splitlines()[-1]))
+    a, b = outs
+    assert a["hosts"] == b["hosts"] == 2 and a["devices"] == 2
+    assert a["run_dir"] == "run" and b["run_dir"] == str(Path("run") / "host1")
+    assert a["params"] == b["params"]                                  # one policy, trained on both
+    assert a["x0"] != b["x0"]                                          # each host its own environments
+    # 2 iterations x 10 steps x 16 environments on each host, 10-step episodes: 32 ends per host and
+    # iteration, summed over both
+    assert a["episodes"] == b["episodes"] == 2 * 16

@@ -320,6 +320,12 @@ def test_the_robot_model_is_one_setting_away_and_recorded_with_the_environment()
     (["--run-dir", "{x}", "--init-from", "{none}/step_1.msgpack"], "--init-from"),
     (["--run-dir", "{run}", "--resume", "--engine", "mjx"], "--engine"),
     (["--run-dir", "{run}", "--resume", "--stage", "walk"], "--stage"),
+    (["--run-dir", "{x}", "--process-id", "1"], "--process-id"),                   # hosts without a coordinator
+    (["--run-dir", "{x}", "--coordinator", "127.0.0.1:1", "--process-id", "0"], "--num-processes"),
+    (["--run-dir", "{x}", "--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
+     "--process-id"),
+    (["--run-dir", "{x}", "--minutes", "1", "--coordinator", "127.0.0.1:1", "--num-processes", "2",
+      "--process-id", "0"], "--steps"),
 ])
 def test_cli_refuses_bad_runs_naming_the_flag_and_writes_nothing(tmp_path, capsys, argv, needle):
     from bruce_rl.cli.main import main

@@ -39,6 +39,9 @@ class PPOConfig:
     discounting: float = 0.99        # a 2 s horizon at 50 Hz: a fall is seen coming
     gae_lambda: float = 0.95
     clipping_epsilon: float = 0.2
+    # Brax's default: advantages normalised over each device's minibatch (per device, not across
+    # devices: 2 devices then update as 1 does only with this off)
+    normalize_advantage: bool = True
     max_grad_norm: float = 1.0
     reward_scaling: float = 1.0
     normalize_observations: bool = True

@@ -152,24 +152,31 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 
 class Learner:
-    def __init__(self, env: LocomotionEnv, cfg: PPOConfig):
+    """``devices``: the local devices to train over (default: all of them; each takes an equal
+    share of ``ppo.num_envs``). Over several hosts (``jax.distributed.initialize()`` first),
+    ``ppo.num_envs`` is each host's share and the collectives span every host's devices."""
+
+    def __init__(self, env: LocomotionEnv, cfg: PPOConfig, devices=None):
         self.cfg, self.env = cfg, env
         self.benv = BraxEnv(env)
-        self.devices = jax.local_devices()
+        self.devices = list(devices) if devices is not None else jax.local_devices()
         n = len(self.devices)
         if cfg.num_envs % n:
-            raise UserError(f"ppo.num_envs ({cfg.num_envs}) must be a multiple of the {n} local devices")
+            raise UserError(f"ppo.num_envs ({cfg.num_envs}) must be a multiple of the {n} local devices: "
+                            f"set ppo.num_envs to a multiple of {n}")
         self.network = make_networks(cfg, env.observation_size, env.privileged_size, env.action_size)
         self.make_policy = ppo_networks.make_inference_fn(self.network)
         self.optimizer = make_optimizer(cfg)
         loss_fn = functools.partial(
             ppo_losses.compute_ppo_loss, ppo_network=self.network, entropy_cost=cfg.entropy_cost,
             discounting=cfg.discounting, reward_scaling=cfg.reward_scaling, gae_lambda=cfg.gae_lambda,
-            clipping_epsilon=cfg.clipping_epsilon, normalize_advantage=True)
+            clipping_epsilon=cfg.clipping_epsilon, normalize_advantage=cfg.normalize_advantage)
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
-        self._pmapped = jax.pmap(self._iteration, axis_name=AXIS, donate_argnums=(0, 1))
-        self._reset = jax.pmap(self.benv.reset, axis_name=AXIS)
-        self._place = jax.pmap(lambda tree: tree, axis_name=AXIS)
+        # devices=None: JAX's own placement, whose axis spans every host's devices
+        pmap = functools.partial(jax.pmap, axis_name=AXIS, devices=None if devices is None else self.devices)
+        self._pmapped = pmap(self._iteration, donate_argnums=(0, 1))
+        self._reset = pmap(self.benv.reset)
+        self._place = pmap(lambda tree: tree)
 
     # ------------------------------------------------------------------ state
     def init(self, seed: int) -> TrainingState:
@@ -198,6 +205,8 @@ class Learner:
         return _strip_weak_type(self._pmapped(*_strip_weak_type((ts, env_state))))
 
     def reset_envs(self, key):
+        # each host its own environments (one host: the key itself)
+        key = jax.random.fold_in(key, jax.process_index()) if jax.process_count() > 1 else key
         keys = jax.random.split(key, self.cfg.num_envs).reshape(len(self.devices), -1, 2)
         return _strip_weak_type(self._reset(keys))
 
@@ -233,7 +242,8 @@ class Learner:
     def _iteration(self, ts: TrainingState, env_state: BraxState):
         cfg = self.cfg
         key_sgd, key_unroll, key_next = jax.random.split(ts.key, 3)
-        policy = self.make_policy((ts.normalizer_params, ts.params.policy))
+        policy = _per_env_sampling(self.make_policy((ts.normalizer_params, ts.params.policy)),
+                                   cfg.num_envs // len(self.devices))
         rollouts = cfg.batch_size * cfg.num_minibatches // cfg.num_envs
 
         def unroll(carry, _):
@@ -272,6 +282,19 @@ class Learner:
         }
         new = TrainingState(params, optimizer_state, normalizer, key_next, ts.env_steps + cfg.steps_per_iteration)
         return new, env_state, stats
+
+
+def _per_env_sampling(policy, envs_per_device: int):
+    """``policy`` with each environment's action noise drawn from the step's key folded with the
+    environment's global index (device index x its share + local index). The devices share one
+    training key, so a policy sampling from it directly would give every device the same noise
+    (environment i of each device the same exploration); and the data of an iteration is then the
+    same however the environments are spread over devices."""
+    def sample(obs, key):
+        first = jax.lax.axis_index(AXIS) * envs_per_device
+        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(first + jnp.arange(envs_per_device))
+        return jax.vmap(policy)(obs, keys)
+    return sample
 
 
 def _strip_weak_type(tree):
