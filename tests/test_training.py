@@ -145,18 +145,62 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     assert page.count('alt="stand training curves"') == 1 and page.count('alt="kicks training curves"') == 1
 
 
-@pytest.mark.skipif(os.environ.get("BRUCE_RL_MJX_TRAINING_TEST") != "1",
-                    reason="Brax's training step over MJX did not finish compiling within 11 minutes on a 2-core CPU; "
-                           "set BRUCE_RL_MJX_TRAINING_TEST=1 to run it (the MJX engine itself is tested in "
-                           "tests/test_env_parity.py and tests/test_mjx_parity.py)")
-def test_short_run_on_mjx_writes_a_valid_checkpoint(tmp_path):
-    cfg = tiny("engine=mjx", f"stand.max_steps={ITER}", "stand.min_steps=0", "eval_episodes=0",
-               "ppo.num_envs=4", "ppo.batch_size=4", "ppo.unroll_length=5")
-    result = train(cfg, tmp_path / "run", say=lambda _m: None)
-    assert result["stages"]["stand"]["status"] == "done"
-    state, meta = checkpoint.load(checkpoint.latest(tmp_path / "run" / "stand" / "checkpoints"), _template(cfg))
-    assert meta["engine"] == "mjx" and int(state.env_steps) == 4 * 2 * 5
+_MJX_TRAINING = r"""
+import json, sys
+from pathlib import Path
+import jax, numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_training import ITER, _leaves, tiny
+from bruce_rl.training import checkpoint
+from bruce_rl.training.run import _learner, stage_env, train
+
+cfg = tiny('stages=["stand"]', "engine=mjx", f"stand.max_steps={2 * ITER}", "stand.min_steps=0", "eval_episodes=0")
+result = train(cfg, Path(sys.argv[2]), say=lambda _m: None)
+out = {"status": result["stages"]["stand"]["status"]}
+for engine in ("mjx", "mujoco"):
+    # the learner train used (its cached instance: no second compile), from the seed's state
+    learner = _learner(stage_env(cfg, "stand", engine), cfg.ppo)
+    start = learner.init(cfg.ppo.seed)
+    rts, _, stats = learner.iteration(learner.replicate(start), learner.reset_envs(jax.random.PRNGKey(0)))
+    after = jax.device_get(learner.unreplicate(rts).params)
+    out[engine] = {"delta": np.concatenate([(np.asarray(a) - np.asarray(b)).ravel()
+                                            for a, b in zip(_leaves(after), _leaves(start.params))]).tolist(),
+                   "reward_per_step": float(np.asarray(stats["reward_per_step"])[0])}
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.xdist_group("mjx-env")
+def test_mjx_trains_two_iterations_and_its_first_update_is_mujoco_cs(tmp_path):
+    """Training over MJX: two iterations of a tiny run write a valid checkpoint; and its first
+    update, from the same seeds, is MuJoCo C's within what float32 and MJX's solver leave: the
+    same direction (cosine >= 0.99), norms within 15 %, reward per step within 2 % (measured:
+    0.998, 5.7 % and 0.5 %). In its own process with XLA's backend optimisation off: MJX's
+    training iteration then compiles in about half the time (docs/benchmarks.md, "Compile time")
+    and two tiny iterations do not mind slower code."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"}
+    run = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-c", _MJX_TRAINING, str(Path(__file__).parent), str(run)], env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["status"] == "done"
+    cfg = tiny('stages=["stand"]', "engine=mjx")
+    state, meta = checkpoint.load(checkpoint.latest(run / "stand" / "checkpoints"), _template(cfg))
+    assert meta["engine"] == "mjx" and int(state.env_steps) == 2 * ITER
     assert all(np.all(np.isfinite(x)) for x in _leaves(state.params))
+
+    mjx, c = np.array(out["mjx"]["delta"]), np.array(out["mujoco"]["delta"])
+    assert np.linalg.norm(c) > 1e-3                                   # it did learn something
+    assert float(mjx @ c) / (np.linalg.norm(mjx) * np.linalg.norm(c)) >= 0.99
+    assert np.linalg.norm(mjx - c) <= 0.15 * np.linalg.norm(c)
+    assert out["mjx"]["reward_per_step"] == pytest.approx(out["mujoco"]["reward_per_step"], rel=0.02)
 
 
 def _template(cfg):
