@@ -72,12 +72,17 @@ class SimBenchConfig:
 
 
 # ---------------------------------------------------------------------- models and actions
+def variant_mechanisms(variant: str) -> str:
+    """The model's ``mechanisms`` option of a variant: serial is the model with none closed."""
+    return "none" if variant == "serial" else variant
+
+
 def variant_model(variant: str, four_bar: str = "loop", params=None, five_bar: str = "loop") -> mujoco.MjModel:
     from bruce_rl.model import BuildOptions, build
     from bruce_rl.model.params import OG_BRUCE
 
-    mechanisms = "none" if variant == "serial" else variant
-    return build(BuildOptions(mechanisms=mechanisms, four_bar=four_bar, five_bar=five_bar), params or OG_BRUCE).model
+    return build(BuildOptions(mechanisms=variant_mechanisms(variant), four_bar=four_bar, five_bar=five_bar),
+                 params or OG_BRUCE).model
 
 
 def _keyframe(model: mujoco.MjModel) -> int:

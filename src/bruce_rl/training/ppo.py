@@ -197,6 +197,19 @@ class Learner:
         # as Brax does around each call: weak types in or out would make the next call recompile
         return _strip_weak_type(self._pmapped(*_strip_weak_type((ts, env_state))))
 
+    @property
+    def pmapped_iteration(self):
+        """The pmapped training step ``iteration`` calls (to stage it: ``.lower(*abstract_iteration_inputs())``)."""
+        return self._pmapped
+
+    def abstract_iteration_inputs(self) -> tuple:
+        """``(state, env_state)`` as ``jax.ShapeDtypeStruct`` trees with the device axis, for staging
+        the iteration (``jax.stages``) without running or compiling anything."""
+        n = len(self.devices)
+        ts = jax.eval_shape(lambda: _strip_weak_type(self.init(0)))
+        env_state = jax.eval_shape(self.reset_envs, jax.random.PRNGKey(0))
+        return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((n, *x.shape), x.dtype), ts), env_state
+
     def reset_envs(self, key):
         keys = jax.random.split(key, self.cfg.num_envs).reshape(len(self.devices), -1, 2)
         return _strip_weak_type(self._reset(keys))
