@@ -85,6 +85,13 @@ def shrink(args: argparse.Namespace) -> argparse.Namespace:
         a.seconds = min(a.seconds, SECONDS)
     elif (group, command) == ("bench", "sim"):
         a.envs, a.steps, a.repeats = _cap(a.envs, 2), min(a.steps, 10), 1
+    elif (group, command) == ("bench", "compile"):
+        a.envs, a.variants = _cap(a.envs, 2), a.variants.split(",")[0]
+    elif (group, command) == ("bench", "gpu-check"):
+        # one variant, one tiny PPO iteration of the first stage (each stage compiles its own)
+        a.envs, a.steps, a.repeats, a.variants = min(a.envs, 2), min(a.steps, 10), 1, a.variants.split(",")[0]
+        a.train_envs, a.stage = 8, STAGES[0]
+        a.set = [*(a.set or []), *TRAIN_SETTINGS]
     elif (group, command) == ("bench", "formulations"):
         # callgrind runs one valgrind'ed Python per formulation (~25 s each): the baseline alone
         a.envs, a.steps, a.repeats, a.only = min(a.envs, 2), min(a.steps, 10), 1, a.only or "serial"

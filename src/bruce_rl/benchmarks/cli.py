@@ -1,4 +1,4 @@
-"""``bruce-rl bench sim|formulations|env|balance``: commands that print numbers (``add_cli`` registers
+"""``bruce-rl bench sim|compile|formulations|env|balance|gpu-check``: commands that print numbers (``add_cli`` registers
 the group on ``bruce-rl``'s parser and returns its subparsers, for other layers' benchmarks)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import json
 
 from bruce_rl.engines import ENGINES
 from bruce_rl.env.config import STAGES
-from bruce_rl.files import atomic_write, refuse_flags
+from bruce_rl.files import UserError, atomic_write, refuse_flags
 from bruce_rl.model.builder import FIVE_BAR_REPRESENTATIONS, FOUR_BAR_REPRESENTATIONS
 
 
@@ -40,6 +40,45 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     for path in (args.json, args.markdown):
         if path:
             print(f"wrote {path}")
+    return 0
+
+
+def cmd_bench_compile(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import compile as compile_bench
+    from bruce_rl.benchmarks import sim
+
+    config = compile_bench.CompileBenchConfig(engine=args.engine, envs=args.envs,
+                                              variants=sim.parse_variants(args.variants),
+                                              programs=sim.parse_variants(args.only),
+                                              unroll_length=args.unroll_length)
+    result = compile_bench.run(config, progress=_progress)
+    table = compile_bench.markdown(result)
+    print()
+    print(table)
+    _write_json(args.json, result)
+    if args.markdown:
+        atomic_write(args.markdown, table + "\n")
+        print(f"wrote {args.markdown}")
+    return 0
+
+
+def cmd_bench_gpu_check(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import gpu_check, sim
+
+    stages = None
+    if args.stage not in (None, "all"):
+        stages = tuple(s.strip() for s in args.stage.split(","))
+        bad = [s for s in stages if s not in STAGES]
+        if bad:
+            raise UserError(f"--stage {args.stage}: unknown stage(s) {bad}; choose from {', '.join(STAGES)} or all")
+    config = gpu_check.GpuCheckConfig(envs=args.envs, steps=args.steps, repeats=args.repeats,
+                                      variants=sim.parse_variants(args.variants),
+                                      engines=sim.parse_variants(args.engines), train_minutes=args.train_minutes,
+                                      train_envs=args.train_envs, stages=stages, settings=tuple(args.set or ()))
+    result = gpu_check.run(config, args.out, progress=_progress)
+    print()
+    print(gpu_check.markdown(result))
+    print(f"wrote {args.out}/gpu_check.json, gpu_check.md, sim_*.json/md and the run folder {args.out}/train")
     return 0
 
 
@@ -99,6 +138,23 @@ def _add_sim(sub) -> None:
     p.set_defaults(func=cmd_bench_sim)
 
 
+def _add_compile(sub) -> None:
+    from bruce_rl.benchmarks.compile import PROGRAMS
+    from bruce_rl.benchmarks.sim import PAPER_VARIANTS
+
+    p = sub.add_parser("compile", help="lowering and compile time, and program size, of the environment step, a "
+                                       "rollout and a training iteration, per model variant")
+    p.add_argument("--engine", default="mujoco", choices=list(ENGINES))
+    p.add_argument("--envs", type=int, default=None,
+                   help="environments (default: 8192 on a GPU; 256 MuJoCo C / 64 MJX or Warp on a CPU)")
+    p.add_argument("--variants", default=",".join(PAPER_VARIANTS))
+    p.add_argument("--only", default=",".join(PROGRAMS), help=f"comma list of programs: {', '.join(PROGRAMS)}")
+    p.add_argument("--unroll-length", type=int, default=20, help="control steps of the rollout (ppo.unroll_length)")
+    p.add_argument("--json", help="write the results (with the machine description) to this JSON file")
+    p.add_argument("--markdown", help="write the table to this markdown file")
+    p.set_defaults(func=cmd_bench_compile)
+
+
 def _add_formulations(sub) -> None:
     p = sub.add_parser("formulations", help="cost of each closed-chain formulation on MuJoCo C")
     p.add_argument("--envs", type=int, default=256)
@@ -142,13 +198,35 @@ def _add_balance(sub) -> None:
     p.set_defaults(func=cmd_bench_balance)
 
 
+def _add_gpu_check(sub) -> None:
+    from bruce_rl.benchmarks.gpu_check import CHECK_ENGINES, REDUCED
+    from bruce_rl.benchmarks.sim import PAPER_VARIANTS
+
+    p = sub.add_parser("gpu-check", help="on a GPU, in < 10 min: bench sim on MJX and Warp at the paper's size, then "
+                                         f"minutes of MJX training with its steps/s (on a CPU reduced: {REDUCED})")
+    p.add_argument("--out", required=True, help="folder for the JSON, markdown and the training run (a new one)")
+    p.add_argument("--envs", type=int, default=8192, help="bench sim's parallel simulations (paper: 8192)")
+    p.add_argument("--steps", type=int, default=400, help="bench sim's physics steps (paper: 400)")
+    p.add_argument("--repeats", type=int, default=2, help="bench sim's timed rounds")
+    p.add_argument("--variants", default=",".join(PAPER_VARIANTS))
+    p.add_argument("--engines", default=",".join(CHECK_ENGINES), help="bench sim's engines")
+    p.add_argument("--train-minutes", type=float, default=5.0, help="wall time of the MJX training, compile included")
+    p.add_argument("--train-envs", type=int, default=8192, help="ppo.num_envs of the training")
+    p.add_argument("--stage", default=None, help=f"stages to train: {', '.join(STAGES)}, a comma list, or all "
+                                                 "(the default; the minutes end the run)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting, as for train --set")
+    p.set_defaults(func=cmd_bench_gpu_check)
+
+
 def add_cli(subparsers):
-    """``bruce-rl bench`` and its sim, formulations, env and balance commands; returns the group's
+    """``bruce-rl bench`` and its sim, compile, formulations, env, balance and gpu-check commands; returns the group's
     subparsers (the deployment adds ``bench inference``)."""
     bench = subparsers.add_parser("bench", help="benchmarks: commands that print numbers")
     sub = bench.add_subparsers(dest="command", required=True)
     _add_sim(sub)
+    _add_compile(sub)
     _add_formulations(sub)
     _add_env(sub)
     _add_balance(sub)
+    _add_gpu_check(sub)
     return sub
