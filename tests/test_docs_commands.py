@@ -384,3 +384,9 @@ def test_smoke_mode_shrinks_only_when_asked(monkeypatch):
     assert len(suite.pushes) == len(PUSHES) and max(p.duration_s for p in suite.pushes) == 1.0
     args = smoke.shrink(parse(["bench", "formulations", "--callgrind"]))
     assert (args.envs, args.steps, args.repeats, args.only, args.callgrind) == (2, 10, 1, "serial", True)
+    args = smoke.shrink(parse(["bench", "compile", "--engine", "mjx"]))
+    assert (args.envs, args.variants, args.only) == (2, "serial", "step,iteration")
+    args = smoke.shrink(parse(["bench", "gpu-check", "--out", "g", "--set", "ppo.learning_rate=1e-4"]))
+    assert (args.envs, args.steps, args.repeats, args.variants, args.train_envs, args.stage) == (2, 10, 1, "serial", 8,
+                                                                                                   "stand")
+    assert args.set[0] == "ppo.learning_rate=1e-4" and "ppo.num_envs=8" in args.set[1:]

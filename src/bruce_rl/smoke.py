@@ -86,7 +86,10 @@ def shrink(args: argparse.Namespace) -> argparse.Namespace:
     elif (group, command) == ("bench", "sim"):
         a.envs, a.steps, a.repeats = _cap(a.envs, 2), min(a.steps, 10), 1
     elif (group, command) == ("bench", "compile"):
-        a.envs, a.variants = _cap(a.envs, 2), a.variants.split(",")[0]
+        # one variant; the rollout is a scan of the step (the docs test's costliest compile, 174 s
+        # of its 438 s with the three programs and the CPU shared)
+        a.envs, a.variants, a.only = (_cap(a.envs, 2), a.variants.split(",")[0],
+                                     ",".join([p for p in a.only.split(",") if p != "rollout"] or ["rollout"]))
     elif (group, command) == ("bench", "gpu-check"):
         # one variant, one tiny PPO iteration of the first stage (each stage compiles its own)
         a.envs, a.steps, a.repeats, a.variants = min(a.envs, 2), min(a.steps, 10), 1, a.variants.split(",")[0]
