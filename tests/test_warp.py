@@ -50,3 +50,11 @@ def test_warp_steps_like_mujoco_c():
     np.testing.assert_allclose(np.asarray(warp.qpos), np.asarray(ref.qpos), atol=5e-3)
     moved = float(np.abs(np.asarray(ref.qpos[-1]) - np.asarray(q0)).max())
     assert moved > 1e-3       # the robot was driven: the comparison is not of two robots lying still
+
+
+def test_bench_sim_runs_on_warp():
+    from bruce_rl.benchmarks import sim
+
+    cfg = sim.SimBenchConfig(engine="warp", envs=2, steps=10, hold=5, variants=("serial",), repeats=1)
+    (row,) = sim.run(cfg, progress=lambda _: None)["rows"]
+    assert row["unstable"] == 0 and row["compile_s"] > 0 and row["us_per_step"]["median"] > 0

@@ -149,29 +149,43 @@ def prepare_mujoco(model: mujoco.MjModel, actions: np.ndarray, hold: int, nthrea
 
 
 def prepare_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, impl: str = "jax") -> Prepared:
-    """MJX (``impl="jax"``) or MuJoCo Warp (``impl="warp"``): one jitted scan of a vmapped step."""
+    """MJX (``impl="jax"``): one jitted scan of a vmapped ``mjx.step``. MuJoCo Warp
+    (``impl="warp"``): the same scan of the Warp engine's vmapped step (``hold`` substeps a call),
+    whose data is made inside the vmap and sized for the batch there: one world's data broadcast
+    to the batch, as for MJX, fails MJX's Warp wrapper ("Leaf node ndim (2) and expected ndim (1)
+    do not match for path ... cdof_tri_col", mujoco-mjx 3.17.0)."""
     import jax
     import jax.numpy as jnp
 
-    from bruce_rl.engines.base import warp_sizes
+    from bruce_rl.engines.base import MjxEngine
     from mujoco import mjx   # after bruce_rl.engines.base, which imports it without the warp notes
 
     envs = actions.shape[1]
     key = _keyframe(model)
-    extra = warp_sizes(model, envs) if impl == "warp" else {}   # as the Warp engine sizes its data
-    mx = mjx.put_model(model, impl=impl)
-    d0 = mjx.make_data(model, impl=impl, **extra)
-    if key >= 0:
-        d0 = d0.replace(qpos=jnp.asarray(model.key_qpos[key]), qvel=jnp.asarray(model.key_qvel[key]),
-                        ctrl=jnp.asarray(model.key_ctrl[key]))
-    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (envs, *jnp.shape(x))) if hasattr(x, "shape") else x, d0)
-    step = jax.vmap(mjx.step, in_axes=(None, 0))
+    qpos0 = model.key_qpos[key] if key >= 0 else model.qpos0
+    qvel0 = model.key_qvel[key] if key >= 0 else np.zeros(model.nv)
+    ctrl0 = model.key_ctrl[key] if key >= 0 else np.zeros(model.nu)
+    if impl == "warp":
+        engine = MjxEngine(model, hold, impl="warp")
+        qpos, qvel, ctrl = (jnp.asarray(np.broadcast_to(x, (envs, len(x))), jnp.float32) for x in (qpos0, qvel0, ctrl0))
+        batch = jax.jit(jax.vmap(engine.init))(qpos, qvel, ctrl)
+        step = jax.vmap(engine.step)
 
-    def rollout(d, acts):
+        def chunk(s, a):
+            return step(s, a), None
+    else:
+        mx = mjx.put_model(model, impl=impl)
+        d0 = mjx.make_data(model, impl=impl).replace(qpos=jnp.asarray(qpos0), qvel=jnp.asarray(qvel0),
+                                                     ctrl=jnp.asarray(ctrl0))
+        batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (envs, *jnp.shape(x))) if hasattr(x, "shape")
+                                       else x, d0)
+        mjx_step = jax.vmap(mjx.step, in_axes=(None, 0))
+
         def chunk(d, a):
             d = d.replace(ctrl=a)
-            d = jax.lax.fori_loop(0, hold, lambda _, dd: step(mx, dd), d)
-            return d, None
+            return jax.lax.fori_loop(0, hold, lambda _, dd: mjx_step(mx, dd), d), None
+
+    def rollout(d, acts):
         d, _ = jax.lax.scan(chunk, d, acts)
         return d.qpos
 
