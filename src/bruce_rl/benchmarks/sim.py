@@ -192,6 +192,11 @@ def prepare_mjx(model: mujoco.MjModel, actions: np.ndarray, hold: int, impl: str
     acts = jnp.asarray(actions, dtype=jnp.float32)
     start = time.perf_counter()
     compiled = jax.jit(rollout).lower(batch, acts).compile()
+    if impl == "warp":
+        # Warp compiles (or loads from its cache) and loads its kernels at their first launch, not
+        # in XLA's compile: one untimed run counts it as JIT time (measured on this CPU: the first
+        # round 156 ms/step, the next 7 ms/step without it)
+        jax.block_until_ready(compiled(batch, acts))
     compile_s = time.perf_counter() - start
 
     def run() -> tuple[float, int]:
