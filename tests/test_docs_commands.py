@@ -183,6 +183,11 @@ NOT_RUN = {
                                  "waits for its peer hosts; tests/test_ppo_learns.py joins two processes through "
                                  "the same code; its arguments and configuration must load",
                                  _check_train_parses),
+    "gpu check": NotRun(lambda a: _is_bruce_rl(a) and a[1:3] == ["bench", "gpu-check"],
+                        "even smoke-sized it compiles MJX's step for bench sim and MJX's training iteration, "
+                        "263-418 s here; its parts run in tests/test_training.py (MJX training), "
+                        "tests/test_bench_sim.py and tests/test_bench_compile.py; its arguments must parse",
+                        lambda a, _cwd: build_parser().parse_args(a[1:])),
     "ablation": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["ablation"],
                        "even smoke-sized it trains two runs of two stages and compiles six evaluations, ~7 min "
                        "here; tests/test_ablation.py runs the same machinery on one stage and one test robot and "
@@ -390,8 +395,4 @@ def test_smoke_mode_shrinks_only_when_asked(monkeypatch):
     args = smoke.shrink(parse(["bench", "formulations", "--callgrind"]))
     assert (args.envs, args.steps, args.repeats, args.only, args.callgrind) == (2, 10, 1, "serial", True)
     args = smoke.shrink(parse(["bench", "compile", "--engine", "mjx"]))
-    assert (args.envs, args.variants, args.only) == (2, "serial", "step,iteration")
-    args = smoke.shrink(parse(["bench", "gpu-check", "--out", "g", "--set", "ppo.learning_rate=1e-4"]))
-    assert (args.envs, args.steps, args.repeats, args.variants, args.train_envs, args.stage) == (2, 10, 1, "serial", 8,
-                                                                                                   "stand")
-    assert args.set[0] == "ppo.learning_rate=1e-4" and "ppo.num_envs=8" in args.set[1:]
+    assert (args.envs, args.variants, args.only) == (2, "serial", "step")

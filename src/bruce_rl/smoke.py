@@ -86,15 +86,9 @@ def shrink(args: argparse.Namespace) -> argparse.Namespace:
     elif (group, command) == ("bench", "sim"):
         a.envs, a.steps, a.repeats = _cap(a.envs, 2), min(a.steps, 10), 1
     elif (group, command) == ("bench", "compile"):
-        # one variant; the rollout is a scan of the step (the docs test's costliest compile, 174 s
-        # of its 438 s with the three programs and the CPU shared)
-        a.envs, a.variants, a.only = (_cap(a.envs, 2), a.variants.split(",")[0],
-                                     ",".join([p for p in a.only.split(",") if p != "rollout"] or ["rollout"]))
-    elif (group, command) == ("bench", "gpu-check"):
-        # one variant, one tiny PPO iteration of the first stage (each stage compiles its own)
-        a.envs, a.steps, a.repeats, a.variants = min(a.envs, 2), min(a.steps, 10), 1, a.variants.split(",")[0]
-        a.train_envs, a.stage = 8, STAGES[0]
-        a.set = [*(a.set or []), *TRAIN_SETTINGS]
+        # one variant, the step only: the rollout and the iteration hold the same step and cost
+        # 2-3 x its compile (docs/benchmarks.md, "Compile time")
+        a.envs, a.variants, a.only = _cap(a.envs, 2), a.variants.split(",")[0], "step"
     elif (group, command) == ("bench", "formulations"):
         # callgrind runs one valgrind'ed Python per formulation (~25 s each): the baseline alone
         a.envs, a.steps, a.repeats, a.only = min(a.envs, 2), min(a.steps, 10), 1, a.only or "serial"
