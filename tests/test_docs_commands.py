@@ -174,10 +174,9 @@ NOT_RUN = {
                           _check_tensorboard_logs),
     "train on mjx": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["train"] and "mjx" in a
                            and "--coordinator" not in a,
-                           "on a 2-core CPU Brax's training step over MJX compiles for > 11 min (tests/"
-                           "test_training.py skips it), and even as this test compiles (XLA optimisations off) a "
-                           "smoke run takes ~100 s a stage, ~6 min for all four; its arguments and configuration "
-                           "must load",
+                           "each stage compiles its own MJX training iteration, 2-7 min on this CPU, ~20 min for "
+                           "all four; tests/test_training.py trains two MJX iterations and checks them against "
+                           "MuJoCo C; its arguments and configuration must load",
                            _check_train_parses),
     "train across hosts": NotRun(lambda a: _is_bruce_rl(a) and a[1:2] == ["train"] and "--coordinator" in a,
                                  "waits for its peer hosts; tests/test_ppo_learns.py joins two processes through "
