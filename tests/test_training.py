@@ -76,6 +76,10 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
     # ... and what the resumed run computes
     train(cfg, run, resume=True, steps=1, say=lambda _m: None)
     resumed, _ = checkpoint.load(checkpoint.latest(ckpts), learner.init(0))
+    # the stage's clock goes on from the checkpoint's (the killed run's progress file had none)
+    rows = curves.read_rows(run / "stand" / "metrics.csv")
+    iteration_s = ITER / rows[-1]["steps_per_s"]
+    assert rows[-1]["env_steps"] == steps + ITER and rows[-1]["wall_s"] >= meta["wall_s"] + iteration_s
     assert int(resumed.env_steps) == steps + ITER
     assert _adam_count(resumed) == _adam_count(state) + 2 * 2          # the optimiser continued, not restarted
     for a, b in zip(_leaves(learner.unreplicate(expected)), _leaves(resumed)):

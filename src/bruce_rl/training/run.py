@@ -225,11 +225,13 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     stage_dir.mkdir(parents=True, exist_ok=True)
     env = stage_env(cfg, stage, run_dir=run_dir)
     learner = _learner(env, cfg.ppo)
-    ts, warm_start = _starting_state(cfg, run_dir, stage, previous, learner.init(cfg.ppo.seed), goal, say)
-    rec.update(status="running", warm_start=warm_start)
+    ts, warm_start, wall0 = _starting_state(cfg, run_dir, stage, previous, learner.init(cfg.ppo.seed), goal, say)
+    rec["status"] = "running"
+    if warm_start is not None or "warm_start" not in rec:
+        rec["warm_start"] = warm_start
     progress.save()
 
-    loop = _StageLoop(cfg, run_dir, stage, env, learner, ts, wall0=float(rec.get("wall_s", 0.0)))
+    loop = _StageLoop(cfg, run_dir, stage, env, learner, ts, wall0=wall0)
     reason = loop.run(budget)
     done = reason is not None
     if done:
@@ -277,11 +279,14 @@ _LEARNERS: dict = {}
 
 def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, goal, say):
     """The stage's first ``TrainingState`` (its own latest checkpoint, else a warm start from the
-    previous stage or ``--init-from``, else ``ts``) and what it warm-started from."""
+    previous stage or ``--init-from``, else ``ts``), what it warm-started from, and the stage's
+    wall time so far (the checkpoint's: a killed run's progress file is older). Resumed, the
+    warm start is None: the stage's record keeps what it started from."""
     own = checkpoint.latest(run_dir / stage / "checkpoints")
     if own is not None:
-        ts, _ = checkpoint.load(own, ts)
+        ts, meta = checkpoint.load(own, ts)
         say(f"[{stage}] resuming from {own.name} ({int(ts.env_steps):,} steps)")
+        return ts, None, float(meta.get("wall_s", 0.0))
     elif previous is not None:
         prev = checkpoint.latest(run_dir / previous / "checkpoints")
         if prev is None:
@@ -295,7 +300,7 @@ def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, go
         ts = _warm_started(ts, cfg.ppo, goal)
         previous = str(src)
         say(f"[{stage}] warm start from {src}: parameters, value, normaliser, optimiser state")
-    return ts, previous
+    return ts, previous, 0.0
 
 
 class _StageLoop:
