@@ -8,7 +8,7 @@ import json
 
 from bruce_rl.engines import ENGINES
 from bruce_rl.env.config import STAGES
-from bruce_rl.files import UserError, atomic_write, refuse_flags
+from bruce_rl.files import atomic_write, refuse_flags
 from bruce_rl.model.builder import FIVE_BAR_REPRESENTATIONS, FOUR_BAR_REPRESENTATIONS
 
 
@@ -64,13 +64,9 @@ def cmd_bench_compile(args: argparse.Namespace) -> int:
 
 def cmd_bench_gpu_check(args: argparse.Namespace) -> int:
     from bruce_rl.benchmarks import gpu_check, sim
+    from bruce_rl.training.config import parse_stages
 
-    stages = None
-    if args.stage not in (None, "all"):
-        stages = tuple(s.strip() for s in args.stage.split(","))
-        bad = [s for s in stages if s not in STAGES]
-        if bad:
-            raise UserError(f"--stage {args.stage}: unknown stage(s) {bad}; choose from {', '.join(STAGES)} or all")
+    stages = parse_stages(args.stage)
     config = gpu_check.GpuCheckConfig(envs=args.envs, steps=args.steps, repeats=args.repeats,
                                       variants=sim.parse_variants(args.variants),
                                       engines=sim.parse_variants(args.engines), train_minutes=args.train_minutes,

@@ -13,13 +13,12 @@ from bruce_rl.files import UserError, refuse_flags
 
 def _settings(args: argparse.Namespace) -> list[str]:
     """``--set`` with ``--stage``, ``--engine`` and ``--init-from`` appended as settings."""
+    from bruce_rl.training.config import parse_stages
+
     settings = list(args.set or [])
-    if args.stage not in (None, "all"):
-        stages = [s.strip() for s in args.stage.split(",")]
-        bad = [s for s in stages if s not in STAGES]
-        if bad:
-            raise UserError(f"--stage {args.stage}: unknown stage(s) {bad}; choose from {', '.join(STAGES)} or all")
-        settings.append("stages=" + json.dumps(stages))
+    stages = parse_stages(args.stage)
+    if stages is not None:
+        settings.append("stages=" + json.dumps(list(stages)))
     if args.engine:
         settings.append(f"engine={args.engine}")
     if args.init_from:

@@ -119,6 +119,17 @@ if [f.name for f in dataclasses.fields(TrainConfig) if f.type in ("StageGoal", S
 
 
 # ---------------------------------------------------------------------- overrides
+def parse_stages(text: str | None) -> tuple[str, ...] | None:
+    """A ``--stage`` argument: a comma list of stages, or None for ``all`` (or none given)."""
+    if text in (None, "all"):
+        return None
+    stages = tuple(s.strip() for s in text.split(","))
+    bad = [s for s in stages if s not in CURRICULUM]
+    if bad:
+        raise UserError(f"--stage {text}: unknown stage(s) {list(bad)}; choose from {', '.join(CURRICULUM)} or all")
+    return stages
+
+
 def _parse_value(text: str):
     try:
         return json.loads(text)

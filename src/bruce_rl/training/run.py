@@ -287,7 +287,7 @@ def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, go
         ts, meta = checkpoint.load(own, ts)
         say(f"[{stage}] resuming from {own.name} ({int(ts.env_steps):,} steps)")
         return ts, None, float(meta.get("wall_s", 0.0))
-    elif previous is not None:
+    if previous is not None:
         prev = checkpoint.latest(run_dir / previous / "checkpoints")
         if prev is None:
             raise UserError(f"stage {previous} has no checkpoint to warm-start {stage} from: run it first")
