@@ -178,6 +178,8 @@ def test_wbc_solution_satisfies_friction_cones_and_torque_limits(recorded, u_sca
         rs = reduced_state(m, d, idx)
         T = torque_matrix(ctl.kin, d.qpos, idx.qposadr)
         sol = qp.solve(rs, tasks, T)
+        if sol.status.startswith("fallback"):   # another state's torques (test below): nothing to check here
+            continue
         tol = 1e-4
         for s in SIDES:
             for p in POINTS:
@@ -193,8 +195,66 @@ def test_wbc_solution_satisfies_friction_cones_and_torque_limits(recorded, u_sca
         # Newton-Euler of the base: the QP's accelerations and forces obey the unactuated dynamics
         Jc = np.vstack([rs.J_point[s][p] for s in SIDES for p in POINTS])
         np.testing.assert_allclose(rs.M[:6] @ sol.qdd + rs.h[:6], Jc[:, :6].T @ sol.forces, atol=1e-3)
+    assert sum(qp.fallbacks.values()) <= len(states) // 10, qp.fallbacks
     if u_scale < 1.0:
         assert binding > 0   # the tightened limits were actually active somewhere
+
+
+def test_an_infeasible_wbc_qp_falls_back_on_the_last_torques_and_is_counted(recorded):
+    """Normal forces bounded to [0, -1] N (bounds OSQP refuses, silently solving the previous
+    problem again) and a one-iteration cap: the QP holds its last solution's torques, counts each
+    tick, and solves again once the problem is sound."""
+    m, ctl, states = recorded
+    d = mujoco.MjData(m)
+    idx = RobotIndex.from_model(m)
+    qp = WholeBodyQP(idx.n_red, idx.act_red, m.actuator_forcerange[idx.actuators, 1], WbcConfig())
+
+    def solve(k):
+        d.qpos[:], d.qvel[:] = states[k][:2]
+        mujoco.mj_forward(m, d)
+        return qp.solve(reduced_state(m, d, idx), states[k][2], torque_matrix(ctl.kin, d.qpos, idx.qposadr))
+
+    first = solve(0)
+    assert not first.status.startswith("fallback") and qp.fallbacks == {}
+    qp.cfg = dataclasses.replace(WbcConfig(), normal_force_max_n=-1.0)
+    held = [solve(k) for k in (1, 2)]
+    assert all(h.status == "fallback: invalid bounds (lower > upper)" for h in held)
+    qp.cfg = dataclasses.replace(WbcConfig(), max_iter=1)
+    held.append(solve(3))
+    assert held[-1].status == "fallback: maximum iterations reached"
+    assert qp.fallbacks == {"invalid bounds (lower > upper)": 2, "maximum iterations reached": 1}
+    for h in held:
+        np.testing.assert_array_equal(h.u, first.u)
+    qp.cfg = WbcConfig()
+    again = solve(4)
+    assert not again.status.startswith("fallback") and not np.array_equal(again.u, first.u)
+    # before any solution, the fallback is zero torque
+    fresh = WholeBodyQP(idx.n_red, idx.act_red, m.actuator_forcerange[idx.actuators, 1],
+                        dataclasses.replace(WbcConfig(), normal_force_max_n=-1.0))
+    d.qpos[:], d.qvel[:] = states[0][:2]
+    mujoco.mj_forward(m, d)
+    sol = fresh.solve(reduced_state(m, d, idx), states[0][2], torque_matrix(ctl.kin, d.qpos, idx.qposadr))
+    assert sol.status.startswith("fallback") and np.all(sol.u == 0.0)
+
+
+def test_an_infeasible_footstep_qp_keeps_the_steps_plan_or_the_nominal_steps():
+    """A negative step-length bound leaves no foothold: the planner keeps the step's last plan
+    (the same stance foot), or with none the command's nominal steps (hand-computed), counted."""
+    cfg = PlannerConfig()
+    u0, xi = np.array([0.0, -_W / 2]), np.array([0.0, -_W / 2 + _BY])
+    planner = FootstepPlanner(cfg)
+    good = planner.plan(u0, False, xi, 0.0, np.array([0.1, 0.0, 0.0]), 0.0)
+    planner.cfg = dataclasses.replace(cfg, step_length_max_m=-0.05)
+    held = planner.plan(u0, False, xi, 0.01, np.array([0.1, 0.0, 0.0]), 0.0)
+    assert held.status.startswith("fallback") and planner.fallbacks and sum(planner.fallbacks.values()) == 1
+    np.testing.assert_array_equal(held.steps, good.steps)
+    # another stance foot, no plan of its own: the nominal steps of 0.1 m/s from it
+    u1 = good.steps[0]
+    nominal = planner.plan(u1, True, u1, 0.0, np.array([0.1, 0.0, 0.0]), 0.0)
+    T, W = cfg.step_time_s, cfg.step_width_m
+    expected = u1 + np.cumsum([[0.1 * T, -W], [0.1 * T, W], [0.1 * T, -W]], axis=0)  # right, left, right
+    np.testing.assert_allclose(nominal.steps, expected, atol=1e-12)
+    assert nominal.duration == pytest.approx(T) and sum(planner.fallbacks.values()) == 2
 
 
 # ------------------------------------------------------------------ closed loop

@@ -96,7 +96,8 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     # the kicks stage's push curriculum grows at every iteration here (a window of 1, any survival)
     cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={2 * ITER}",
                "stand.min_steps=0", "kicks.min_steps=0", "eval_episodes=2", "video_seconds=0.1",
-               "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5")
+               "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5",
+               "ppo.symmetry_weight=0.5")
     logs = []
     result = train(cfg, run, say=logs.append)
     assert [result["stages"][s]["status"] for s in ("stand", "kicks")] == ["done", "done"]
@@ -115,6 +116,7 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
         rows = (d / "metrics.csv").read_text().splitlines()
         assert len(rows) == 1 + result["stages"][stage]["steps"] // ITER
         assert "reward/feet_phase" in rows[0] and "diverged_total" in rows[0] and "steps_per_s" in rows[0]
+        assert "loss/symmetry_loss" in rows[0]           # the mirror loss is on (ppo.symmetry_weight)
         assert (d / "curves.png").stat().st_size > 1000
         assert (d / "policy" / "policy.json").is_file()
         ev = result["stages"][stage]["eval"]

@@ -24,6 +24,9 @@ class RunResult:
     compute_ms_mean: float
     compute_ms_p99: float
     compute_ms_max: float
+    # ticks whose QP had no solution and fell back (planner: the last plan; wbc: the last torques)
+    planner_fallbacks: int = 0
+    wbc_fallbacks: int = 0
 
 
 def make_sim(options: BuildOptions | None = None, keyframe: str = "home") -> tuple[mujoco.MjModel, mujoco.MjData]:
@@ -82,4 +85,6 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
                      mean_forward_speed=float((com_x[m - 1] - x_walk0) / t_walk) if t_walk > 0 else 0.0,
                      peak_forward_speed=float(speeds.max()) if len(speeds) else 0.0,
                      compute_ms_mean=float(ts.mean()), compute_ms_p99=float(np.percentile(ts, 99)),
-                     compute_ms_max=float(ts.max()))
+                     compute_ms_max=float(ts.max()),
+                     planner_fallbacks=sum(ctl.fallbacks["planner"].values()),
+                     wbc_fallbacks=sum(ctl.fallbacks["wbc"].values()))

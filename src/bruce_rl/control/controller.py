@@ -151,6 +151,11 @@ class Controller:
         self.v_bias = np.zeros(2)
         return self
 
+    @property
+    def fallbacks(self) -> dict[str, dict[str, int]]:
+        """Solves that fell back (planner.py, wbc.py), by QP and OSQP status."""
+        return {"planner": dict(self.planner.fallbacks), "wbc": dict(self.wbc.fallbacks)}
+
     # ------------------------------------------------------------------ one tick
     def control(self, model: mujoco.MjModel, data: mujoco.MjData, command=(0.0, 0.0, 0.0)) -> np.ndarray:
         t0 = time.perf_counter()

@@ -16,6 +16,8 @@ The cost pulls each step towards the nominal step of the commanded velocity, eac
 the periodic gait's offset and ``tau`` towards ``e^{omega T_nom}``; box constraints bound the
 step length / width (in the heading frame of the previous step) and the duration. Headings follow
 the commanded yaw rate step by step; they are fixed before the QP so the problem stays convex.
+A QP without a solution is no crash: the step keeps its last plan (the command's nominal steps
+if it has none), counted in ``fallbacks``.
 
 Periodic gait (constant command, heading frame, ``E = e^{omega T_nom}``): a left step lands at
 ``dy = +W + vy T``, a right step at ``-W + vy T``, ``dx = vx T``; its offsets are
@@ -29,6 +31,8 @@ import dataclasses
 import numpy as np
 import osqp
 import scipy.sparse as sp
+
+from bruce_rl.control import qp
 
 GRAVITY = 9.81
 
@@ -93,6 +97,8 @@ class FootstepPlanner:
         self._tau_col = 4 * N
         self._prob: osqp.OSQP | None = None
         self._A_mask: np.ndarray | None = None
+        self._last: tuple[np.ndarray, Plan] | None = None   # (stance foothold, its last plan)
+        self.fallbacks: dict[str, int] = {}     # OSQP status -> plans that fell back
 
     def _u(self, i: int) -> slice:   # columns of u_{i+1}
         return slice(4 * i, 4 * i + 2)
@@ -125,10 +131,31 @@ class FootstepPlanner:
         A = np.vstack(rows_A)
         l, u = np.array(lo), np.array(hi)
         x, status = self._solve(P, q, A, l, u)
+        if x is None:
+            return self._fallback(u0, stance_is_left, command, yaws, t_in_step, status)
         steps = np.array([x[self._u(i)] for i in range(N)])
         offsets = np.array([x[self._b(i)] for i in range(N)])
         duration = float(np.log(max(x[self._tau_col], 1.0)) / w)
-        return Plan(steps, offsets, yaws, duration, status)
+        plan = Plan(steps, offsets, yaws, duration, status)
+        self._last = (u0, plan)
+        return plan
+
+    def _fallback(self, u0, stance_is_left, command, yaws, t_in_step, status: str) -> Plan:
+        """No solution (counted in ``fallbacks``): the last plan of this step if there is one, else
+        the command's nominal steps from the stance foot, at the nominal duration (or now)."""
+        self.fallbacks[status] = self.fallbacks.get(status, 0) + 1
+        cfg, N = self.cfg, self.cfg.horizon
+        if self._last is not None and np.allclose(self._last[0], u0, atol=1e-3):   # the same stance foot
+            return dataclasses.replace(self._last[1], status=f"fallback: {status}")
+        steps, offsets, at, left = [], [], np.asarray(u0, float), not stance_is_left
+        for i in range(N):
+            d, b = nominal_step(cfg, command, yaws[i], left)
+            at = at + d
+            steps.append(at)
+            offsets.append(b)
+            left = not left
+        duration = max(cfg.step_time_s, t_in_step + 0.002)
+        return Plan(np.array(steps), np.array(offsets), yaws, duration, f"fallback: {status}")
 
     def _step_costs_and_reach(self, u0, stance_is_left, command, heading, yaws, rows_A, lo, hi):
         """The QP's cost ``(P, q)``: nominal steps and offsets, and the step time's; the reach box of
@@ -195,12 +222,12 @@ class FootstepPlanner:
             self._A_mask = np.ones_like(A, dtype=bool)
             self._P_mask = np.triu(np.ones_like(P, dtype=bool))
             self._prob = osqp.OSQP()
-            self._prob.setup(sp.csc_matrix(np.where(self._P_mask, 1.0, 0.0)), q,
-                             sp.csc_matrix(np.ones_like(A)), l, u, verbose=False,
+            # the pattern only; the data (checked by qp.solve) comes with the update
+            free = np.full(len(l), np.inf)
+            self._prob.setup(sp.csc_matrix(np.where(self._P_mask, 1.0, 0.0)), np.zeros_like(q),
+                             sp.csc_matrix(np.ones_like(A)), -free, free, verbose=False,
                              eps_abs=1e-7, eps_rel=1e-7, polishing=True, max_iter=1000)
-        self._prob.update(Px=np.triu(P).T[self._P_mask.T], Ax=A.T[self._A_mask.T], q=q, l=l, u=u)
-        res = self._prob.solve(raise_error=False)
-        status = str(res.info.status)
-        if res.x is None or not np.all(np.isfinite(res.x)):
-            raise RuntimeError(f"footstep QP failed ({status}): the DCM is outside what 3 steps can capture")
-        return res.x, status
+        x, status = qp.solve(self._prob, np.triu(P).T[self._P_mask.T], A.T[self._A_mask.T], q, l, u)
+        if x is None:
+            self._prob = None           # no warm start from a failed solve's iterate
+        return x, status

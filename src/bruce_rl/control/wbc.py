@@ -15,6 +15,10 @@ forces, friction 0.5, normal force up to 100 N (shared/bruce-facts.md). Here:
 ``tau_out = M_a qdd + h_a - J_ca^T f`` are the output-space joint torques; ``u = T tau_out`` are
 the 16 motor torques. The torque limits are imposed on the motors, where the BEAR's current limit
 acts, not on the outputs (the differential shares two motors between roll and pitch).
+
+A solve that returns no solution (invalid or infeasible data, OSQP's iteration cap: qp.py) is no
+crash: the motors keep the last solution's torques for the tick (zero before any), the
+solver is set up afresh for the next one, and ``fallbacks`` counts it by OSQP's status.
 Task-space accelerations drop the ``Jdot qd`` terms (slow walking; the feedback absorbs them).
 """
 
@@ -26,6 +30,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from bruce_rl.control import qp
 from bruce_rl.control.robot_state import SIDES, ReducedState
 
 POINTS = ("toe", "heel")
@@ -46,6 +51,7 @@ class WbcConfig:
     w_qdd: float = 1e-4
     w_force: float = 1e-4
     eps: float = 1e-6
+    max_iter: int = 1000
 
 
 @dataclasses.dataclass
@@ -89,16 +95,27 @@ class WholeBodyQP:
                 F[4 * k + j, 3 * k + 2] = -mu
         self._F = F
         self._prob: osqp.OSQP | None = None
+        self._last: WbcSolution | None = None
+        self.fallbacks: dict[str, int] = {}     # OSQP status -> ticks that fell back
 
     def solve(self, rs: ReducedState, tasks: Tasks, T: np.ndarray) -> WbcSolution:
         nr = self.nr
         P, q = self._cost(rs, tasks)
         A, lo, hi = self._constraints(rs, tasks, T)
         x, status = self._solve(P, q, A, lo, hi)
+        if x is None:
+            self.fallbacks[status] = self.fallbacks.get(status, 0) + 1
+            last = self._last
+            if last is None:
+                zero = np.zeros(len(self.act))
+                return WbcSolution(qdd=np.zeros(nr), forces=np.zeros(self.nf), tau_out=zero, u=zero.copy(),
+                                   status=f"fallback: {status}")
+            return dataclasses.replace(last, status=f"fallback: {status}")
         qdd, f = x[:nr], x[nr:]
         Ma, ha, Jca = rs.M[self.act], rs.h[self.act], self._contact_jacobian(rs)[:, self.act]
         tau_out = Ma @ qdd + ha - Jca.T @ f
-        return WbcSolution(qdd=qdd, forces=f, tau_out=tau_out, u=T @ tau_out, status=status)
+        self._last = WbcSolution(qdd=qdd, forces=f, tau_out=tau_out, u=T @ tau_out, status=status)
+        return self._last
 
     def _cost(self, rs: ReducedState, tasks: Tasks) -> tuple[np.ndarray, np.ndarray]:
         """The QP's cost ``(P, q)``: the weighted tasks, the CoP at the stance foothold, regularisation."""
@@ -186,12 +203,12 @@ class WholeBodyQP:
             mask[6:6 + 16 + self.nf, nr:] = fr
             self._A_mask = mask
             self._prob = osqp.OSQP()
-            self._prob.setup(sp.csc_matrix(self._P_mask.astype(float)), q, sp.csc_matrix(mask.astype(float)),
-                             lo, hi, verbose=False, eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, polishing=True,
-                             max_iter=1000, adaptive_rho=True)
-        self._prob.update(Px=np.triu(P).T[self._P_mask.T], Ax=A.T[self._A_mask.T], q=q, l=lo, u=hi)
-        res = self._prob.solve(raise_error=False)
-        status = str(res.info.status)
-        if res.x is None or not np.all(np.isfinite(res.x)):
-            raise RuntimeError(f"whole-body QP failed ({status})")
-        return res.x, status
+            # the pattern only; the data (checked by qp.solve) comes with the update
+            free = np.full(len(lo), np.inf)
+            self._prob.setup(sp.csc_matrix(self._P_mask.astype(float)), np.zeros_like(q),
+                             sp.csc_matrix(mask.astype(float)), -free, free, verbose=False, eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, polishing=True,
+                             max_iter=self.cfg.max_iter, adaptive_rho=True)
+        x, status = qp.solve(self._prob, np.triu(P).T[self._P_mask.T], A.T[self._A_mask.T], q, lo, hi)
+        if x is None:
+            self._prob = None           # no warm start from a failed solve's iterate
+        return x, status

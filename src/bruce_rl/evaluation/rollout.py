@@ -72,7 +72,7 @@ class Trajectory:
     fell_at: float | None        # s; None: no fall within the job (or the controller's failure time)
     base_qadr: int               # qpos address of the free joint (model.joint("floating_base").qposadr)
     engine: str = "mujoco"
-    failure: str | None = None   # what ended the run early besides a fall (the MPC's QP failing)
+    solver_fallbacks: int = 0    # the MPC's control ticks whose QP had no solution and fell back (control/wbc.py)
 
     @property
     def t(self) -> np.ndarray:
@@ -295,15 +295,11 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
         mujoco.mj_forward(model, data)
         qpos[0], vel[0] = data.qpos, data.qvel[da:da + 6]
         contact[0] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
-        fell, k, t0, failure = None, 0, time.time(), None
+        fell, k, t0 = None, 0, time.time()
         for k in range(1, steps + 1):
-            try:
-                for _ in range(sub):
-                    data.ctrl[:] = ctl.control(model, data, j.command)
-                    mujoco.mj_step(model, data)
-            except RuntimeError as e:   # a QP the controller cannot solve: it cannot go on, a failure
-                fell, failure = k * cfg.control_dt_s, str(e)
-                break
+            for _ in range(sub):
+                data.ctrl[:] = ctl.control(model, data, j.command)
+                mujoco.mj_step(model, data)
             svel[k] = data.sensor("base_linvel").data
             if k in pushes:
                 data.qvel[da:da + 2] += pushes[k]
@@ -314,8 +310,11 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
             qpos[k], vel[k] = data.qpos, data.qvel[da:da + 6]
             contact[k] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
         n = k + 1 if fell is None else k
+        fallbacks = ctl.fallbacks
+        n_fallbacks = sum(sum(f.values()) for f in fallbacks.values())
         out.append(Trajectory(dataclasses.replace(j, duration_s=steps * cfg.control_dt_s), cfg.control_dt_s,
-                              qpos[:n], vel[:n], contact[:n], svel[:n], fell, qa, "mpc", failure))
-        end = "no fall" if fell is None else (f"failed at {fell:.2f} s: {failure}" if failure else f"fell at {fell:.2f} s")
-        progress(f"  [eval mpc] {j.label} #{j.episode}: {end} ({time.time() - t0:.0f} s wall)")
+                              qpos[:n], vel[:n], contact[:n], svel[:n], fell, qa, "mpc", n_fallbacks))
+        end = "no fall" if fell is None else f"fell at {fell:.2f} s"
+        solver = f", QP fallbacks {fallbacks}" if n_fallbacks else ""
+        progress(f"  [eval mpc] {j.label} #{j.episode}: {end}{solver} ({time.time() - t0:.0f} s wall)")
     return out

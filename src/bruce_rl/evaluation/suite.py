@@ -68,7 +68,7 @@ def _run_row(tr) -> dict:
     return {"label": j.label, "episode": j.episode, "engine": tr.engine, "seconds": round(float(tr.t[-1]), 3),
             "fell_at_s": None if tr.fell_at is None else round(tr.fell_at, 3), "success": metrics.survived(tr.fell_at),
             "steps_taken": metrics.steps_taken(tr.contact, tr.dt, t_push),
-            "gait_frequency_hz": metrics.gait_frequency_both(tr.contact, tr.dt), "failure": tr.failure or ""}
+            "gait_frequency_hz": metrics.gait_frequency_both(tr.contact, tr.dt), "solver_fallbacks": tr.solver_fallbacks}
 
 
 def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
@@ -461,8 +461,8 @@ def _run_mpc(cfg, s: scenarios.Suite, job_list, progress):
     from bruce_rl.evaluation import rollout
 
     trajs = rollout.run_mpc(job_list, s.mpc_max_s, cfg, progress)
-    notes = [f"MPC {tr.job.label} #{tr.job.episode}: counted as a failure at {tr.fell_at:.2f} s, {tr.failure}"
-             for tr in trajs if tr.failure]
+    notes = [f"MPC {tr.job.label} #{tr.job.episode}: {tr.solver_fallbacks} control ticks fell back on a QP "
+             f"without a solution (the last plan / torques held; control/wbc.py)" for tr in trajs if tr.solver_fallbacks]
     notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each (its Python QPs run slower than real time); "
                  f"randomised runs are skipped (no randomisation path in the controller)")
     return trajs, robot(rollout.eval_config(cfg, 0)).model, notes       # the flat-floor model, for the videos

@@ -10,7 +10,8 @@ gradients (``gradients.loss_and_pgrad``), the adaptive-KL learning rate
 the observation normaliser (``running_statistics``). ``Learner.iteration`` is one Brax training
 step (rollout, normaliser update, ``num_updates_per_batch`` epochs of minibatch SGD), pmapped
 over the local devices like Brax's (``jax.distributed.initialize()`` before building the
-learner extends it over hosts).
+learner extends it over hosts). Beyond Brax (and the paper), ``ppo.symmetry_weight`` adds a
+mirror loss on the policy's mean (``symmetry_loss``).
 """
 
 from __future__ import annotations
@@ -32,7 +33,9 @@ from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import optimizer as ppo_optimizer
 
 from bruce_rl.files import UserError
+from bruce_rl.env import symmetry
 from bruce_rl.env.locomotion import LocomotionEnv
+from bruce_rl.model import ACTUATORS
 from bruce_rl.training.config import PPOConfig
 
 AXIS = "devices"
@@ -171,6 +174,8 @@ class Learner:
             ppo_losses.compute_ppo_loss, ppo_network=self.network, entropy_cost=cfg.entropy_cost,
             discounting=cfg.discounting, reward_scaling=cfg.reward_scaling, gae_lambda=cfg.gae_lambda,
             clipping_epsilon=cfg.clipping_epsilon, normalize_advantage=cfg.normalize_advantage)
+        if cfg.symmetry_weight > 0:
+            loss_fn = _with_symmetry_loss(loss_fn, self.network, mirror_of(env), cfg.symmetry_weight)
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         # devices=None: JAX's own placement, whose axis spans every host's devices
         pmap = functools.partial(jax.pmap, axis_name=AXIS, devices=None if devices is None else self.devices)
@@ -295,6 +300,36 @@ class Learner:
         }
         new = TrainingState(params, optimizer_state, normalizer, key_next, ts.env_steps + cfg.steps_per_iteration)
         return new, env_state, stats
+
+
+def mirror_of(env: LocomotionEnv) -> symmetry.Mirror:
+    """The left-right mirror of ``env``'s observation and actions; refuses a robot whose nominal
+    pose is not symmetric (the mirror of ``q - q_nom`` would then not be ``q' - q_nom``)."""
+    mirror = symmetry.Mirror(env.layout, env.cfg.history, ACTUATORS)
+    q_nom = np.asarray(env.q_nom)
+    if not np.allclose(q_nom[mirror.perm], q_nom, atol=1e-6):
+        raise UserError("ppo.symmetry_weight > 0 needs a left-right symmetric nominal pose; this model's q_nom "
+                        f"differs between sides by up to {np.max(np.abs(q_nom[mirror.perm] - q_nom)):.3g} rad: "
+                        "set ppo.symmetry_weight=0")
+    return mirror
+
+
+def symmetry_loss(network, policy_params, normalizer_params, obs, mirror: symmetry.Mirror):
+    """Yu, Turk & Liu's mirror loss, ``mean |mu(o) - M_a mu(M_o o)|^2`` over the batch and the
+    actions, ``mu`` the policy's mean (the Gaussian's loc; tanh of it is the mode of tanh_normal,
+    and a signed permutation commutes with tanh)."""
+    def mean(o):   # make_networks' policy (a learned std) returns (loc, std)
+        return network.policy_network.apply(normalizer_params, policy_params, {POLICY_KEY: o})[0]
+    return jnp.mean((mean(obs) - mirror.action(mean(mirror.observation(obs, jnp)))) ** 2)
+
+
+def _with_symmetry_loss(loss_fn, network, mirror: symmetry.Mirror, weight: float):
+    """Brax's PPO loss plus ``weight`` x the mirror loss (reported as ``symmetry_loss``)."""
+    def loss(params, normalizer_params, data, rng):
+        total, metrics = loss_fn(params, normalizer_params, data, rng)
+        sym = symmetry_loss(network, params.policy, normalizer_params, data.observation[POLICY_KEY], mirror)
+        return total + weight * sym, {**metrics, "symmetry_loss": sym}
+    return loss
 
 
 def _per_env_sampling(policy, envs_per_device: int):
