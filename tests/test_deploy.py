@@ -289,7 +289,7 @@ def _angle_deg(u, v):
 
 
 def test_madgwick_tracks_the_simulated_tilt_within_a_few_degrees():
-    from bruce_rl.deploy.madgwick import Madgwick
+    from bruce_rl.env.madgwick import Madgwick
 
     rec = _sway()
     f = Madgwick(beta=0.05)
@@ -325,7 +325,7 @@ def test_projected_gravity_signs_match_the_environment(axis, angle_deg, expected
     orientation), equals the hand-computed vector, and is minus the normalised accelerometer."""
     import mujoco
 
-    from bruce_rl.deploy.madgwick import Madgwick
+    from bruce_rl.env.madgwick import Madgwick
     from bruce_rl.deploy.robot import SensorNoise, SimRobot
     from bruce_rl.env.observation import projected_gravity
 
@@ -457,7 +457,7 @@ def test_runtime_waits_for_gravity_where_the_first_reading_is_free_fall(stand_on
     standing policy falls within a second; the runtime waits until the robot has landed and is at
     rest, starts within ~2 deg of the true tilt, and the same policy stands."""
     from bruce_rl.deploy.sim_eval import sim_survival
-    from bruce_rl.deploy.madgwick import quat_from_accelerometer
+    from bruce_rl.env.madgwick import quat_from_accelerometer
     from bruce_rl.deploy.robot import SimRobot
     from bruce_rl.deploy.runtime import GravityWait, wait_for_gravity
 

@@ -117,9 +117,9 @@ def _sensor(m, sd, name):
 
 
 def test_madgwick_step_and_start_are_the_runtimes_filter():
-    """``observation.madgwick_correct`` is ``deploy.madgwick.Madgwick.update`` without the gyro, and
+    """``observation.madgwick_correct`` is ``env.madgwick.Madgwick.update`` without the gyro, and
     ``quat_from_gravity`` its reset, in numpy and (float32) JAX."""
-    from bruce_rl.deploy.madgwick import Madgwick, quat_from_accelerometer
+    from bruce_rl.env.madgwick import Madgwick, quat_from_accelerometer
     from bruce_rl.env import observation
 
     rng = np.random.default_rng(0)
@@ -142,12 +142,12 @@ def test_displaced_accelerometer_biases_the_observed_gravity_as_the_filter_does(
     """Regression: the IMU displacement was drawn and computed, then unused (the projected gravity came
     from the true orientation). Now the policy's gravity is the Madgwick filter's, fed the displaced
     accelerometer: two robots moving identically, one IMU 7 cm off the site, observe gravities that
-    differ by what the deployment runtime's filter (``deploy/madgwick.py``) makes of the rigid-body
+    differ by what the deployment runtime's filter (``env/madgwick.py``) makes of the rigid-body
     readings ``a + alpha x r + omega x (omega x r)`` (scipy rotations, numpy), and with no
     displacement the same filter's. ``gravity_estimate="exact"`` keeps the true orientation."""
     from scipy.spatial.transform import Rotation
 
-    from bruce_rl.deploy.madgwick import Madgwick
+    from bruce_rl.env.madgwick import Madgwick
 
     base = dataclasses.replace(paper_stage("stand"), gravity_estimate="madgwick")
     cfg = dataclasses.replace(base, disturbances=dataclasses.replace(base.disturbances, obs_noise=0.0),
@@ -219,7 +219,7 @@ def test_once_per_control_step_filter_follows_the_runtimes_500_hz_filter():
     every IMU sample. Over 3 s of shoves, with the deployment runtime's filter fed every physics
     step's gyro and a MuJoCo accelerometer placed at the displaced IMU as the reference, the
     environment's estimate stays much closer to it than either is to the true gravity."""
-    from bruce_rl.deploy.madgwick import Madgwick
+    from bruce_rl.env.madgwick import Madgwick
     from bruce_rl.env import observation
 
     bm = build()

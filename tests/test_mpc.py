@@ -281,3 +281,66 @@ def test_the_evaluation_runs_several_mpc_jobs_one_after_another():
     trajs = rollout.run_mpc(jobs, 1.0, paper_stage("stand"), progress=lambda _m: None)
     assert [t.job.label for t in trajs] == [j.label for j in jobs]
     assert all(t.fell_at is None and len(t.qpos) == 6 for t in trajs)
+
+
+# ------------------------------------------------------------------ state estimator
+@pytest.fixture(scope="module")
+def walked(bruce):
+    """1.5 s of the true-state controller stepping in place: each tick's exact sensor readings,
+    the simulator's state they came from, the controller's stance feet and the touch sensors."""
+    from bruce_rl.control.estimator import Readings, SensorNoise
+
+    m = torque_actuated(bruce.model)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    mujoco.mj_forward(m, d)
+    ctl = Controller(ControllerConfig()).reset(m, d)
+    exact, rng = SensorNoise(uniform=0.0, imu_tilt_rad=0.0), np.random.default_rng(0)
+    ticks = []
+    for _ in range(int(1.5 / m.opt.timestep)):
+        d.ctrl[:] = ctl.control(m, d, (0.0, 0.0, 0.0))
+        mujoco.mj_step(m, d)
+        mujoco.mj_forward(m, d)     # the sensors of the state after the step
+        touch = {s: d.sensordata[ctl.idx.touch_sensor[s]] > 5.0 for s in SIDES}
+        ticks.append((Readings.from_sim(m, d, exact, rng, np.eye(3)), d.qpos.copy(), d.qvel.copy(),
+                      ctl.stance_feet, touch))
+    assert ctl.steps_taken >= 1
+    return m, ticks
+
+
+def test_the_estimator_recovers_the_simulated_state_from_imu_and_encoders(walked):
+    """Against the simulator's truth on a recorded run: the loop-closed joints from the motor
+    encoders alone (to the soft constraints' own violation), the base tilt, its velocity, and the
+    feet's contact against the touch sensors."""
+    from bruce_rl.control.estimator import StateEstimator
+
+    m, ticks = walked
+    start = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, start, m.key("home").id)
+    est = StateEstimator(m)
+    est.reset(start, ticks[0][0], np.eye(3))
+    free = m.joint("floating_base")
+    qa, da = int(free.qposadr[0]), int(free.dofadr[0])
+    hinges = np.array([j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE])
+    hq, hv = m.jnt_qposadr[hinges], m.jnt_dofadr[hinges]
+    joint_err, joint_vel_err, tilt, vel, agree = [], [], [], [], []
+    for readings, qpos, qvel, stance, touch in ticks:
+        e = est.update(readings, stance)
+        joint_err.append(np.abs(e.qpos[hq] - qpos[hq]).max())
+        joint_vel_err.append(np.abs(e.qvel[hv] - qvel[hv]).max())
+        z = [np.asarray(mat).reshape(3, 3)[:, 2] for mat in
+             (_quat_mat(e.qpos[qa + 3:qa + 7]), _quat_mat(qpos[qa + 3:qa + 7]))]
+        tilt.append(np.degrees(np.arccos(np.clip(z[0] @ z[1], -1, 1))))
+        vel.append(np.linalg.norm(e.qvel[da:da + 3] - qvel[da:da + 3]))
+        agree.append(all(est.contact[s] == touch[s] for s in SIDES))
+    # measured: 1.5e-4 rad, 0.019 rad/s; tilt 1.6 deg (Madgwick's lag while stepping); 0.008 m/s; 0.895
+    assert max(joint_err) < 1e-3 and max(joint_vel_err) < 0.05
+    assert max(tilt) < 2.5
+    assert np.sqrt(np.mean(np.square(vel))) < 0.03
+    assert np.mean(agree) > 0.85
+
+
+def _quat_mat(q):
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, np.asarray(q, float))
+    return out

@@ -23,6 +23,9 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     # --max-vx and --hz default to None, so that a mode they do not apply to can refuse them
     p.add_argument("--max-vx", type=float, default=None, help=f"clip of the forward command (m/s, default {MAX_VX})")
     p.add_argument("--stand", action="store_true", help="balance on both feet only (no stepping)")
+    p.add_argument("--state", choices=("true", "estimated"), default="true",
+                   help="what the controller reads: the simulator's state (default) or the state estimated from "
+                        "the IMU and motor encoders with the evaluation's sensor noise (control/estimator.py)")
     p.add_argument("--json", default=None, help="write the result to this file")
     p.add_argument("--record-reference", metavar="FILE", default=None,
                    help="record the walk stage's gait reference (env/gait_reference.py) from --seconds of stepping "
@@ -37,7 +40,8 @@ def _record(args) -> int:
     """``--record-reference FILE``: the gait reference's Fourier fit from stepping at a constant command."""
     from bruce_rl.control.reference import record
 
-    refuse_flags({"--ramp": args.ramp or None, "--max-vx": args.max_vx, "--stand": args.stand, "--json": args.json},
+    refuse_flags({"--ramp": args.ramp or None, "--max-vx": args.max_vx, "--stand": args.stand, "--json": args.json,
+                  "--state": None if args.state == "true" else args.state},
                  "--record-reference steps at the constant --vx/--vy/--yaw-rate command and writes only FILE")
     hz = RECORD_HZ if args.hz is None else args.hz
     print(f"mpc: recording a gait reference at {hz} Hz for {args.seconds:.0f} s", flush=True)
@@ -64,10 +68,13 @@ def run_cli(args) -> int:
                     args.vy, args.yaw_rate)
     else:
         command = (args.vx, args.vy, args.yaw_rate)
-    print(f"mpc: {args.seconds:.0f} s, command vx={args.vx} vy={args.vy} yaw={args.yaw_rate}"
+    print(f"mpc: {args.seconds:.0f} s, {args.state} state, command vx={args.vx} vy={args.vy} yaw={args.yaw_rate}"
           + (f", ramp +{args.ramp} m/s every 4 s" if args.ramp > 0 else ""), flush=True)
     max_vx = MAX_VX if args.max_vx is None else args.max_vx
-    res = run(args.seconds, command, ControllerConfig(walk=not args.stand, max_command=(max_vx, 0.15, 0.6)))
+    from bruce_rl.control.estimator import EstimatorConfig
+
+    res = run(args.seconds, command, ControllerConfig(walk=not args.stand, max_command=(max_vx, 0.15, 0.6)),
+              estimator=EstimatorConfig() if args.state == "estimated" else None)
     out = dataclasses.asdict(res)
     print(json.dumps(out, indent=2))
     if args.json:

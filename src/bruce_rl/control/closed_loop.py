@@ -9,6 +9,8 @@ import mujoco
 import numpy as np
 
 from bruce_rl.control.controller import Controller, ControllerConfig, torque_actuated
+from bruce_rl.control.estimator import (EstimatorConfig, Readings, SensorNoise, StateEstimator, imu_tilt,
+                                      rotation)
 from bruce_rl.env import termination
 from bruce_rl.model import BuildOptions, build
 
@@ -27,6 +29,12 @@ class RunResult:
     # ticks whose QP had no solution and fell back (planner: the last plan; wbc: the last torques)
     planner_fallbacks: int = 0
     wbc_fallbacks: int = 0
+    # with the estimator: its error against the simulator's truth over the run (RMS, max)
+    state: str = "true"                 # true (the simulator's state) | estimated (IMU + encoders)
+    estimate_tilt_deg_rms: float | None = None
+    estimate_tilt_deg_max: float | None = None
+    estimate_velocity_rms: float | None = None     # m/s, base linear velocity (world)
+    estimate_velocity_max: float | None = None
 
 
 def make_sim(options: BuildOptions | None = None, keyframe: str = "home") -> tuple[mujoco.MjModel, mujoco.MjData]:
@@ -41,13 +49,22 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
         config: ControllerConfig = ControllerConfig(), progress: bool = True,
         limits: termination.Limits = termination.DEFAULT,
         model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None,
-        frames: list | None = None) -> RunResult:
+        frames: list | None = None, estimator: EstimatorConfig | None = None,
+        noise: SensorNoise = SensorNoise()) -> RunResult:
     """Run the controller for ``seconds`` or until it falls (the environment's test at ``limits``);
-    ``frames``: a list that receives qpos at 50 Hz (videos)."""
+    ``frames``: a list that receives qpos at 50 Hz (videos). ``estimator``: control on the state
+    estimated from the IMU and encoders with ``noise`` (estimator.py) instead of the simulator's."""
     if model is None:
         model, data = make_sim()
     cmd_fn = command if callable(command) else (lambda t, c=tuple(command): c)
-    ctl = Controller(config).reset(model, data)
+    mujoco.mj_forward(model, data)
+    if estimator is not None:
+        rng = np.random.default_rng(noise.seed)
+        tilt = imu_tilt(noise, rng)
+        est = StateEstimator(model, estimator)
+        seen = est.reset(data, Readings.from_sim(model, data, noise, rng, tilt), tilt)
+        err_tilt, err_vel = [], []
+    ctl = Controller(config).reset(model, seen if estimator is not None else data)
     dt = model.opt.timestep
     n = int(round(seconds / dt))
     times = np.zeros(n)
@@ -57,8 +74,15 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
     x_walk0 = 0.0
     k = 0
     base = data.joint("floating_base").qpos   # a view: position x y z, quaternion
+    qa, da = int(model.joint("floating_base").qposadr[0]), int(model.joint("floating_base").dofadr[0])
     for k in range(n):
-        data.ctrl[:] = ctl.control(model, data, cmd_fn(data.time))
+        if estimator is None:
+            data.ctrl[:] = ctl.control(model, data, cmd_fn(data.time))
+        else:
+            seen = est.update(Readings.from_sim(model, data, noise, rng, tilt), ctl.stance_feet)
+            data.ctrl[:] = ctl.control(model, seen, cmd_fn(data.time), touch=est.touch())
+            err_tilt.append(_tilt_error_deg(seen.qpos[qa + 3:qa + 7], data.qpos[qa + 3:qa + 7]))
+            err_vel.append(float(np.linalg.norm(seen.qvel[da:da + 3] - data.qvel[da:da + 3])))
         times[k] = ctl.last_compute_s
         com_x[k] = ctl.last["rs"].com[0]
         if walk_start is None and ctl.phase == "walk":
@@ -87,4 +111,18 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
                      compute_ms_mean=float(ts.mean()), compute_ms_p99=float(np.percentile(ts, 99)),
                      compute_ms_max=float(ts.max()),
                      planner_fallbacks=sum(ctl.fallbacks["planner"].values()),
-                     wbc_fallbacks=sum(ctl.fallbacks["wbc"].values()))
+                     wbc_fallbacks=sum(ctl.fallbacks["wbc"].values()),
+                     **(_estimate_errors(err_tilt, err_vel) if estimator is not None else {}))
+
+
+def _tilt_error_deg(q_est: np.ndarray, q_true: np.ndarray) -> float:
+    """The angle between the estimated and the true base z axes (the tilt; yaw is unobserved)."""
+    z = [rotation(q)[:, 2] for q in (q_est, q_true)]
+    return float(np.degrees(np.arccos(np.clip(z[0] @ z[1], -1.0, 1.0))))
+
+
+def _estimate_errors(tilt: list[float], vel: list[float]) -> dict:
+    rms = lambda x: float(np.sqrt(np.mean(np.square(x))))   # noqa: E731
+    return {"state": "estimated", "estimate_tilt_deg_rms": rms(tilt), "estimate_tilt_deg_max": float(np.max(tilt)),
+            "estimate_velocity_rms": rms(vel), "estimate_velocity_max": float(np.max(vel))}
+

@@ -152,17 +152,27 @@ class Controller:
         return self
 
     @property
+    def stance_feet(self) -> dict[str, bool]:
+        """The feet the controller stands on now: both until it walks, then its stance foot."""
+        return {s: self.phase != "walk" or s == self.stance for s in SIDES}
+
+    @property
     def fallbacks(self) -> dict[str, dict[str, int]]:
         """Solves that fell back (planner.py, wbc.py), by QP and OSQP status."""
         return {"planner": dict(self.planner.fallbacks), "wbc": dict(self.wbc.fallbacks)}
 
     # ------------------------------------------------------------------ one tick
-    def control(self, model: mujoco.MjModel, data: mujoco.MjData, command=(0.0, 0.0, 0.0)) -> np.ndarray:
+    def control(self, model: mujoco.MjModel, data: mujoco.MjData, command=(0.0, 0.0, 0.0),
+                touch: dict[str, float] | None = None) -> np.ndarray:
+        """``data``: the simulator's (true state) or the estimator's; ``touch``: the feet's contact
+        (N, in place of the touch sensors: the estimator's contact estimate)."""
         t0 = time.perf_counter()
         cfg, idx = self.cfg, self.idx
         cmd = np.clip(np.asarray(command, float), -np.asarray(cfg.max_command), np.asarray(cfg.max_command))
         mujoco.mj_forward(model, data)
         rs = reduced_state(model, data, idx, self.G_prev)
+        if touch is not None:
+            rs.touch = dict(touch)
         self.G_prev = rs.G
         stance = {s: True for s in SIDES}
         swing_acc = {}

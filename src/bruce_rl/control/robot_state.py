@@ -120,7 +120,7 @@ def constraint_basis(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex
     if len(rows) == 0:
         raise RuntimeError("no equality constraint rows in data.efc_J: call mujoco.mj_forward first, and "
                            "do not disable equality constraints (opt.disableflags)")
-    J = _efc_dense(model, data)[rows]
+    J = efc_dense(model, data)[rows]
     Jd, Jr = J[:, idx.dep_dofs], J[:, idx.red_dofs]
     sol, _, rank, _ = np.linalg.lstsq(Jd, -Jr, rcond=1e-9)
     if rank < len(idx.dep_dofs):
@@ -130,7 +130,8 @@ def constraint_basis(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex
     return G
 
 
-def _efc_dense(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+def efc_dense(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """``data.efc_J`` as a dense ``nefc x nv`` array (MuJoCo stores it sparse or dense)."""
     if mujoco.mj_isSparse(model):
         out = np.zeros((data.nefc, model.nv))
         mujoco.mju_sparse2dense(out, data.efc_J, data.efc_J_rownnz, data.efc_J_rowadr, data.efc_J_colind)

@@ -2,7 +2,8 @@
 
 * ``export``: policy folder (Brax parameters + normaliser, JAX) -> one ONNX file with its metadata;
 * ``policy``: the ONNX file at run time: onnxruntime or a pure-numpy forward pass, and the metadata;
-* ``madgwick``: orientation from gyro + accelerometer, for the projected gravity;
+* ``env/madgwick.py`` (shared with the MPC's state estimator): orientation from gyro +
+  accelerometer, for the projected gravity;
 * ``runtime``: raw sensor readings -> observation -> policy -> motor targets, at 50 Hz;
 * ``robot``: the ``RobotInterface`` boundary and MuJoCo C behind it (sim-as-hardware);
 * ``bench``: per-inference latency.

@@ -29,7 +29,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from bruce_rl.deploy.madgwick import Madgwick
+from bruce_rl.env.madgwick import Madgwick
 from bruce_rl.deploy.policy import DeployConfig
 from bruce_rl.deploy.robot import RobotInterface, SensorReading
 from bruce_rl.env import filters, gait, gait_reference, observation

@@ -339,7 +339,7 @@ class LocomotionEnv:
         """``(orientation, attitude_error)``: the Madgwick filter's estimate of the IMU's orientation
         (wxyz) after this control step, and the error carried to the next.
 
-        The robot runs ``deploy/madgwick.py`` at 500 Hz (§IV-B): the gyro's rotation plus a step of
+        The robot runs ``env/madgwick.py`` at 500 Hz (§IV-B): the gyro's rotation plus a step of
         ``beta dt`` towards the orientation whose gravity matches the accelerometer's, so what an
         accelerating, displaced accelerometer adds to gravity pulls the estimate along. Here the
         sensors exist once per control step, so the gyro's part is exact (the estimate is carried
@@ -359,7 +359,7 @@ class LocomotionEnv:
 
     def imu_estimate_reset(self, sensordata, rnd: Randomized):
         """The error at an episode's start: the filter starts at rest, from gravity (zero yaw, as
-        ``deploy.madgwick.Madgwick.reset``). The reading of an IMU at rest, not the keyframe's
+        ``env.madgwick.Madgwick.reset``). The reading of an IMU at rest, not the keyframe's
         accelerometer: the keyframe is not at rest (its accelerometer reads 5.9 m/s^2 at 1.2 deg
         from gravity while the robot settles), the robot at its start is."""
         _, _, quat = self.imu(sensordata, rnd)

@@ -12,7 +12,7 @@ module ``xp`` (``jax.numpy`` in the environment, ``numpy`` in the deployment run
 without JAX), so both compute exactly the same thing.
 
 On the robot ``g_proj`` comes from the Madgwick filter's orientation (§IV-B), in training with
-``gravity_estimate="madgwick"``: ``madgwick_correct`` is the filter's accelerometer step (``deploy/madgwick.py``
+``gravity_estimate="madgwick"``: ``madgwick_correct`` is the filter's accelerometer step (``env/madgwick.py``
 takes it together with the gyro's), ``quat_from_gravity`` its start.
 """
 
@@ -96,7 +96,7 @@ def projected_gravity(quat_wxyz, xp=None):
 
 def quat_from_gravity(up, xp=None):
     """The zero-yaw orientation (wxyz, IMU -> world) whose up axis in the IMU frame is ``up``: the
-    Madgwick filter's start from an accelerometer at rest (``deploy.madgwick.quat_from_accelerometer``)."""
+    Madgwick filter's start from an accelerometer at rest (``env.madgwick.quat_from_accelerometer``)."""
     xp = array_module(xp)
     ax, ay, az = up[..., 0], up[..., 1], up[..., 2]
     roll = xp.arctan2(ay, az)
@@ -108,7 +108,7 @@ def quat_from_gravity(up, xp=None):
 def madgwick_correct(quat, acc, beta, dt, xp=None):
     """One accelerometer step of Madgwick's filter (IMU form; Madgwick 2010, eqs. 25-26, 33-34,
     42-44): the estimate ``quat`` (wxyz, IMU -> world) moves by ``beta dt`` along the normalised
-    gradient of ``|R^T (0,0,1) - acc / |acc||^2``, then is renormalised. ``deploy.madgwick.Madgwick.update``
+    gradient of ``|R^T (0,0,1) - acc / |acc||^2``, then is renormalised. ``env.madgwick.Madgwick.update``
     adds the gyro's rate before the same step; a zero reading (free fall) or a zero gradient
     leaves ``quat`` as it is."""
     xp = array_module(xp)

@@ -1,0 +1,235 @@
+"""The model-based baseline's state from the robot's own sensors: IMU and motor encoders.
+
+The controller (controller.py) reads a ``mujoco.MjData``; with the estimator it reads one that
+this module fills from what BRUCE measures, never from the simulator's state:
+
+* **orientation**: Madgwick's filter on the gyro and accelerometer (``env/madgwick.py``, the
+  policy's runtime filter). Without a magnetometer the yaw drifts; the controller plans in the
+  heading it is given;
+* **joints**: the motors' joints from the encoders (``<actuator>_pos``/``_vel`` sensors); every
+  joint the mechanisms fix (the differential's outputs, the five-bar's and four-bar's links) by
+  Newton's method on the model's own loop-closure constraints (the equality rows of
+  ``efc_pos``/``efc_J``), their velocities through the same Jacobian;
+* **base position and velocity**: a linear Kalman filter (BRUCE's software fuses leg kinematics
+  and the IMU the same way). Prediction: the accelerometer rotated into the world, less gravity.
+  Measurements, per stance foot: it stays where it landed (position) and does not move
+  (velocity), through the leg kinematics of the estimated joints and orientation;
+* **contact**: kinematic. A foot is down when its sole is within ``contact_height_m`` of the
+  lowest sole (both from the joints, so the base's drift does not enter); the controller's
+  touchdown rule reads it in place of the foot's touch sensor.
+
+``Readings.from_sim`` takes the readings from the simulator's sensors with the evaluation's
+sensor model (``SensorNoise``): uniform noise of the environment's ``obs_noise`` on the IMU and
+the encoders, a fixed IMU tilt (the environment's ``imu_tilt_rad``). ``closed_loop.run(...,
+estimator=...)`` wires it in; the true-state mode stays the default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from bruce_rl.control.robot_state import SIDES, RobotIndex, efc_dense
+from bruce_rl.env.madgwick import Madgwick, quat_from_accelerometer
+from bruce_rl.model import ACTUATORS
+
+GRAVITY = np.array([0.0, 0.0, -9.81])
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorNoise:
+    """The evaluation's sensor model, per reading (env/config.py ``Disturbances``): 0 = exact."""
+
+    uniform: float = 0.03          # [P] +-0.03 on IMU and joint readings (rad, rad/s; x 9.81 m/s^2 on acc)
+    imu_tilt_rad: float = 0.06     # [P] a fixed tilt of the IMU, drawn per run (uniform per axis)
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class EstimatorConfig:
+    madgwick_beta: float = 0.05        # the runtime's default gain (deploy/export.py)
+    accel_std: float = 1.0             # ASSUMED: m/s^2, the accelerometer's noise and the model's error
+    foot_position_std: float = 0.01    # ASSUMED: m, a stance foot's slip and the kinematics' error
+    foot_velocity_std: float = 0.05    # ASSUMED: m/s, the same for its velocity
+    contact_height_m: float = 0.004    # ASSUMED: a sole this close to the lowest is down
+    newton_iterations: int = 3         # loop closure from the previous tick's joints: 1-2 suffice
+    closure_tol: float = 1e-7          # rad / m of the constraints' residual (the encoders' noise is far larger)
+
+
+@dataclasses.dataclass
+class Readings:
+    """One tick of the robot's sensors."""
+
+    gyro: np.ndarray               # [3] rad/s, IMU frame
+    acc: np.ndarray                # [3] m/s^2, specific force, IMU frame
+    motor_pos: np.ndarray          # [16] rad, ACTUATORS order
+    motor_vel: np.ndarray          # [16] rad/s
+
+    @staticmethod
+    def from_sim(model: mujoco.MjModel, data: mujoco.MjData, noise: SensorNoise, rng: np.random.Generator,
+                 tilt: np.ndarray) -> "Readings":
+        """The simulator's sensors (after its step) with ``noise``; ``tilt``: the IMU's fixed rotation."""
+        def sensor(name):
+            return np.array(data.sensor(name).data, dtype=float)
+
+        def noisy(x, scale=1.0):
+            return x + rng.uniform(-1.0, 1.0, np.shape(x)) * noise.uniform * scale
+
+        pos = np.array([data.sensor(f"{a}_pos").data[0] for a in ACTUATORS])
+        vel = np.array([data.sensor(f"{a}_vel").data[0] for a in ACTUATORS])
+        return Readings(gyro=noisy(tilt.T @ sensor("imu_gyro")), acc=noisy(tilt.T @ sensor("imu_acc"), 9.81),
+                        motor_pos=noisy(pos), motor_vel=noisy(vel))
+
+
+def imu_tilt(noise: SensorNoise, rng: np.random.Generator) -> np.ndarray:
+    """The IMU's fixed mounting rotation of one run (roll, pitch, yaw each uniform in +-imu_tilt_rad)."""
+    r = rng.uniform(-noise.imu_tilt_rad, noise.imu_tilt_rad, 3)
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, r / max(np.linalg.norm(r), 1e-12), float(np.linalg.norm(r)))
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, quat)
+    return mat.reshape(3, 3)
+
+
+class StateEstimator:
+    """``update(readings, stance) -> MjData`` once per control tick (``model.opt.timestep``)."""
+
+    def __init__(self, model: mujoco.MjModel, cfg: EstimatorConfig = EstimatorConfig()):
+        self.m, self.cfg = model, cfg
+        self.idx = RobotIndex.from_model(model)
+        self.est = mujoco.MjData(model)
+        self.dt = model.opt.timestep
+        free = model.joint("floating_base")
+        self._qa, self._da = int(free.qposadr[0]), int(free.dofadr[0])
+        # the joints the encoders measure: each actuator's joint (the rotors, the knee)
+        if not np.all(model.actuator_trntype[[model.actuator(a).id for a in ACTUATORS]] == mujoco.mjtTrn.mjTRN_JOINT):
+            raise ValueError("the estimator needs every motor on a joint of its own (the all-closed model from "
+                             "bruce_rl.model.build); this model drives some motors through tendons")
+        motor_joints = [int(model.actuator(a).trnid[0]) for a in ACTUATORS]
+        self._motor_qpos = np.array([model.jnt_qposadr[j] for j in motor_joints])
+        self._motor_dof = np.array([model.jnt_dofadr[j] for j in motor_joints])
+        known = set(range(self._da, self._da + 6)) | set(self._motor_dof.tolist())
+        self._free_dofs = np.array([d for d in range(model.nv) if d not in known])
+        hinge = model.jnt_type[model.dof_jntid[self._free_dofs]]
+        if not np.all((hinge == mujoco.mjtJoint.mjJNT_HINGE) | (hinge == mujoco.mjtJoint.mjJNT_SLIDE)):
+            raise ValueError("the estimator solves only hinge and slide joints from the loop closures")
+        self._free_qpos = model.jnt_qposadr[model.dof_jntid[self._free_dofs]]
+        self._site = {s: self.idx.foot_site[s] for s in SIDES}
+        self.anchor: dict[str, np.ndarray | None] = {s: None for s in SIDES}
+        self.contact = {s: True for s in SIDES}
+
+    def reset(self, data: mujoco.MjData, readings: Readings, tilt: np.ndarray) -> mujoco.MjData:
+        """Start as the robot does, standing still before it is switched to the controller: the
+        orientation its accelerometer reads at rest (zero yaw; ``tilt``: the IMU's mounting, which
+        the robot does not know), at rest; the base's position from the feet, on the floor at z = 0.
+        In simulation the robot at its keyframe is not yet at rest (no torque has held it), so the
+        reading at rest is computed, ``-R^T g`` through the tilted IMU, not read."""
+        e, m = self.est, self.m
+        e.qpos[:] = data.qpos           # the joints' assembly branch and a start for Newton's method
+        e.qvel[:] = 0.0
+        R = rotation(data.qpos[self._qa + 3:self._qa + 7])
+        self.madgwick = Madgwick(self.cfg.madgwick_beta, quat_from_accelerometer(tilt.T @ R.T @ -GRAVITY))
+        e.qpos[self._qa + 3:self._qa + 7] = self.madgwick.quat
+        e.qpos[self._qa:self._qa + 3] = 0.0
+        self._joints(readings)
+        mujoco.mj_kinematics(m, e)
+        z = min(e.site_xpos[self._site[s]][2] for s in SIDES)
+        self.p = np.array([0.0, 0.0, -z])
+        self.v = np.zeros(3)
+        self.P = np.diag([1e-6] * 3 + [1e-4] * 3)
+        self.anchor = {s: None for s in SIDES}
+        return self.update(readings, {s: True for s in SIDES})
+
+    # ------------------------------------------------------------------ one tick
+    def update(self, readings: Readings, stance: dict[str, bool]) -> mujoco.MjData:
+        """Fuse one tick; ``stance``: the feet the controller stands on (its schedule). Returns the
+        estimated MjData (positions and velocities set; the controller runs mj_forward on it)."""
+        m, e, cfg, dt = self.m, self.est, self.cfg, self.dt
+        quat = self.madgwick.update(readings.gyro, readings.acc, dt)
+        R = rotation(quat)
+        e.qpos[self._qa + 3:self._qa + 7] = quat
+        e.qpos[self._qa:self._qa + 3] = self.p
+        self._joints(readings)
+        # the feet relative to the base (world frame) and their velocities with the base at rest in
+        # translation: r_s and dr_s/dt of p_foot = p_base + r_s
+        e.qvel[self._da:self._da + 3] = 0.0
+        e.qvel[self._da + 3:self._da + 6] = readings.gyro
+        self._joint_velocities(readings)
+        mujoco.mj_fwdPosition(m, e)
+        mujoco.mj_fwdVelocity(m, e)
+        r, dr = {}, {}
+        for s in SIDES:
+            r[s] = e.site_xpos[self._site[s]] - self.p
+            vel = np.zeros(6)
+            mujoco.mj_objectVelocity(m, e, mujoco.mjtObj.mjOBJ_SITE, self._site[s], vel, 0)
+            dr[s] = vel[3:]
+        low = min(r[s][2] for s in SIDES)
+        self.contact = {s: bool(r[s][2] - low < cfg.contact_height_m) for s in SIDES}
+        # Kalman filter over x = (p, v): predict with the accelerometer ...
+        a = R @ readings.acc + GRAVITY
+        F = np.eye(6)
+        F[:3, 3:] = dt * np.eye(3)
+        self.p = self.p + self.v * dt + 0.5 * a * dt * dt
+        self.v = self.v + a * dt
+        B = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
+        self.P = F @ self.P @ F.T + B @ B.T * cfg.accel_std ** 2
+        # ... and correct with every stance foot that is down: p = anchor - r, v = -dr
+        H, z, noise = [], [], []
+        for s in SIDES:
+            down = stance[s] and self.contact[s]
+            if not down:
+                self.anchor[s] = None
+                continue
+            if self.anchor[s] is None:       # it has just landed: it stays where it is now
+                self.anchor[s] = self.p + r[s]
+            H += [np.hstack([np.eye(3), np.zeros((3, 3))]), np.hstack([np.zeros((3, 3)), np.eye(3)])]
+            z += [self.anchor[s] - r[s], -dr[s]]
+            noise += [cfg.foot_position_std ** 2] * 3 + [cfg.foot_velocity_std ** 2] * 3
+        if H:
+            H, z = np.vstack(H), np.concatenate(z)
+            x = np.concatenate([self.p, self.v])
+            S = H @ self.P @ H.T + np.diag(noise)
+            K = np.linalg.solve(S, H @ self.P).T
+            x = x + K @ (z - H @ x)
+            self.P = (np.eye(6) - K @ H) @ self.P
+            self.p, self.v = x[:3], x[3:]
+        e.qpos[self._qa:self._qa + 3] = self.p
+        e.qvel[self._da:self._da + 3] = self.v
+        return e
+
+    def touch(self) -> dict[str, float]:
+        """The contact estimate in the units of the foot's touch sensor (N): down or not."""
+        return {s: 100.0 if self.contact[s] else 0.0 for s in SIDES}
+
+    # ------------------------------------------------------------------ joints
+    def _joints(self, readings: Readings) -> None:
+        """The encoders' joints, then Newton's method on the loop closures for every other joint."""
+        m, e = self.m, self.est
+        e.qpos[self._motor_qpos] = readings.motor_pos
+        for _ in range(self.cfg.newton_iterations):
+            mujoco.mj_fwdPosition(m, e)
+            rows = np.flatnonzero(e.efc_type[:e.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+            r = e.efc_pos[rows]
+            if np.max(np.abs(r), initial=0.0) < self.cfg.closure_tol:
+                break
+            J = efc_dense(m, e)[rows][:, self._free_dofs]
+            e.qpos[self._free_qpos] -= np.linalg.lstsq(J, r, rcond=1e-9)[0]
+
+    def _joint_velocities(self, readings: Readings) -> None:
+        """The encoders' rates, and the loop-closed joints' from ``J_free qd_free = -J_known qd_known``
+        (the base's rate cancels: the loops lie inside the legs)."""
+        m, e = self.m, self.est
+        e.qvel[self._motor_dof] = readings.motor_vel
+        e.qvel[self._free_dofs] = 0.0
+        rows = np.flatnonzero(e.efc_type[:e.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+        J = efc_dense(m, e)[rows]
+        e.qvel[self._free_dofs] = -np.linalg.lstsq(J[:, self._free_dofs], J @ e.qvel, rcond=1e-9)[0]
+
+
+def rotation(quat) -> np.ndarray:
+    """The 3 x 3 rotation of a unit quaternion (wxyz)."""
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, np.asarray(quat, float))
+    return out.reshape(3, 3)
