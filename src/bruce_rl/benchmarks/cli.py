@@ -1,4 +1,4 @@
-"""``bruce-rl bench sim|compile|formulations|env|balance|gpu-check``: commands that print numbers (``add_cli`` registers
+"""``bruce-rl bench sim|compile|formulations|env|balance|gpu-check|mpc``: commands that print numbers (``add_cli`` registers
 the group on ``bruce-rl``'s parser and returns its subparsers, for other layers' benchmarks)."""
 
 from __future__ import annotations
@@ -214,8 +214,32 @@ def _add_gpu_check(sub) -> None:
     p.set_defaults(func=cmd_bench_gpu_check)
 
 
+def cmd_bench_mpc(args: argparse.Namespace) -> int:
+    from bruce_rl.benchmarks import mpc
+
+    config = mpc.MpcBenchConfig(seconds=args.seconds, command=(args.vx, 0.0, 0.0), state=args.state,
+                                core=None if args.core < 0 else args.core)
+    result = mpc.run(config, progress=_progress)
+    print()
+    print(mpc.markdown(result))
+    _write_json(args.json, result)
+    return 0
+
+
+def _add_mpc(sub) -> None:
+    p = sub.add_parser("mpc", help="the model-based baseline's compute per 2 ms tick on one core (median, p99, max, "
+                                   "per part)")
+    p.add_argument("--seconds", type=float, default=6.0, help="simulated seconds of control (500 ticks each)")
+    p.add_argument("--vx", type=float, default=0.0, help="forward velocity command (m/s; 0 steps in place)")
+    p.add_argument("--state", choices=("true", "estimated"), default="true",
+                   help="the simulator's state or the estimator's (IMU + encoders, control/estimator.py)")
+    p.add_argument("--core", type=int, default=0, help="pin the process to this CPU core (-1: do not pin)")
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_bench_mpc)
+
+
 def add_cli(subparsers):
-    """``bruce-rl bench`` and its sim, compile, formulations, env, balance and gpu-check commands; returns the group's
+    """``bruce-rl bench`` and its sim, compile, formulations, env, balance, gpu-check and mpc commands; returns the group's
     subparsers (the deployment adds ``bench inference``)."""
     bench = subparsers.add_parser("bench", help="benchmarks: commands that print numbers")
     sub = bench.add_subparsers(dest="command", required=True)
@@ -225,4 +249,5 @@ def add_cli(subparsers):
     _add_env(sub)
     _add_balance(sub)
     _add_gpu_check(sub)
+    _add_mpc(sub)
     return sub

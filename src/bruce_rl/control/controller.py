@@ -69,6 +69,14 @@ class ControllerConfig:
     velocity_ki: float = 0.3
     velocity_bias_max: float = 0.15
     max_command: tuple[float, float, float] = (0.30, 0.15, 0.6)  # clip (vx, vy, yaw rate)
+    # u = T tau_out with T from MuJoCo's actuator moment arms through G (``mujoco``: one 16 x 16
+    # inverse) or from the mechanism library's closed forms (``library``); reset checks that both
+    # agree (1e-14 measured), so the choice is speed alone (docs/mpc.md, "Real time")
+    torque_map: str = "mujoco"
+
+    def __post_init__(self) -> None:
+        if self.torque_map not in ("mujoco", "library"):
+            raise ValueError(f"torque_map must be mujoco or library, got {self.torque_map!r}")
 
 
 def torque_actuated(model: mujoco.MjModel) -> mujoco.MjModel:
@@ -134,8 +142,9 @@ class Controller:
         self.dt = model.opt.timestep
         self.t = 0.0
         self.G_prev = rs.G
-        self.q_nom = np.array([data.qpos[idx.qposadr[model.joint(int(j)).name]] for j in
-                               [model.dof_jntid[idx.red_dofs[k]] for k in idx.act_red]])
+        # qpos address of each actuated output (a hinge: one address per dof)
+        self._act_qpos = np.array([model.jnt_qposadr[model.dof_jntid[idx.red_dofs[k]]] for k in idx.act_red])
+        self.q_nom = data.qpos[self._act_qpos].copy()
         self.heading = _yaw(rs.R_base)
         self.ground_z = float(min(rs.foot_pos[s][2] for s in SIDES))
         self.phase = "stand" if self.cfg.walk else "stand_only"
@@ -171,6 +180,8 @@ class Controller:
         cmd = np.clip(np.asarray(command, float), -np.asarray(cfg.max_command), np.asarray(cfg.max_command))
         mujoco.mj_forward(model, data)
         rs = reduced_state(model, data, idx, self.G_prev)
+        t_model = time.perf_counter()
+        self.planner.last_compute_s = 0.0
         if touch is not None:
             rs.touch = dict(touch)
         self.G_prev = rs.G
@@ -185,14 +196,24 @@ class Controller:
         else:
             ground_z = float(min(rs.foot_pos[s][2] for s in SIDES))
         tasks = self._tasks(model, data, rs, com_acc, ground_z, stance, swing_acc, cop)
-        T = torque_matrix(self.kin, data.qpos, idx.qposadr)
+        t_tasks = time.perf_counter()
+        if cfg.torque_map == "mujoco":
+            T = np.linalg.inv(motor_jacobian_mujoco(model, data, idx, rs.G)).T
+        else:
+            T = torque_matrix(self.kin, data.qpos, idx.qposadr)
+        t_map = time.perf_counter()
         sol = self.wbc.solve(rs, tasks, T)
         ctrl = self._ctrl(data, np.clip(sol.u, -self.u_max, self.u_max))
         self.last = dict(solution=sol, tasks=tasks, T=T, rs=rs)
         self.t += self.dt
         if self.phase == "walk":
             self.step_t += self.dt
-        self.last_compute_s = time.perf_counter() - t0
+        end = time.perf_counter()
+        self.last_compute_s = end - t0
+        # where the tick's time went (benchmarks/mpc.py): the footstep QP inside the gait logic
+        planner = self.planner.last_compute_s
+        self.last_timing = {"model": t_model - t0, "planner": planner, "gait_and_tasks": t_tasks - t_model - planner,
+                            "torque_map": t_map - t_tasks, "wbc": end - t_map}
         return ctrl
 
     def _standing_com_acc(self, rs, cmd: np.ndarray) -> np.ndarray:
@@ -264,8 +285,7 @@ class Controller:
         base_yaw = self.stance_yaw if self.phase != "walk" else 0.5 * (self.stance_yaw + getattr(self, "swing_yaw", self.stance_yaw))
         base_acc = cfg.kp_base * _rotvec(_rotz(base_yaw) @ rs.R_base.T) - cfg.kd_base * rs.w_base
         stance_acc = {s: {p: -cfg.kd_stance * (rs.J_point[s][p] @ rs.qd) for p in POINTS} for s in SIDES}
-        q_act = np.array([data.qpos[idx.qposadr[model.joint(int(model.dof_jntid[idx.red_dofs[k]])).name]]
-                          for k in idx.act_red])
+        q_act = data.qpos[self._act_qpos]
         posture = cfg.kp_posture * (self.q_nom - q_act) - cfg.kd_posture * rs.qd[idx.act_red]
         return Tasks(com_acc=com_acc, base_ang_acc=base_acc, stance=stance, stance_acc=stance_acc,
                      swing_acc=swing_acc, posture_acc=posture, cop=cop)

@@ -27,6 +27,7 @@ Periodic gait (constant command, heading frame, ``E = e^{omega T_nom}``): a left
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import osqp
@@ -99,6 +100,7 @@ class FootstepPlanner:
         self._A_mask: np.ndarray | None = None
         self._last: tuple[np.ndarray, Plan] | None = None   # (stance foothold, its last plan)
         self.fallbacks: dict[str, int] = {}     # OSQP status -> plans that fell back
+        self.last_compute_s = 0.0
 
     def _u(self, i: int) -> slice:   # columns of u_{i+1}
         return slice(4 * i, 4 * i + 2)
@@ -112,6 +114,12 @@ class FootstepPlanner:
 
         ``command = (vx, vy, yaw_rate)`` in the heading frame; ``heading`` is the stance foot's yaw.
         """
+        t0 = time.perf_counter()
+        plan = self._plan(stance_pos, stance_is_left, xi, t_in_step, command, heading)
+        self.last_compute_s = time.perf_counter() - t0
+        return plan
+
+    def _plan(self, stance_pos, stance_is_left, xi, t_in_step, command, heading) -> Plan:
         cfg, N = self.cfg, self.cfg.horizon
         w = cfg.omega
         u0 = np.asarray(stance_pos, float)[:2]

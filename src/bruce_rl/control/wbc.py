@@ -118,35 +118,38 @@ class WholeBodyQP:
         return self._last
 
     def _cost(self, rs: ReducedState, tasks: Tasks) -> tuple[np.ndarray, np.ndarray]:
-        """The QP's cost ``(P, q)``: the weighted tasks, the CoP at the stance foothold, regularisation."""
+        """The QP's cost ``(P, q)``: the weighted tasks ``sum_k w_k |A_k qdd - a_k|^2`` (stacked into
+        one product), the posture of the actuated outputs, the CoP at the stance foothold, regularisation."""
         cfg, nr, n = self.cfg, self.nr, self.n
-        P = np.zeros((n, n))
-        q = np.zeros(n)
-
-        def add(A, b, w):
-            nonlocal P, q
-            W = np.broadcast_to(np.asarray(w, float), (A.shape[0],))
-            P[:nr, :nr] += A.T @ (W[:, None] * A)
-            q[:nr] -= A.T @ (W * b)
-
-        add(rs.J_com, tasks.com_acc, cfg.w_com)
-        add(rs.J_base_rot, tasks.base_ang_acc, cfg.w_base)
+        rows, targets, weights = [rs.J_com, rs.J_base_rot], [tasks.com_acc, tasks.base_ang_acc], \
+            [np.broadcast_to(np.asarray(cfg.w_com, float), (3,)), np.full(3, cfg.w_base)]
         for s in SIDES:
             if tasks.stance[s]:
                 for p in POINTS:
-                    add(rs.J_point[s][p], tasks.stance_acc[s][p], cfg.w_stance)
+                    rows.append(rs.J_point[s][p])
+                    targets.append(tasks.stance_acc[s][p])
+                    weights.append(np.full(3, cfg.w_stance))
             else:
-                add(rs.J_foot[s][:3], tasks.swing_acc[s][:3], cfg.w_swing_pos)
+                rows.append(rs.J_foot[s][:3])
+                targets.append(tasks.swing_acc[s][:3])
+                weights.append(np.full(3, cfg.w_swing_pos))
                 # orientation in the foot frame: pitch and yaw only. The sole is a capsule along
                 # the foot's x axis, so its roll does not change how it lands, and a 5-dof leg cannot
                 # set roll independently of the hip (asking for it fights the CoM and torso tasks).
                 Rf = rs.foot_R[s]
-                add(Rf.T @ rs.J_foot[s][3:], Rf.T @ tasks.swing_acc[s][3:], np.array([0.0, 1.0, 1.0]) * cfg.w_swing_rot)
-        Sel = np.zeros((len(self.act), nr))
-        Sel[np.arange(len(self.act)), self.act] = 1.0
+                rows.append(Rf.T @ rs.J_foot[s][3:])
+                targets.append(Rf.T @ tasks.swing_acc[s][3:])
+                weights.append(np.array([0.0, 1.0, 1.0]) * cfg.w_swing_rot)
+        A, b, W = np.vstack(rows), np.concatenate(targets), np.concatenate(weights)
+        P = np.zeros((n, n))
+        q = np.zeros(n)
+        P[:nr, :nr] = A.T @ (W[:, None] * A)
+        q[:nr] = -A.T @ (W * b)
+        # posture: the actuated outputs' accelerations, legs then arms
         w_post = np.full(len(self.act), cfg.w_posture_leg)
         w_post[10:] = cfg.w_posture_arm
-        add(Sel, tasks.posture_acc, w_post)
+        P[self.act, self.act] += w_post
+        q[self.act] -= w_post * tasks.posture_acc
         if tasks.cop is not None:
             # The LIPM/DCM plan assumes the CoP at the stance foothold; left free, the QP would slide
             # it to the heel or toe to buy angular momentum, and the CoM would run off the plan.
@@ -157,8 +160,8 @@ class WholeBodyQP:
                     for p in POINTS:
                         row[:, force_slice(s, p).start + 2] = rs.point_pos[s][p][:2] - tasks.cop[:2]
             P[nr:, nr:] += cfg.w_cop * row.T @ row
-        P[:nr, :nr] += cfg.w_qdd * np.eye(nr)
-        P[nr:, nr:] += cfg.w_force * np.eye(self.nf)
+        P[np.arange(nr), np.arange(nr)] += cfg.w_qdd
+        P[np.arange(nr, n), np.arange(nr, n)] += cfg.w_force
         return P, q
 
     @staticmethod
