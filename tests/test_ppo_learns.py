@@ -36,6 +36,10 @@ class _State:
     truncated: jax.Array
     metrics: dict
 
+    @property
+    def step(self):   # the episode step, as LocomotionEnv's state has it
+        return self.t
+
 
 class PointMass:
     """The interface ``Learner`` uses of ``LocomotionEnv``: pure ``reset``/``step``, sizes, auto-reset."""
@@ -86,7 +90,7 @@ def _evaluate(learner, ts, episodes=256) -> float:
     return float(total.mean())
 
 
-def _train(flip: bool, monkeypatch) -> tuple[float, float]:
+def _train(flip: bool, monkeypatch, cfg: PPOConfig = CFG) -> tuple[float, float]:
     if flip:
         original = ppo.ppo_losses.compute_ppo_loss
 
@@ -95,8 +99,8 @@ def _train(flip: bool, monkeypatch) -> tuple[float, float]:
             return total - 2.0 * metrics["policy_loss"], metrics   # the surrogate's gradient, reversed
 
         monkeypatch.setattr(ppo.ppo_losses, "compute_ppo_loss", flipped)
-    learner = ppo.Learner(PointMass(), CFG)
-    ts = learner.init(CFG.seed)
+    learner = ppo.Learner(PointMass(), cfg)
+    ts = learner.init(cfg.seed)
     before = _evaluate(learner, ts)
     rts = learner.replicate(ts)
     env_state = learner.reset_envs(jax.random.PRNGKey(1))
@@ -129,6 +133,37 @@ def test_ppo_learns_the_point_mass_and_fails_with_the_gradient_reversed(monkeypa
     assert after > zero + 0.8 * (best - zero), (before, after, zero, best)
     _, reversed_ = _train(True, monkeypatch)
     assert reversed_ < before, (before, reversed_)         # ascending the loss makes the policy worse
+
+
+def test_held_exploration_noise_is_one_gaussian_draw_per_hold_and_the_learner_still_learns(monkeypatch):
+    """``ppo.noise_hold_steps=5``: within each environment the standardised noise ``(a - mu) / std``
+    of the sampled actions is one draw for steps 0-4 and another for 5-9, different across
+    environments and standard normal across them; PPO on that data still solves the point mass."""
+    from brax.training import acting
+
+    cfg = dataclasses.replace(CFG, noise_hold_steps=5)
+    learner = ppo.Learner(PointMass(), cfg)
+    ts = learner.init(0)
+    params = (ts.normalizer_params, ts.params.policy)
+    mean = ppo.deterministic_policy(learner.network, params)
+
+    def unroll(key):
+        sample = ppo._per_env_sampling(learner.make_policy(params), cfg.num_envs, cfg.noise_hold_steps, key)
+        state = learner.benv.reset(jax.random.split(key, cfg.num_envs))
+        _, data = acting.generate_unroll(learner.benv, state, sample, key, STEPS, extra_fields=())
+        return data
+
+    data = jax.pmap(unroll, axis_name=ppo.AXIS)(jax.random.PRNGKey(3)[None])
+    obs = data.observation[ppo.POLICY_KEY][0]                           # [T, envs, 2]
+    assert np.array_equal(np.asarray(data.observation[ppo.STEP_KEY][0][:, 0]), np.arange(STEPS))
+    noise = (np.asarray(data.extras["policy_extras"]["raw_action"][0]) - np.asarray(mean(obs))) / 0.5
+    for a, b in ((0, 5), (5, 10)):
+        np.testing.assert_allclose(noise[a:b], np.broadcast_to(noise[a], noise[a:b].shape), atol=1e-4)
+    assert np.abs(noise[0] - noise[5]).min() > 1e-3 and np.abs(noise[0, 0] - noise[0, 1]).min() > 1e-3
+    assert 0.7 < float(np.std(noise[[0, 5]])) < 1.3 and abs(float(np.mean(noise[[0, 5]]))) < 0.3
+    zero, best = _zero_action_return(), _optimal_return()
+    _, after = _train(False, monkeypatch, cfg)
+    assert after > zero + 0.8 * (best - zero), (after, zero, best)
 
 
 _TWO_DEVICES = r"""

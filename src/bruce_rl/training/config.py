@@ -56,6 +56,9 @@ class PPOConfig:
     # x action_scale 0.5 = 25 mrad on the targets: such noise costs survival on this robot, yet the
     # kicks stage learns best from it (measured: docs/training.md, "Settings")
     init_noise_std: float = 0.05
+    # ours (Brax: 1, new noise every step): the exploration noise is held for this many control
+    # steps (training/ppo.py, _per_env_sampling)
+    noise_hold_steps: int = 1
     # ours (paper, Brax: none): Yu, Turk & Liu's mirror loss |mu(o) - M mu(M o)|^2 on the policy's
     # mean, with this weight (training/ppo.py; env/symmetry.py gives BRUCE's mirror)
     symmetry_weight: float = 0.0
@@ -74,7 +77,8 @@ class PPOConfig:
             raise UserError(f"ppo.distribution must be normal or tanh_normal, got {self.distribution!r}")
         if self.symmetry_weight < 0:
             raise UserError(f"ppo.symmetry_weight must be >= 0 (0: no mirror loss), got {self.symmetry_weight}")
-        for name in ("num_envs", "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch"):
+        for name in ("num_envs", "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch",
+                     "noise_hold_steps"):
             if getattr(self, name) < 1:
                 raise UserError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
 

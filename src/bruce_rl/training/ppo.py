@@ -40,19 +40,22 @@ from bruce_rl.training.config import PPOConfig
 
 AXIS = "devices"
 POLICY_KEY, CRITIC_KEY = "state", "privileged_state"
+STEP_KEY = "episode_step"
 
 
 class BraxEnv:
-    """The batched environment as Brax's acting functions expect it (``reset``, ``step`` -> State)."""
+    """The batched environment as Brax's acting functions expect it (``reset``, ``step`` -> State).
+    ``with_step``: the observations also carry each environment's episode step (``STEP_KEY``), for
+    exploration noise held over several steps (``_per_env_sampling``); no network reads it."""
 
-    def __init__(self, env: LocomotionEnv):
-        self.env = env
+    def __init__(self, env: LocomotionEnv, with_step: bool = False):
+        self.env, self.with_step = env, with_step
         self._reset, self._step = jax.vmap(env.reset), jax.vmap(env.step)
 
-    @staticmethod
-    def wrap(s) -> BraxState:
+    def wrap(self, s) -> BraxState:
         f = jnp.float32
-        return BraxState(pipeline_state=s, obs={POLICY_KEY: s.obs, CRITIC_KEY: s.privileged}, reward=s.reward,
+        obs = {POLICY_KEY: s.obs, CRITIC_KEY: s.privileged, **({STEP_KEY: s.step} if self.with_step else {})}
+        return BraxState(pipeline_state=s, obs=obs, reward=s.reward,
                          done=s.done.astype(f), metrics={},
                          info={"truncation": s.truncated.astype(f), "metrics": s.metrics})
 
@@ -161,7 +164,7 @@ class Learner:
 
     def __init__(self, env: LocomotionEnv, cfg: PPOConfig, devices=None):
         self.cfg, self.env = cfg, env
-        self.benv = BraxEnv(env)
+        self.benv = BraxEnv(env, with_step=cfg.noise_hold_steps > 1)
         self.devices = list(devices) if devices is not None else jax.local_devices()
         n = len(self.devices)
         if cfg.num_envs % n:
@@ -261,7 +264,7 @@ class Learner:
         cfg = self.cfg
         key_sgd, key_unroll, key_next = jax.random.split(ts.key, 3)
         policy = _per_env_sampling(self.make_policy((ts.normalizer_params, ts.params.policy)),
-                                   cfg.num_envs // len(self.devices))
+                                   cfg.num_envs // len(self.devices), cfg.noise_hold_steps, key_unroll)
         rollouts = cfg.batch_size * cfg.num_minibatches // cfg.num_envs
 
         def unroll(carry, _):
@@ -275,6 +278,9 @@ class Learner:
         # [rollouts, T, envs, ...] -> [rollouts * envs, T, ...]
         data = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 1, 2).reshape((-1, cfg.unroll_length) + x.shape[3:]),
                                       data)
+        if self.benv.with_step:   # the networks' observations only (the normaliser's tree)
+            data = data._replace(observation={k: data.observation[k] for k in (POLICY_KEY, CRITIC_KEY)},
+                                 next_observation={k: data.next_observation[k] for k in (POLICY_KEY, CRITIC_KEY)})
         # With the adaptive-KL schedule the normaliser is updated after SGD (as in Brax), so the KL
         # compares the policy before and after the update on the same normalised inputs.
         adaptive = cfg.learning_rate_schedule == "ADAPTIVE_KL"
@@ -332,15 +338,24 @@ def _with_symmetry_loss(loss_fn, network, mirror: symmetry.Mirror, weight: float
     return loss
 
 
-def _per_env_sampling(policy, envs_per_device: int):
+def _per_env_sampling(policy, envs_per_device: int, hold: int = 1, rollout_key=None):
     """``policy`` with each environment's action noise drawn from the step's key folded with the
     environment's global index (device index x its share + local index). The devices share one
     training key, so a policy sampling from it directly would give every device the same noise
     (environment i of each device the same exploration); and the data of an iteration is then the
-    same however the environments are spread over devices."""
+    same however the environments are spread over devices.
+
+    ``hold`` > 1 (``ppo.noise_hold_steps``; not Brax's): the noise is drawn once per ``hold``
+    episode steps from ``rollout_key`` (the iteration's) folded with the environment's index and
+    ``step // hold``, so each action is still the Gaussian ``mu + std * n`` PPO's ratio assumes, but
+    consecutive actions share ``n``: a perturbation that lasts long enough to move a foot."""
     def sample(obs, key):
-        first = jax.lax.axis_index(AXIS) * envs_per_device
-        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(first + jnp.arange(envs_per_device))
+        envs = jax.lax.axis_index(AXIS) * envs_per_device + jnp.arange(envs_per_device)
+        if hold > 1:
+            keys = jax.vmap(lambda i, b: jax.random.fold_in(jax.random.fold_in(rollout_key, i), b))(
+                envs, obs[STEP_KEY] // hold)
+        else:
+            keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(envs)
         return jax.vmap(policy)(obs, keys)
     return sample
 
