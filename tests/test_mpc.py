@@ -163,13 +163,14 @@ def recorded(bruce):
     return m, ctl, states
 
 
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
 @pytest.mark.parametrize("u_scale", [1.0, 0.35])
-def test_wbc_solution_satisfies_friction_cones_and_torque_limits(recorded, u_scale):
+def test_wbc_solution_satisfies_friction_cones_and_torque_limits(recorded, u_scale, solver):
     m, ctl, states = recorded
     d = mujoco.MjData(m)
     idx = RobotIndex.from_model(m)
     u_max = m.actuator_forcerange[idx.actuators, 1] * u_scale   # 0.35: the limits bind (2.8 N m BEARs)
-    cfg = WbcConfig()
+    cfg = WbcConfig(solver=solver)
     qp = WholeBodyQP(idx.n_red, idx.act_red, u_max, cfg)
     binding = 0
     for qpos, qvel, tasks in states:
@@ -200,37 +201,39 @@ def test_wbc_solution_satisfies_friction_cones_and_torque_limits(recorded, u_sca
         assert binding > 0   # the tightened limits were actually active somewhere
 
 
-def test_an_infeasible_wbc_qp_falls_back_on_the_last_torques_and_is_counted(recorded):
+@pytest.mark.parametrize("solver,cap,capped", [("daqp", 0, "iteration limit"), ("osqp", 1, "maximum iterations reached")])
+def test_an_infeasible_wbc_qp_falls_back_on_the_last_torques_and_is_counted(recorded, solver, cap, capped):
     """Normal forces bounded to [0, -1] N (bounds OSQP refuses, silently solving the previous
-    problem again) and a one-iteration cap: the QP holds its last solution's torques, counts each
+    problem again) and an iteration cap below what it needs: the QP holds its last solution's torques, counts each
     tick, and solves again once the problem is sound."""
     m, ctl, states = recorded
     d = mujoco.MjData(m)
     idx = RobotIndex.from_model(m)
-    qp = WholeBodyQP(idx.n_red, idx.act_red, m.actuator_forcerange[idx.actuators, 1], WbcConfig())
+    cfg = WbcConfig(solver=solver)
+    u_max = 0.35 * m.actuator_forcerange[idx.actuators, 1]     # binding limits: an active set to find
+    qp = WholeBodyQP(idx.n_red, idx.act_red, u_max, cfg)
 
     def solve(k):
         d.qpos[:], d.qvel[:] = states[k][:2]
         mujoco.mj_forward(m, d)
         return qp.solve(reduced_state(m, d, idx), states[k][2], torque_matrix(ctl.kin, d.qpos, idx.qposadr))
 
-    first = solve(0)
+    first = solve(30)          # walking (a state every 40 ms; the walk starts at 1 s)
     assert not first.status.startswith("fallback") and qp.fallbacks == {}
-    qp.cfg = dataclasses.replace(WbcConfig(), normal_force_max_n=-1.0)
-    held = [solve(k) for k in (1, 2)]
+    qp.cfg = dataclasses.replace(cfg, normal_force_max_n=-1.0)
+    held = [solve(k) for k in (31, 32)]
     assert all(h.status == "fallback: invalid bounds (lower > upper)" for h in held)
-    qp.cfg = dataclasses.replace(WbcConfig(), max_iter=1)
-    held.append(solve(3))
-    assert held[-1].status == "fallback: maximum iterations reached"
-    assert qp.fallbacks == {"invalid bounds (lower > upper)": 2, "maximum iterations reached": 1}
+    qp.cfg = dataclasses.replace(cfg, max_iter=cap)
+    held.append(solve(33))
+    assert held[-1].status == f"fallback: {capped}"
+    assert qp.fallbacks == {"invalid bounds (lower > upper)": 2, capped: 1}
     for h in held:
         np.testing.assert_array_equal(h.u, first.u)
-    qp.cfg = WbcConfig()
-    again = solve(4)
+    qp.cfg = cfg
+    again = solve(34)
     assert not again.status.startswith("fallback") and not np.array_equal(again.u, first.u)
     # before any solution, the fallback is zero torque
-    fresh = WholeBodyQP(idx.n_red, idx.act_red, m.actuator_forcerange[idx.actuators, 1],
-                        dataclasses.replace(WbcConfig(), normal_force_max_n=-1.0))
+    fresh = WholeBodyQP(idx.n_red, idx.act_red, u_max, dataclasses.replace(cfg, normal_force_max_n=-1.0))
     d.qpos[:], d.qvel[:] = states[0][:2]
     mujoco.mj_forward(m, d)
     sol = fresh.solve(reduced_state(m, d, idx), states[0][2], torque_matrix(ctl.kin, d.qpos, idx.qposadr))

@@ -218,7 +218,8 @@ def cmd_bench_mpc(args: argparse.Namespace) -> int:
     from bruce_rl.benchmarks import mpc
 
     config = mpc.MpcBenchConfig(seconds=args.seconds, command=(args.vx, 0.0, 0.0), state=args.state,
-                                core=None if args.core < 0 else args.core)
+                                core=None if args.core < 0 else args.core, replan_ticks=args.replan_ticks,
+                                wbc_max_iter=args.wbc_max_iter, planner_max_iter=args.planner_max_iter)
     result = mpc.run(config, progress=_progress)
     print()
     print(mpc.markdown(result))
@@ -234,6 +235,9 @@ def _add_mpc(sub) -> None:
     p.add_argument("--state", choices=("true", "estimated"), default="true",
                    help="the simulator's state or the estimator's (IMU + encoders, control/estimator.py)")
     p.add_argument("--core", type=int, default=0, help="pin the process to this CPU core (-1: do not pin)")
+    p.add_argument("--replan-ticks", type=int, help="footstep QP every this many ticks (default: the controller's)")
+    p.add_argument("--wbc-max-iter", type=int, help="OSQP's iteration cap of the whole-body QP (default: the controller's)")
+    p.add_argument("--planner-max-iter", type=int, help="OSQP's iteration cap of the footstep QP")
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench_mpc)
 

@@ -26,6 +26,19 @@ class MpcBenchConfig:
     state: str = "true"                # true | estimated
     warmup_ticks: int = 50             # OSQP's set-up and the first solves
     core: int | None = 0               # pin to this core (None: leave the affinity as it is)
+    replan_ticks: int | None = None    # the controller's settings to time (None: its defaults)
+    wbc_max_iter: int | None = None
+    planner_max_iter: int | None = None
+
+    def controller(self):
+        from bruce_rl.control.controller import ControllerConfig
+
+        c = ControllerConfig()
+        planner = {k: v for k, v in (("replan_ticks", self.replan_ticks), ("max_iter", self.planner_max_iter))
+                   if v is not None}
+        wbc = {"max_iter": self.wbc_max_iter} if self.wbc_max_iter is not None else {}
+        return dataclasses.replace(c, planner=dataclasses.replace(c.planner, **planner),
+                                   wbc=dataclasses.replace(c.wbc, **wbc))
 
     def __post_init__(self) -> None:
         if self.state not in ("true", "estimated"):
@@ -49,7 +62,7 @@ def run(cfg: MpcBenchConfig, progress=print) -> dict:
     import mujoco
 
     from bruce_rl.control.closed_loop import make_sim
-    from bruce_rl.control.controller import Controller, ControllerConfig
+    from bruce_rl.control.controller import Controller
     from bruce_rl.control.estimator import EstimatorConfig, Readings, SensorNoise, StateEstimator, imu_tilt
     from bruce_rl.env import termination
 
@@ -62,11 +75,13 @@ def run(cfg: MpcBenchConfig, progress=print) -> dict:
         tilt = imu_tilt(noise, rng)
         est = StateEstimator(model, EstimatorConfig())
         seen = est.reset(data, Readings.from_sim(model, data, noise, rng, tilt), tilt)
-    ctl = Controller(ControllerConfig()).reset(model, seen)
+    ctl = Controller(cfg.controller()).reset(model, seen)
     n = int(round(cfg.seconds / model.opt.timestep))
     ticks, parts, fell = [], {p: [] for p in PARTS}, None
+    c = cfg.controller()
     progress(f"bench mpc: {cfg.seconds:g} s of control at 500 Hz, {cfg.state} state, command {list(cfg.command)}, "
-             f"{pinned}")
+             f"{pinned}; footstep QP every {c.planner.replan_ticks} tick(s), OSQP caps {c.planner.max_iter} / "
+             f"{c.wbc.max_iter}")
     for k in range(n):
         t0 = time.perf_counter()
         if cfg.state == "estimated":

@@ -154,6 +154,7 @@ class Controller:
         self.swing_start = None
         self.swing_target = None
         self.plan = None
+        self._ticks = 0
         self.steps_taken = 0
         self.com0 = rs.com.copy()
         self.shift_from = None
@@ -167,7 +168,7 @@ class Controller:
 
     @property
     def fallbacks(self) -> dict[str, dict[str, int]]:
-        """Solves that fell back (planner.py, wbc.py), by QP and OSQP status."""
+        """Solves that fell back (planner.py, wbc.py), by QP and solver status."""
         return {"planner": dict(self.planner.fallbacks), "wbc": dict(self.wbc.fallbacks)}
 
     # ------------------------------------------------------------------ one tick
@@ -206,6 +207,7 @@ class Controller:
         ctrl = self._ctrl(data, np.clip(sol.u, -self.u_max, self.u_max))
         self.last = dict(solution=sol, tasks=tasks, T=T, rs=rs)
         self.t += self.dt
+        self._ticks += 1
         if self.phase == "walk":
             self.step_t += self.dt
         end = time.perf_counter()
@@ -249,7 +251,9 @@ class Controller:
         xi = rs.com[:2] + rs.com_vel[:2] / w
         cmd_plan = cmd.copy()
         cmd_plan[:2] += self.v_bias
-        self.plan = self.planner.plan(u0, self.stance == "l", xi, self.step_t, cmd_plan, self.stance_yaw)
+        # the footstep QP at its own rate (planner.replan_ticks; stock: every tick), and at each step's start
+        if self.plan is None or self.step_t == 0.0 or self._ticks % cfg.planner.replan_ticks == 0:
+            self.plan = self.planner.plan(u0, self.stance == "l", xi, self.step_t, cmd_plan, self.stance_yaw)
         frac = self.step_t / max(self.plan.duration, 1e-3)
         if frac < 1.0 - cfg.swing.freeze_fraction or self.swing_target is None:
             self.swing_target = self.plan.steps[0].copy()

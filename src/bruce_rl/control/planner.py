@@ -30,8 +30,6 @@ import dataclasses
 import time
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from bruce_rl.control import qp
 
@@ -56,6 +54,14 @@ class PlannerConfig:
     w_step: float = 1.0
     w_offset: float = 10.0
     w_tau: float = 0.3
+    max_iter: int = 1000               # the solver's iteration cap (OSQP: a capped, feasible iterate is taken: qp.py)
+    solver: str = "daqp"               # stock: OSQP (control/qp.py)
+    replan_ticks: int = 1              # solve every this many control ticks (stock: every tick, 500 Hz)
+
+    def __post_init__(self) -> None:
+        if self.replan_ticks < 1 or self.max_iter < 1:
+            raise ValueError(f"planner replan_ticks and max_iter must be >= 1, got {self.replan_ticks}, "
+                             f"{self.max_iter}")
 
     @property
     def omega(self) -> float:
@@ -96,10 +102,9 @@ class FootstepPlanner:
         N = cfg.horizon
         self.n = 4 * N + 1
         self._tau_col = 4 * N
-        self._prob: osqp.OSQP | None = None
-        self._A_mask: np.ndarray | None = None
+        self._qp: qp.QP | None = None
         self._last: tuple[np.ndarray, Plan] | None = None   # (stance foothold, its last plan)
-        self.fallbacks: dict[str, int] = {}     # OSQP status -> plans that fell back
+        self.fallbacks: dict[str, int] = {}     # solver status -> plans that fell back
         self.last_compute_s = 0.0
 
     def _u(self, i: int) -> slice:   # columns of u_{i+1}
@@ -224,18 +229,7 @@ class FootstepPlanner:
             hi += [0.0, 0.0]
 
     def _solve(self, P, q, A, l, u):
-        # Fixed structural pattern (dense blocks where a coefficient can be non-zero), so that OSQP is
-        # set up once and only updated (warm-started) at 500 Hz.
-        if self._prob is None:
-            self._A_mask = np.ones_like(A, dtype=bool)
-            self._P_mask = np.triu(np.ones_like(P, dtype=bool))
-            self._prob = osqp.OSQP()
-            # the pattern only; the data (checked by qp.solve) comes with the update
-            free = np.full(len(l), np.inf)
-            self._prob.setup(sp.csc_matrix(np.where(self._P_mask, 1.0, 0.0)), np.zeros_like(q),
-                             sp.csc_matrix(np.ones_like(A)), -free, free, verbose=False,
-                             eps_abs=1e-7, eps_rel=1e-7, polishing=True, max_iter=1000)
-        x, status = qp.solve(self._prob, np.triu(P).T[self._P_mask.T], A.T[self._A_mask.T], q, l, u)
-        if x is None:
-            self._prob = None           # no warm start from a failed solve's iterate
-        return x, status
+        if self._qp is None or (self._qp.solver, self._qp.max_iter) != (self.cfg.solver, self.cfg.max_iter):
+            self._qp = qp.QP(self.cfg.solver, np.ones(P.shape, dtype=bool), np.ones(A.shape, dtype=bool),
+                             self.cfg.max_iter, 1e-7)
+        return self._qp.solve(P, q, A, l, u)

@@ -16,9 +16,9 @@ forces, friction 0.5, normal force up to 100 N (shared/bruce-facts.md). Here:
 the 16 motor torques. The torque limits are imposed on the motors, where the BEAR's current limit
 acts, not on the outputs (the differential shares two motors between roll and pitch).
 
-A solve that returns no solution (invalid or infeasible data, OSQP's iteration cap: qp.py) is no
-crash: the motors keep the last solution's torques for the tick (zero before any), the
-solver is set up afresh for the next one, and ``fallbacks`` counts it by OSQP's status.
+A solve that returns no solution (invalid or infeasible data, the iteration cap: qp.py) is no
+crash: the motors keep the last solution's torques for the tick (zero before any), and
+``fallbacks`` counts it by the solver's status.
 Task-space accelerations drop the ``Jdot qd`` terms (slow walking; the feedback absorbs them).
 """
 
@@ -27,8 +27,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from bruce_rl.control import qp
 from bruce_rl.control.robot_state import SIDES, ReducedState
@@ -52,6 +50,8 @@ class WbcConfig:
     w_force: float = 1e-4
     eps: float = 1e-6
     max_iter: int = 1000
+    # stock: OSQP; ours: DAQP, the same solution 10 x faster (control/qp.py, docs/mpc.md "Real time")
+    solver: str = "daqp"
 
 
 @dataclasses.dataclass
@@ -94,9 +94,9 @@ class WholeBodyQP:
                 F[4 * k + j, 3 * k + axis] = sign
                 F[4 * k + j, 3 * k + 2] = -mu
         self._F = F
-        self._prob: osqp.OSQP | None = None
+        self._qp: qp.QP | None = None
         self._last: WbcSolution | None = None
-        self.fallbacks: dict[str, int] = {}     # OSQP status -> ticks that fell back
+        self.fallbacks: dict[str, int] = {}     # solver status -> ticks that fell back
 
     def solve(self, rs: ReducedState, tasks: Tasks, T: np.ndarray) -> WbcSolution:
         nr = self.nr
@@ -195,8 +195,7 @@ class WholeBodyQP:
         return A, lo, hi
 
     def _solve(self, P, q, A, lo, hi):
-        if self._prob is None:
-            self._P_mask = np.triu(np.ones(P.shape, dtype=bool))
+        if self._qp is None or (self._qp.solver, self._qp.max_iter) != (self.cfg.solver, self.cfg.max_iter):
             mask = np.ones(A.shape, dtype=bool)
             nr = self.nr
             mask[6:6 + 16 + self.nf, :nr] = False  # friction and force-bound rows never touch qdd
@@ -204,14 +203,5 @@ class WholeBodyQP:
             fr[:16] = self._F != 0
             fr[16:] = np.eye(self.nf, dtype=bool)
             mask[6:6 + 16 + self.nf, nr:] = fr
-            self._A_mask = mask
-            self._prob = osqp.OSQP()
-            # the pattern only; the data (checked by qp.solve) comes with the update
-            free = np.full(len(lo), np.inf)
-            self._prob.setup(sp.csc_matrix(self._P_mask.astype(float)), np.zeros_like(q),
-                             sp.csc_matrix(mask.astype(float)), -free, free, verbose=False, eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, polishing=True,
-                             max_iter=self.cfg.max_iter, adaptive_rho=True)
-        x, status = qp.solve(self._prob, np.triu(P).T[self._P_mask.T], A.T[self._A_mask.T], q, lo, hi)
-        if x is None:
-            self._prob = None           # no warm start from a failed solve's iterate
-        return x, status
+            self._qp = qp.QP(self.cfg.solver, np.ones(P.shape, dtype=bool), mask, self.cfg.max_iter, self.cfg.eps)
+        return self._qp.solve(P, q, A, lo, hi)
