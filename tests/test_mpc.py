@@ -291,21 +291,21 @@ def test_the_evaluation_runs_several_mpc_jobs_one_after_another():
 def walked(bruce):
     """1.5 s of the true-state controller stepping in place: each tick's exact sensor readings,
     the simulator's state they came from, the controller's stance feet and the touch sensors."""
-    from bruce_rl.control.estimator import Readings, SensorNoise
+    from bruce_rl.control.estimator import SensorNoise, SimSensors
 
     m = torque_actuated(bruce.model)
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
     mujoco.mj_forward(m, d)
     ctl = Controller(ControllerConfig()).reset(m, d)
-    exact, rng = SensorNoise(uniform=0.0, imu_tilt_rad=0.0), np.random.default_rng(0)
+    sensors = SimSensors(m, SensorNoise(uniform=0.0, imu_tilt_rad=0.0))
     ticks = []
     for _ in range(int(1.5 / m.opt.timestep)):
         d.ctrl[:] = ctl.control(m, d, (0.0, 0.0, 0.0))
         mujoco.mj_step(m, d)
         mujoco.mj_forward(m, d)     # the sensors of the state after the step
         touch = {s: d.sensordata[ctl.idx.touch_sensor[s]] > 5.0 for s in SIDES}
-        ticks.append((Readings.from_sim(m, d, exact, rng, np.eye(3)), d.qpos.copy(), d.qvel.copy(),
+        ticks.append((sensors.read(d), d.qpos.copy(), d.qvel.copy(),
                       ctl.stance_feet, touch))
     assert ctl.steps_taken >= 1
     return m, ticks

@@ -63,7 +63,7 @@ def run(cfg: MpcBenchConfig, progress=print) -> dict:
 
     from bruce_rl.control.closed_loop import make_sim
     from bruce_rl.control.controller import Controller
-    from bruce_rl.control.estimator import EstimatorConfig, Readings, SensorNoise, StateEstimator, imu_tilt
+    from bruce_rl.control.estimator import EstimatorConfig, SensorNoise, SimSensors, StateEstimator
     from bruce_rl.env import termination
 
     pinned = _pin(cfg.core)
@@ -71,10 +71,9 @@ def run(cfg: MpcBenchConfig, progress=print) -> dict:
     mujoco.mj_forward(model, data)
     seen = data
     if cfg.state == "estimated":
-        noise, rng = SensorNoise(), np.random.default_rng(0)
-        tilt = imu_tilt(noise, rng)
+        sensors = SimSensors(model, SensorNoise())
         est = StateEstimator(model, EstimatorConfig())
-        seen = est.reset(data, Readings.from_sim(model, data, noise, rng, tilt), tilt)
+        seen = est.reset(data, sensors.read(data), sensors.tilt)
     ctl = Controller(cfg.controller()).reset(model, seen)
     n = int(round(cfg.seconds / model.opt.timestep))
     ticks, parts, fell = [], {p: [] for p in PARTS}, None
@@ -85,7 +84,7 @@ def run(cfg: MpcBenchConfig, progress=print) -> dict:
     for k in range(n):
         t0 = time.perf_counter()
         if cfg.state == "estimated":
-            seen = est.update(Readings.from_sim(model, data, noise, rng, tilt), ctl.stance_feet)
+            seen = est.update(sensors.read(data), ctl.stance_feet)
             t_est = time.perf_counter() - t0
             data.ctrl[:] = ctl.control(model, seen, cfg.command, touch=est.touch())
         else:

@@ -9,8 +9,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.control.controller import Controller, ControllerConfig, torque_actuated
-from bruce_rl.control.estimator import (EstimatorConfig, Readings, SensorNoise, StateEstimator, imu_tilt,
-                                      rotation)
+from bruce_rl.control.estimator import EstimatorConfig, SensorNoise, SimSensors, StateEstimator, rotation
 from bruce_rl.env import termination
 from bruce_rl.model import BuildOptions, build
 
@@ -59,10 +58,9 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
     cmd_fn = command if callable(command) else (lambda t, c=tuple(command): c)
     mujoco.mj_forward(model, data)
     if estimator is not None:
-        rng = np.random.default_rng(noise.seed)
-        tilt = imu_tilt(noise, rng)
+        sensors = SimSensors(model, noise)
         est = StateEstimator(model, estimator)
-        seen = est.reset(data, Readings.from_sim(model, data, noise, rng, tilt), tilt)
+        seen = est.reset(data, sensors.read(data), sensors.tilt)
         err_tilt, err_vel = [], []
     ctl = Controller(config).reset(model, seen if estimator is not None else data)
     dt = model.opt.timestep
@@ -79,7 +77,7 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
         if estimator is None:
             data.ctrl[:] = ctl.control(model, data, cmd_fn(data.time))
         else:
-            seen = est.update(Readings.from_sim(model, data, noise, rng, tilt), ctl.stance_feet)
+            seen = est.update(sensors.read(data), ctl.stance_feet)
             data.ctrl[:] = ctl.control(model, seen, cmd_fn(data.time), touch=est.touch())
             err_tilt.append(_tilt_error_deg(seen.qpos[qa + 3:qa + 7], data.qpos[qa + 3:qa + 7]))
             err_vel.append(float(np.linalg.norm(seen.qvel[da:da + 3] - data.qvel[da:da + 3])))

@@ -18,8 +18,8 @@ this module fills from what BRUCE measures, never from the simulator's state:
   lowest sole (both from the joints, so the base's drift does not enter); the controller's
   touchdown rule reads it in place of the foot's touch sensor.
 
-``Readings.from_sim`` takes the readings from the simulator's sensors with the evaluation's
-sensor model (``SensorNoise``): uniform noise of the environment's ``obs_noise`` on the IMU and
+``SimSensors`` reads them from the simulator's sensors with the evaluation's sensor model
+(``SensorNoise``): uniform noise of the environment's ``obs_noise`` on the IMU and
 the encoders, a fixed IMU tilt (the environment's ``imu_tilt_rad``). ``closed_loop.run(...,
 estimator=...)`` wires it in; the true-state mode stays the default.
 """
@@ -67,20 +67,32 @@ class Readings:
     motor_pos: np.ndarray          # [16] rad, ACTUATORS order
     motor_vel: np.ndarray          # [16] rad/s
 
-    @staticmethod
-    def from_sim(model: mujoco.MjModel, data: mujoco.MjData, noise: SensorNoise, rng: np.random.Generator,
-                 tilt: np.ndarray) -> "Readings":
-        """The simulator's sensors (after its step) with ``noise``; ``tilt``: the IMU's fixed rotation."""
-        def sensor(name):
-            return np.array(data.sensor(name).data, dtype=float)
 
-        def noisy(x, scale=1.0):
-            return x + rng.uniform(-1.0, 1.0, np.shape(x)) * noise.uniform * scale
+class SimSensors:
+    """The simulator's sensors as the robot reads them: ``read(data)`` after each step, with the
+    evaluation's ``noise`` and the IMU's fixed mounting tilt of the run (drawn from ``noise.seed``)."""
 
-        pos = np.array([data.sensor(f"{a}_pos").data[0] for a in ACTUATORS])
-        vel = np.array([data.sensor(f"{a}_vel").data[0] for a in ACTUATORS])
-        return Readings(gyro=noisy(tilt.T @ sensor("imu_gyro")), acc=noisy(tilt.T @ sensor("imu_acc"), 9.81),
-                        motor_pos=noisy(pos), motor_vel=noisy(vel))
+    def __init__(self, model: mujoco.MjModel, noise: SensorNoise = SensorNoise()):
+        self.noise = noise
+        self.rng = np.random.default_rng(noise.seed)
+        self.tilt = imu_tilt(noise, self.rng)
+
+        def adr(name, n=1):
+            sensor = model.sensor(name)
+            return np.arange(sensor.adr[0], sensor.adr[0] + n)
+
+        self._gyro, self._acc = adr("imu_gyro", 3), adr("imu_acc", 3)
+        self._pos = np.concatenate([adr(f"{a}_pos") for a in ACTUATORS])
+        self._vel = np.concatenate([adr(f"{a}_vel") for a in ACTUATORS])
+
+    def read(self, data: mujoco.MjData) -> Readings:
+        sd, u, scale = data.sensordata, self.noise.uniform, self.tilt.T
+
+        def noisy(x, k=1.0):
+            return x + self.rng.uniform(-u * k, u * k, x.shape) if u > 0 else x
+
+        return Readings(gyro=noisy(scale @ sd[self._gyro]), acc=noisy(scale @ sd[self._acc], 9.81),
+                        motor_pos=noisy(sd[self._pos].copy()), motor_vel=noisy(sd[self._vel].copy()))
 
 
 def imu_tilt(noise: SensorNoise, rng: np.random.Generator) -> np.ndarray:

@@ -122,8 +122,14 @@ def constraint_basis(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex
                            "do not disable equality constraints (opt.disableflags)")
     J = efc_dense(model, data)[rows]
     Jd, Jr = J[:, idx.dep_dofs], J[:, idx.red_dofs]
-    sol, _, rank, _ = np.linalg.lstsq(Jd, -Jr, rcond=1e-9)
-    if rank < len(idx.dep_dofs):
+    # least squares by the normal equations (a 12 x 12 solve: a third of lstsq's SVD at 500 Hz);
+    # a chain that fixes fewer dofs than it should makes them singular (or the ratios unbounded)
+    try:
+        sol = np.linalg.solve(Jd.T @ Jd, -Jd.T @ Jr)
+    except np.linalg.LinAlgError:
+        sol = None
+    if sol is None or not np.abs(sol).max() < 1e6:
+        rank = np.linalg.matrix_rank(Jd)
         raise RuntimeError(f"the mechanisms' constraints fix only {rank} of {len(idx.dep_dofs)} dependent dofs: "
                            f"the chain is singular here or a mechanism is open; use the all-closed model")
     G[idx.dep_dofs] = sol
