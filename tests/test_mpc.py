@@ -347,3 +347,21 @@ def _quat_mat(q):
     out = np.zeros(9)
     mujoco.mju_quat2Mat(out, np.asarray(q, float))
     return out
+
+
+@pytest.mark.parametrize("state", ["true", "estimated"])
+def test_the_real_time_benchmark_times_every_tick_and_its_parts(state):
+    """``bruce-rl bench mpc``'s protocol at a tiny size: every tick after the warm-up timed, the
+    parts of a tick adding up to no more than the tick, the real-time share consistent with the
+    ticks, and the markdown naming the figures."""
+    from bruce_rl.benchmarks import mpc
+
+    result = mpc.run(mpc.MpcBenchConfig(seconds=0.3, warmup_ticks=10, core=None, state=state), progress=lambda _m: None)
+    assert result["ticks"] == 150 - 10 and result["fell_at"] is None
+    parts = result["parts_ms"]
+    assert {"model", "wbc", "torque_map"} <= set(parts) and (state == "estimated") == ("estimator" in parts)
+    assert sum(p["median"] for p in parts.values()) <= result["tick_ms"]["max"] + 1e-6
+    assert result["tick_ms"]["median"] <= result["tick_ms"]["p99"] <= result["tick_ms"]["max"]
+    assert 0.0 <= result["real_time_share"] <= 1.0
+    table = mpc.markdown(result)
+    assert "p99" in table and "| wbc |" in table and "QP fallbacks" in table
