@@ -286,6 +286,39 @@ def test_the_evaluation_runs_several_mpc_jobs_one_after_another():
     assert all(t.fell_at is None and len(t.qpos) == 6 for t in trajs)
 
 
+def test_a_randomised_mpc_job_meets_the_policys_robot_of_its_seed():
+    """The MPC's model of a randomised job carries the draw the policy's evaluation makes for the
+    same seed (the environment's own ``randomize``, independently called here): masses, CoM,
+    constraint stiffness and backlash; two seeds differ; a nominal job keeps the nominal robot.
+    And the controller runs on it."""
+    import jax
+
+    from bruce_rl.control.closed_loop import make_sim
+    from bruce_rl.env.config import stage
+    from bruce_rl.env.locomotion import LocomotionEnv
+    from bruce_rl.evaluation import rollout
+    from bruce_rl.evaluation.scenarios import Job
+
+    cfg = stage("kicks")
+    nominal, _ = make_sim()
+    env = LocomotionEnv.from_config(rollout.eval_config(cfg, 0))
+    models = {}
+    for seed in (3, 4):
+        job = Job("robustness", "robustness/x", seed, 0.2, randomized=True, seed=seed)
+        models[seed] = rollout.mpc_model(job, cfg, nominal)
+        drawn = env.randomize(jax.random.split(jax.random.PRNGKey(seed))[0])
+        np.testing.assert_allclose(models[seed].body_mass, np.asarray(drawn.body_mass), rtol=1e-6)
+        np.testing.assert_allclose(models[seed].eq_solimp, np.asarray(drawn.eq_solimp), rtol=1e-6)
+        assert np.abs(models[seed].body_mass - nominal.body_mass).max() > 1e-3
+    assert np.abs(models[3].body_mass - models[4].body_mass).max() > 1e-3
+    plain = rollout.mpc_model(Job("walking", "walking", 0, 0.2), cfg, nominal)
+    np.testing.assert_array_equal(plain.body_mass, nominal.body_mass)
+    np.testing.assert_array_equal(plain.actuator_gainprm, nominal.actuator_gainprm)   # torque sources stay
+    (traj,) = rollout.run_mpc([Job("robustness", "robustness/x", 3, 0.2, randomized=True, seed=3)], 1.0, cfg,
+                              progress=lambda _m: None)
+    assert traj.fell_at is None and len(traj.qpos) == 11
+
+
 # ------------------------------------------------------------------ state estimator
 @pytest.fixture(scope="module")
 def walked(bruce):

@@ -164,6 +164,19 @@ class ModelFields:
 MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(ModelFields))
 
 
+def write_fields(model: mujoco.MjModel, fields: ModelFields, skip: tuple[str, ...] = ()) -> None:
+    """``fields`` into ``model`` in place (a CPU model of the same robot), but the names in ``skip``
+    (e.g. ``kp``, which a torque-actuated copy has no use for)."""
+    for name in MODEL_FIELDS:
+        if name in skip:
+            continue
+        value = np.asarray(getattr(fields, name), np.float64)
+        if name == "kp":
+            model.actuator_gainprm[:, 0], model.actuator_biasprm[:, 1] = value, -value
+        else:
+            getattr(model, name)[:] = value
+
+
 def _model_value(model: mujoco.MjModel, name: str) -> np.ndarray:
     return model.actuator_gainprm[:, 0] if name == "kp" else getattr(model, name)
 

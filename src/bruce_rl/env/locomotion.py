@@ -487,7 +487,9 @@ class LocomotionEnv:
             q = q + stride * self.reference.offsets(state.phase[0], xp=jnp)
         return jnp.clip(q, self.ctrl_lo, self.ctrl_hi)
 
-    def _fields(self, rnd: Randomized) -> ModelFields:
+    def model_fields(self, rnd: Randomized) -> ModelFields:
+        """The model parameters of the robot ``rnd`` (what each step gives the engine; the MPC's
+        randomised evaluation writes them into its own MjModel: ``engines.base.write_fields``)."""
         nominal = self.fields0
         feet = jnp.asarray(self.foot_geoms)
         geom_pos = nominal.geom_pos.at[feet].set(rnd.foot_pos)
@@ -511,7 +513,7 @@ class LocomotionEnv:
         key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd, k_order = jax.random.split(state.key, 8)
         step_count = state.step + 1
         act = self._act(state, action)
-        physics = self.engine.step(state.physics, act.target, self._fields(state.randomized))
+        physics = self.engine.step(state.physics, act.target, self.model_fields(state.randomized))
         physics, kicked = self._kick(physics, step_count, k_kick, k_small, state.kick_scale)
         push_timer = gait.push_timer(state.push_timer, kicked, cfg.gait, cfg.control_dt_s, jnp)
         sd = physics.sensordata

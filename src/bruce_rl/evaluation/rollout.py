@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from bruce_rl.engines.base import write_fields
 from bruce_rl.env import termination
 from bruce_rl.env.config import EnvConfig
 from bruce_rl.env.locomotion import LocomotionEnv
@@ -265,9 +266,25 @@ def run_policy(env: LocomotionEnv, policy: Callable | None, jobs: list[Job], max
 
 
 # ---------------------------------------------------------------------- model-based baseline
+def mpc_model(job: Job, cfg: EnvConfig, nominal: mujoco.MjModel) -> mujoco.MjModel:
+    """The MPC's model for ``job``: a copy of ``nominal`` (the torque-actuated robot) with the job's
+    floor and, for a randomised job, the robot the policy's run of it meets: its seed's draw
+    (``LocomotionEnv.randomize``, split as ``Runner``'s ``begin_one`` splits it), all but the servo
+    gains, which torque sources do not have."""
+    model = copy.deepcopy(nominal)
+    if job.randomized:
+        env = LocomotionEnv.from_config(eval_config(cfg, 0))   # the process keeps it: built once
+        k_rnd, _ = jax.random.split(jax.random.PRNGKey(job.seed))
+        write_fields(model, env.model_fields(env.randomize(k_rnd)), skip=("kp",))
+    surf.apply(model, job.surface)
+    return model
+
+
 def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[str], None] | None = None) -> list[Trajectory]:
     """The model-based baseline (``bruce_rl.control``) through the same jobs, one at a time, each
-    capped at ``max_s``. Randomised jobs are skipped (the controller has no randomisation path)."""
+    capped at ``max_s``. A randomised job's robot is the one the policy's run of it meets (masses,
+    CoM, foot contacts, constraint stiffness and backlash of its seed's draw, written into the MPC's
+    torque-actuated model); the servo gains do not apply to torque sources."""
     from bruce_rl.control.controller import Controller, ControllerConfig
     from bruce_rl.control.closed_loop import make_sim
 
@@ -275,10 +292,7 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
     nominal, _ = make_sim()
     out = []
     for j in jobs:
-        if j.randomized:
-            continue
-        model = copy.deepcopy(nominal)
-        surf.apply(model, j.surface)
+        model = mpc_model(j, cfg, nominal)
         data = mujoco.MjData(model)
         mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
         ctl = Controller(ControllerConfig()).reset(model, data)

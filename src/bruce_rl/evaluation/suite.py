@@ -463,8 +463,8 @@ def _run_mpc(cfg, s: scenarios.Suite, job_list, progress):
     trajs = rollout.run_mpc(job_list, s.mpc_max_s, cfg, progress)
     notes = [f"MPC {tr.job.label} #{tr.job.episode}: {tr.solver_fallbacks} control ticks fell back on a QP "
              f"without a solution (the last plan / torques held; control/wbc.py)" for tr in trajs if tr.solver_fallbacks]
-    notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each (its Python QPs run slower than real time); "
-                 f"randomised runs are skipped (no randomisation path in the controller)")
+    notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each; randomised runs meet the policy's robot of the "
+                 f"same seed (masses, CoM, feet, backlash; servo gains do not apply to its torque motors)")
     return trajs, robot(rollout.eval_config(cfg, 0)).model, notes       # the flat-floor model, for the videos
 
 
