@@ -6,7 +6,8 @@
 Each call: ``mj_forward`` (kinematics, M, bias, constraint Jacobians of ``data``'s state),
 reduced dynamics in output coordinates (:mod:`robot`), the footstep QP (:mod:`planner`) in
 single support, the swing reference (:mod:`swing`), the whole-body QP (:mod:`wbc`), and the motor
-torques ``u = J_m^T tau_out`` through the mechanisms (:mod:`torque_map`).
+torques ``u = J_m^T tau_out`` through the mechanisms (MuJoCo's moment arms by default, checked at
+reset against the library's closed forms, :mod:`torque_map`).
 
 Phases: ``stand`` (double support, CoM over the feet) -> ``shift`` (double support, the CoM moves
 to the periodic gait's DCM offset over the first stance foot, at rest) -> ``walk`` (single
