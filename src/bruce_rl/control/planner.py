@@ -103,6 +103,7 @@ class FootstepPlanner:
         self.n = 4 * N + 1
         self._tau_col = 4 * N
         self._qp: qp.QP | None = None
+        self._P, self._A0 = self._quadratic(), self._template()
         self._last: tuple[np.ndarray, Plan] | None = None   # (stance foothold, its last plan)
         self.fallbacks: dict[str, int] = {}     # solver status -> plans that fell back
         self.last_compute_s = 0.0
@@ -130,20 +131,8 @@ class FootstepPlanner:
         u0 = np.asarray(stance_pos, float)[:2]
         xi = np.asarray(xi, float)[:2]
         yaws = heading + float(command[2]) * cfg.step_time_s * np.arange(1, N + 1)
-        # rows of A with their bounds lo <= A x <= hi, appended block by block
-        rows_A, lo, hi = [], [], []
-        P, q = self._step_costs_and_reach(u0, stance_is_left, command, heading, yaws, rows_A, lo, hi)
-        self._dynamics_rows(u0, xi, t_in_step, rows_A, lo, hi)
-        # step duration: T in [T_min, T_max] and not in the past (a late step is at least "now + dt"):
-        # tau >= e^{omega max(T_min, t + dt)}; the controller puts a late foot down (controller.py)
-        a = np.zeros((1, self.n))
-        a[0, self._tau_col] = 1.0
-        rows_A.append(a)
-        lo.append(np.exp(w * max(cfg.step_time_min_s, t_in_step + 0.002)))
-        hi.append(max(np.exp(w * cfg.step_time_max_s), lo[-1]))
-        A = np.vstack(rows_A)
-        l, u = np.array(lo), np.array(hi)
-        x, status = self._solve(P, q, A, l, u)
+        q, A, lo, hi = self._linear_terms(u0, stance_is_left, xi, t_in_step, command, heading, yaws)
+        x, status = self._solve(self._P, q, A, lo, hi)
         if x is None:
             return self._fallback(u0, stance_is_left, command, yaws, t_in_step, status)
         steps = np.array([x[self._u(i)] for i in range(N)])
@@ -170,63 +159,73 @@ class FootstepPlanner:
         duration = max(cfg.step_time_s, t_in_step + 0.002)
         return Plan(np.array(steps), np.array(offsets), yaws, duration, f"fallback: {status}")
 
-    def _step_costs_and_reach(self, u0, stance_is_left, command, heading, yaws, rows_A, lo, hi):
-        """The QP's cost ``(P, q)``: nominal steps and offsets, and the step time's; the reach box of
-        every step appended to ``rows_A``, ``lo``, ``hi``."""
+    def _quadratic(self) -> np.ndarray:
+        """The cost's constant Hessian: ``w_step sum |u_i - u_{i-1}|^2`` (u_0 fixed), ``w_offset
+        sum |b_i|^2``, ``w_tau tau^2``."""
         cfg, N, n = self.cfg, self.cfg.horizon, self.n
-        E = np.exp(cfg.omega * cfg.step_time_s)
         P = np.zeros((n, n))
-        q = np.zeros(n)
-        left = not stance_is_left
-        prev_yaw = heading
         for i in range(N):
-            d_nom, b_nom = nominal_step(cfg, command, yaws[i], left)
-            # step cost  w_step |u_i - u_{i-1} - d_nom|^2  (u_0 fixed)
             a = np.zeros((2, n))
             a[:, self._u(i)] = np.eye(2)
-            rhs = d_nom + (u0 if i == 0 else 0.0)
             if i > 0:
                 a[:, self._u(i - 1)] = -np.eye(2)
             P += cfg.w_step * a.T @ a
-            q += -cfg.w_step * a.T @ rhs
-            # offset cost
-            bsel = np.zeros((2, n))
-            bsel[:, self._b(i)] = np.eye(2)
-            P += cfg.w_offset * bsel.T @ bsel
-            q += -cfg.w_offset * bsel.T @ b_nom
-            # reach box in the previous foothold's heading frame: R(prev)^T (u_i - u_{i-1}) in box
+            P[self._b(i), self._b(i)] += cfg.w_offset * np.eye(2)
+        P[self._tau_col, self._tau_col] += cfg.w_tau
+        return P
+
+    def _template(self) -> np.ndarray:
+        """``A`` with its fixed entries: the reach rows (rotations filled per call), the DCM rows
+        ``u_1 + b_1 - c tau = u_0`` (``c`` per call) and ``u_{i+1} + b_{i+1} - u_i - E b_i = 0``,
+        the duration row."""
+        N, n = self.cfg.horizon, self.n
+        E = np.exp(self.cfg.omega * self.cfg.step_time_s)
+        A = np.zeros((4 * N + 1, n))
+        d = 2 * N                       # first dynamics row
+        A[d:d + 2, self._u(0)] = A[d:d + 2, self._b(0)] = np.eye(2)
+        for i in range(N - 1):
+            r = d + 2 + 2 * i
+            A[r:r + 2, self._u(i + 1)] = A[r:r + 2, self._b(i + 1)] = np.eye(2)
+            A[r:r + 2, self._u(i)] = -np.eye(2)
+            A[r:r + 2, self._b(i)] = -E * np.eye(2)
+        A[4 * N, self._tau_col] = 1.0
+        return A
+
+    def _linear_terms(self, u0, stance_is_left, xi, t_in_step, command, heading, yaws):
+        """``q`` (towards each step's nominal step and offset, ``tau`` towards ``e^{omega T_nom}``) and
+        ``lo <= A x <= hi``: the reach box of every step in the previous foothold's heading frame,
+        ``R(prev)^T (u_i - u_{i-1})`` in box; the DCM dynamics; the step duration, in
+        ``[T_min, T_max]`` and not in the past (a late step is at least "now + dt"; the controller
+        puts a late foot down, controller.py)."""
+        cfg, N, n, w = self.cfg, self.cfg.horizon, self.n, self.cfg.omega
+        A = self._A0.copy()
+        q = np.zeros(n)
+        lo, hi = np.zeros(4 * N + 1), np.zeros(4 * N + 1)
+        left, prev_yaw = not stance_is_left, heading
+        rhs = []
+        for i in range(N):
+            d_nom, b_nom = nominal_step(cfg, command, yaws[i], left)
+            rhs.append(d_nom + (u0 if i == 0 else 0.0))        # u_i - u_{i-1} towards d_nom
+            q[self._b(i)] = -cfg.w_offset * b_nom
             Rt = rot2(prev_yaw).T
+            A[2 * i:2 * i + 2, self._u(i)] = Rt
+            if i > 0:
+                A[2 * i:2 * i + 2, self._u(i - 1)] = -Rt
+            base = Rt @ u0 if i == 0 else np.zeros(2)
             s = 1.0 if left else -1.0
             wy = sorted((s * cfg.step_width_min_m, s * cfg.step_width_max_m))
-            rows_A.append(Rt @ a)
-            base = Rt @ (u0 if i == 0 else np.zeros(2))
-            lo += [-cfg.step_length_max_m + base[0], wy[0] + base[1]]
-            hi += [cfg.step_length_max_m + base[0], wy[1] + base[1]]
+            lo[2 * i:2 * i + 2] = (-cfg.step_length_max_m + base[0], wy[0] + base[1])
+            hi[2 * i:2 * i + 2] = (cfg.step_length_max_m + base[0], wy[1] + base[1])
             left, prev_yaw = not left, yaws[i]
-        P[self._tau_col, self._tau_col] += cfg.w_tau
-        q[self._tau_col] += -cfg.w_tau * E
-        return P, q
-
-    def _dynamics_rows(self, u0, xi, t_in_step, rows_A, lo, hi) -> None:
-        """The DCM dynamics as equalities: the first step from the measured DCM, then step to step."""
-        cfg, N, n = self.cfg, self.cfg.horizon, self.n
-        E = np.exp(cfg.omega * cfg.step_time_s)
-        a = np.zeros((2, n))
-        a[:, self._u(0)] = np.eye(2)
-        a[:, self._b(0)] = np.eye(2)
-        a[:, self._tau_col] = -(xi - u0) * np.exp(-cfg.omega * t_in_step)
-        rows_A.append(a)
-        lo += list(u0)
-        hi += list(u0)
-        for i in range(N - 1):
-            a = np.zeros((2, n))
-            a[:, self._u(i + 1)] = np.eye(2)
-            a[:, self._b(i + 1)] = np.eye(2)
-            a[:, self._u(i)] = -np.eye(2)
-            a[:, self._b(i)] = -E * np.eye(2)
-            rows_A.append(a)
-            lo += [0.0, 0.0]
-            hi += [0.0, 0.0]
+        for i in range(N):     # the gradient of w_step sum |u_i - u_{i-1} - rhs_i|^2 at 0
+            q[self._u(i)] = -cfg.w_step * (rhs[i] - (rhs[i + 1] if i + 1 < N else 0.0))
+        q[self._tau_col] = -cfg.w_tau * np.exp(w * cfg.step_time_s)
+        d = 2 * N
+        A[d:d + 2, self._tau_col] = -(xi - u0) * np.exp(-w * t_in_step)
+        lo[d:d + 2] = hi[d:d + 2] = u0
+        lo[4 * N] = np.exp(w * max(cfg.step_time_min_s, t_in_step + 0.002))
+        hi[4 * N] = max(np.exp(w * cfg.step_time_max_s), lo[4 * N])
+        return q, A, lo, hi
 
     def _solve(self, P, q, A, l, u):
         if self._qp is None or (self._qp.solver, self._qp.max_iter) != (self.cfg.solver, self.cfg.max_iter):
