@@ -55,7 +55,7 @@ class EstimatorConfig:
     foot_velocity_std: float = 0.05    # ASSUMED: m/s, the same for its velocity
     contact_height_m: float = 0.004    # ASSUMED: a sole this close to the lowest is down
     newton_iterations: int = 3         # loop closure from the previous tick's joints: 1-2 suffice
-    closure_tol: float = 1e-7          # rad / m of the constraints' residual (the encoders' noise is far larger)
+    closure_tol: float = 1e-6          # rad / m of the constraints' residual (the encoders' noise is far larger)
 
 
 @dataclasses.dataclass
@@ -145,7 +145,7 @@ class StateEstimator:
         self.madgwick = Madgwick(self.cfg.madgwick_beta, quat_from_accelerometer(tilt.T @ R.T @ -GRAVITY))
         e.qpos[self._qa + 3:self._qa + 7] = self.madgwick.quat
         e.qpos[self._qa:self._qa + 3] = 0.0
-        self._joints(readings)
+        self._joints(readings, tol=1e-12, iterations=20)     # once: closed to round-off
         mujoco.mj_kinematics(m, e)
         z = min(e.site_xpos[self._site[s]][2] for s in SIDES)
         self.p = np.array([0.0, 0.0, -z])
@@ -169,8 +169,10 @@ class StateEstimator:
         e.qvel[self._da:self._da + 3] = 0.0
         e.qvel[self._da + 3:self._da + 6] = readings.gyro
         self._joint_velocities(readings)
-        mujoco.mj_fwdPosition(m, e)
-        mujoco.mj_fwdVelocity(m, e)
+        # kinematics and body velocities only (the controller runs the whole mj_forward on the estimate)
+        mujoco.mj_kinematics(m, e)
+        mujoco.mj_comPos(m, e)
+        mujoco.mj_comVel(m, e)
         r, dr = {}, {}
         for s in SIDES:
             r[s] = e.site_xpos[self._site[s]] - self.p
@@ -216,18 +218,19 @@ class StateEstimator:
         return {s: 100.0 if self.contact[s] else 0.0 for s in SIDES}
 
     # ------------------------------------------------------------------ joints
-    def _joints(self, readings: Readings) -> None:
+    def _joints(self, readings: Readings, tol: float | None = None, iterations: int | None = None) -> None:
         """The encoders' joints, then Newton's method on the loop closures for every other joint."""
         m, e = self.m, self.est
         e.qpos[self._motor_qpos] = readings.motor_pos
-        for _ in range(self.cfg.newton_iterations):
+        tol = self.cfg.closure_tol if tol is None else tol
+        for _ in range(iterations or self.cfg.newton_iterations):
             mujoco.mj_fwdPosition(m, e)
             rows = np.flatnonzero(e.efc_type[:e.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
             r = e.efc_pos[rows]
-            if np.max(np.abs(r), initial=0.0) < self.cfg.closure_tol:
+            if np.max(np.abs(r), initial=0.0) < tol:
                 break
             J = efc_dense(m, e)[rows][:, self._free_dofs]
-            e.qpos[self._free_qpos] -= np.linalg.lstsq(J, r, rcond=1e-9)[0]
+            e.qpos[self._free_qpos] -= np.linalg.solve(J.T @ J, J.T @ r)
 
     def _joint_velocities(self, readings: Readings) -> None:
         """The encoders' rates, and the loop-closed joints' from ``J_free qd_free = -J_known qd_known``
@@ -237,7 +240,8 @@ class StateEstimator:
         e.qvel[self._free_dofs] = 0.0
         rows = np.flatnonzero(e.efc_type[:e.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
         J = efc_dense(m, e)[rows]
-        e.qvel[self._free_dofs] = -np.linalg.lstsq(J[:, self._free_dofs], J @ e.qvel, rcond=1e-9)[0]
+        Jf = J[:, self._free_dofs]     # least squares by the normal equations (robot_state.constraint_basis)
+        e.qvel[self._free_dofs] = -np.linalg.solve(Jf.T @ Jf, Jf.T @ (J @ e.qvel))
 
 
 def rotation(quat) -> np.ndarray:
