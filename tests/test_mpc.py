@@ -389,7 +389,13 @@ def test_the_real_time_benchmark_times_every_tick_and_its_parts(state):
     ticks, and the markdown naming the figures."""
     from bruce_rl.benchmarks import mpc
 
-    result = mpc.run(mpc.MpcBenchConfig(seconds=0.3, warmup_ticks=10, core=None, state=state), progress=lambda _m: None)
+    import os
+
+    core = min(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    before = os.sched_getaffinity(0) if core is not None else None
+    result = mpc.run(mpc.MpcBenchConfig(seconds=0.3, warmup_ticks=10, core=core, state=state), progress=lambda _m: None)
+    if core is not None:   # pinned while it ran, and this process's affinity given back after
+        assert result["pinned"] == f"core {core}" and os.sched_getaffinity(0) == before
     assert result["ticks"] == 150 - 10 and result["fell_at"] is None
     parts = result["parts_ms"]
     assert {"model", "wbc", "torque_map"} <= set(parts) and (state == "estimated") == ("estimator" in parts)

@@ -97,6 +97,8 @@ def shrink(args: argparse.Namespace) -> argparse.Namespace:
     elif (group, command) == ("bench", "balance"):
         a.episodes, a.seconds = min(a.episodes, 2), min(a.seconds, SECONDS)
         a.noise, a.gains, a.fit_frames = a.noise[:1], a.gains[:1], a.fit_frames[:1]
+    elif (group, command) == ("bench", "mpc"):
+        a.seconds = min(a.seconds, 0.3)     # 150 ticks: 50 of warm-up, 100 timed
     elif (group, command) == ("bench", "inference"):
         a.calls, a.warmup = min(a.calls, 20), min(a.warmup, 2)
     return a

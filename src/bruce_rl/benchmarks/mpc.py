@@ -47,18 +47,29 @@ class MpcBenchConfig:
             raise ValueError(f"seconds must be > 0, got {self.seconds}")
 
 
-def _pin(core: int | None) -> str:
+def _pin(core: int | None) -> tuple[str, set | None]:
+    """Pin this process to ``core``; returns what to report and the affinity to restore."""
     if core is None or not hasattr(os, "sched_setaffinity"):
-        return "not pinned"
+        return "not pinned", None
     allowed = os.sched_getaffinity(0)
     if core not in allowed:
         raise ValueError(f"core {core} is not available to this process (allowed: {sorted(allowed)}): "
                          f"pass --core with one of them")
     os.sched_setaffinity(0, {core})
-    return f"core {core}"
+    return f"core {core}", allowed
 
 
 def run(cfg: MpcBenchConfig, progress=print) -> dict:
+    """The benchmark; the process's CPU affinity is restored afterwards (it may be a test runner)."""
+    pinned, restore = _pin(cfg.core)
+    try:
+        return _run(cfg, pinned, progress)
+    finally:
+        if restore is not None:
+            os.sched_setaffinity(0, restore)
+
+
+def _run(cfg: MpcBenchConfig, pinned: str, progress) -> dict:
     import mujoco
 
     from bruce_rl.control.closed_loop import make_sim
@@ -66,7 +77,6 @@ def run(cfg: MpcBenchConfig, progress=print) -> dict:
     from bruce_rl.control.estimator import EstimatorConfig, SensorNoise, SimSensors, StateEstimator
     from bruce_rl.env import termination
 
-    pinned = _pin(cfg.core)
     model, data = make_sim()
     mujoco.mj_forward(model, data)
     seen = data
@@ -79,8 +89,8 @@ def run(cfg: MpcBenchConfig, progress=print) -> dict:
     ticks, parts, fell = [], {p: [] for p in PARTS}, None
     c = cfg.controller()
     progress(f"bench mpc: {cfg.seconds:g} s of control at 500 Hz, {cfg.state} state, command {list(cfg.command)}, "
-             f"{pinned}; footstep QP every {c.planner.replan_ticks} tick(s), OSQP caps {c.planner.max_iter} / "
-             f"{c.wbc.max_iter}")
+             f"{pinned}; footstep QP ({c.planner.solver}, cap {c.planner.max_iter}) every {c.planner.replan_ticks} "
+             f"tick(s), whole-body QP ({c.wbc.solver}, cap {c.wbc.max_iter})")
     for k in range(n):
         t0 = time.perf_counter()
         if cfg.state == "estimated":
