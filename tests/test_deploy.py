@@ -410,16 +410,18 @@ def test_runtime_and_training_env_agree_on_a_fall(tmp_path):
 
 
 def test_runtime_modules_import_no_jax():
-    """The runtime side (policy, madgwick, runtime, robot) must not import JAX itself: the robot's
-    computer runs onnxruntime and numpy. (``bruce_rl.env.observation``/``filters``, shared with
-    training, still import jax.numpy at module level; see docs/deployment.md.)"""
+    """The runtime side (policy, runtime, robot, bench; the Madgwick filter in env/) must not import
+    JAX itself: the robot's computer runs onnxruntime and numpy. (``bruce_rl.env.observation``/``filters``,
+    shared with training, still import jax.numpy at module level; see docs/deployment.md.)"""
     import ast
     from pathlib import Path
 
     import bruce_rl.deploy as pkg
 
-    for name in ("policy", "madgwick", "runtime", "robot", "bench"):
-        tree = ast.parse((Path(pkg.__file__).parent / f"{name}.py").read_text())
+    root = Path(pkg.__file__).parent
+    for name, path in [*((n, root / f"{n}.py") for n in ("policy", "runtime", "robot", "bench")),
+                       ("madgwick", root.parent / "env" / "madgwick.py")]:
+        tree = ast.parse(path.read_text())
         mods = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
         assert not {m for m in mods if m.split(".")[0] in ("jax", "flax", "brax")}, (name, mods)
