@@ -74,29 +74,25 @@ def _run(cfg: MpcBenchConfig, pinned: str, progress) -> dict:
 
     from bruce_rl.control.closed_loop import make_sim
     from bruce_rl.control.controller import Controller
-    from bruce_rl.control.estimator import EstimatorConfig, SensorNoise, SimSensors, StateEstimator
+    from bruce_rl.control.estimator import SensedState
     from bruce_rl.env import termination
 
     model, data = make_sim()
     mujoco.mj_forward(model, data)
-    seen = data
-    if cfg.state == "estimated":
-        sensors = SimSensors(model, SensorNoise())
-        est = StateEstimator(model, EstimatorConfig())
-        seen = est.reset(data, sensors.read(data), sensors.tilt)
-    ctl = Controller(cfg.controller()).reset(model, seen)
+    sensed = SensedState(model, data) if cfg.state == "estimated" else None
+    c = cfg.controller()
+    ctl = Controller(c).reset(model, sensed.seen if sensed else data)
     n = int(round(cfg.seconds / model.opt.timestep))
     ticks, parts, fell = [], {p: [] for p in PARTS}, None
-    c = cfg.controller()
     progress(f"bench mpc: {cfg.seconds:g} s of control at 500 Hz, {cfg.state} state, command {list(cfg.command)}, "
              f"{pinned}; footstep QP ({c.planner.solver}, cap {c.planner.max_iter}) every {c.planner.replan_ticks} "
              f"tick(s), whole-body QP ({c.wbc.solver}, cap {c.wbc.max_iter})")
     for k in range(n):
         t0 = time.perf_counter()
-        if cfg.state == "estimated":
-            seen = est.update(sensors.read(data), ctl.stance_feet)
+        if sensed:
+            seen = sensed.update(data, ctl.stance_feet)
             t_est = time.perf_counter() - t0
-            data.ctrl[:] = ctl.control(model, seen, cfg.command, touch=est.touch())
+            data.ctrl[:] = ctl.control(model, seen, cfg.command, touch=sensed.touch())
         else:
             t_est = 0.0
             data.ctrl[:] = ctl.control(model, data, cfg.command)

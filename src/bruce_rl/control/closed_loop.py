@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.control.controller import Controller, ControllerConfig, torque_actuated
-from bruce_rl.control.estimator import EstimatorConfig, SensorNoise, SimSensors, StateEstimator, rotation
+from bruce_rl.control.estimator import EstimatorConfig, SensedState, SensorNoise, rotation
 from bruce_rl.env import termination
 from bruce_rl.model import BuildOptions, build
 
@@ -58,11 +58,9 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
     cmd_fn = command if callable(command) else (lambda t, c=tuple(command): c)
     mujoco.mj_forward(model, data)
     if estimator is not None:
-        sensors = SimSensors(model, noise)
-        est = StateEstimator(model, estimator)
-        seen = est.reset(data, sensors.read(data), sensors.tilt)
+        sensed = SensedState(model, data, estimator, noise)
         err_tilt, err_vel = [], []
-    ctl = Controller(config).reset(model, seen if estimator is not None else data)
+    ctl = Controller(config).reset(model, sensed.seen if estimator is not None else data)
     dt = model.opt.timestep
     n = int(round(seconds / dt))
     times = np.zeros(n)
@@ -77,8 +75,8 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
         if estimator is None:
             data.ctrl[:] = ctl.control(model, data, cmd_fn(data.time))
         else:
-            seen = est.update(sensors.read(data), ctl.stance_feet)
-            data.ctrl[:] = ctl.control(model, seen, cmd_fn(data.time), touch=est.touch())
+            seen = sensed.update(data, ctl.stance_feet)
+            data.ctrl[:] = ctl.control(model, seen, cmd_fn(data.time), touch=sensed.touch())
             err_tilt.append(_tilt_error_deg(seen.qpos[qa + 3:qa + 7], data.qpos[qa + 3:qa + 7]))
             err_vel.append(float(np.linalg.norm(seen.qvel[da:da + 3] - data.qvel[da:da + 3])))
         times[k] = ctl.last_compute_s

@@ -244,6 +244,23 @@ class StateEstimator:
         e.qvel[self._free_dofs] = -np.linalg.solve(Jf.T @ Jf, Jf.T @ (J @ e.qvel))
 
 
+class SensedState:
+    """The simulator as the controller sees it on the robot: ``SimSensors`` read into a
+    ``StateEstimator`` each tick (``closed_loop.run``, ``benchmarks/mpc.py``)."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, cfg: EstimatorConfig = EstimatorConfig(),
+                 noise: SensorNoise = SensorNoise()):
+        self.sensors, self.estimator = SimSensors(model, noise), StateEstimator(model, cfg)
+        self.seen = self.estimator.reset(data, self.sensors.read(data), self.sensors.tilt)
+
+    def update(self, data: mujoco.MjData, stance: dict[str, bool]) -> mujoco.MjData:
+        self.seen = self.estimator.update(self.sensors.read(data), stance)
+        return self.seen
+
+    def touch(self) -> dict[str, float]:
+        return self.estimator.touch()
+
+
 def rotation(quat) -> np.ndarray:
     """The 3 x 3 rotation of a unit quaternion (wxyz)."""
     out = np.zeros(9)

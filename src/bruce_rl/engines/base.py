@@ -164,17 +164,12 @@ class ModelFields:
 MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(ModelFields))
 
 
-def write_fields(model: mujoco.MjModel, fields: ModelFields, skip: tuple[str, ...] = ()) -> None:
-    """``fields`` into ``model`` in place (a CPU model of the same robot), but the names in ``skip``
-    (e.g. ``kp``, which a torque-actuated copy has no use for)."""
+def write_fields(model: mujoco.MjModel, fields: ModelFields) -> None:
+    """``fields`` into ``model`` in place (a CPU model of the same robot), every field but ``kp``:
+    the one caller, the MPC's randomised evaluation, drives torque sources, which have no gain."""
     for name in MODEL_FIELDS:
-        if name in skip:
-            continue
-        value = np.asarray(getattr(fields, name), np.float64)
-        if name == "kp":
-            model.actuator_gainprm[:, 0], model.actuator_biasprm[:, 1] = value, -value
-        else:
-            getattr(model, name)[:] = value
+        if name != "kp":
+            getattr(model, name)[:] = np.asarray(getattr(fields, name), np.float64)
 
 
 def _model_value(model: mujoco.MjModel, name: str) -> np.ndarray:

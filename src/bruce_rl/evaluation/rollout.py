@@ -275,7 +275,7 @@ def mpc_model(job: Job, cfg: EnvConfig, nominal: mujoco.MjModel) -> mujoco.MjMod
     if job.randomized:
         env = LocomotionEnv.from_config(eval_config(cfg, 0))   # the process keeps it: built once
         k_rnd, _ = jax.random.split(jax.random.PRNGKey(job.seed))
-        write_fields(model, env.model_fields(env.randomize(k_rnd)), skip=("kp",))
+        write_fields(model, env.model_fields(env.randomize(k_rnd)))
     surf.apply(model, job.surface)
     return model
 
