@@ -157,3 +157,51 @@ def test_a_four_bar_that_cannot_close_is_refused():
     with pytest.raises(ValueError, match="crank_m"):
         build(params=dataclasses.replace(OG_BRUCE, four_bar_crank_m=-0.01))
     assert math.isfinite(build().kinematics.four_bar_ratio_nominal)
+
+
+def test_island_discovery_is_off_and_changes_nothing():
+    """One robot is one kinematic tree, so MuJoCo's island decomposition has one island to solve:
+    stepping with it off (the builder's choice, for speed) must give the same state bit for bit,
+    through contacts, friction rows and every closed chain."""
+    bm = build(BuildOptions(backlash_deg={"five_bar": 0.5, "four_bar": 0.5}))
+    m = bm.model
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_ISLAND
+    assert m.ntree == 1
+    rng = np.random.default_rng(0)
+    ctrl = rng.uniform(-0.2, 0.2, (200, m.nu))
+
+    def run(flags):
+        m.opt.disableflags = flags
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+        d.qvel[:6] = [0.3, -0.2, 0.0, 0.5, 0.4, -0.3]   # a shove: feet lift and land
+        for c in ctrl:
+            d.ctrl[:] = c
+            mujoco.mj_step(m, d)
+        return d.qpos.copy(), d.ncon
+
+    off = m.opt.disableflags
+    (q_off, ncon), (q_on, _) = run(off), run(off & ~int(mujoco.mjtDisableBit.mjDSBL_ISLAND))
+    m.opt.disableflags = off
+    assert ncon > 0
+    np.testing.assert_array_equal(q_off, q_on)
+
+
+def test_joint_friction_can_be_left_out_of_the_robot():
+    """The BEAR joints' friction loss (the public model's 0.0659 N m) is one option away: with it the
+    solver carries one friction row per BEAR joint (10: the differentials move theirs onto their two
+    tendons each), without it none; the training configuration passes the option through."""
+    from bruce_rl.env.config import ModelConfig
+
+    rows = {}
+    for friction in (True, False):
+        m = build(BuildOptions(joint_friction=friction)).model
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+        mujoco.mj_forward(m, d)
+        rows[friction] = int(np.sum(d.efc_type == mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF)
+                             + np.sum(d.efc_type == mujoco.mjtConstraint.mjCNSTR_FRICTION_TENDON))
+        losses = np.concatenate([m.dof_frictionloss, m.tendon_frictionloss])
+        assert np.all(losses[losses > 0] == pytest.approx(OG_BRUCE.bear.joint.frictionloss)) if friction else not losses.any()
+    assert rows == {True: 10, False: 0}
+    assert ModelConfig(joint_friction=False).build_options("flat").joint_friction is False

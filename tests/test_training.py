@@ -387,3 +387,23 @@ def test_cli_refuses_bad_runs_naming_the_flag_and_writes_nothing(tmp_path, capsy
     assert needle in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "none").exists()
     assert [p.name for p in (tmp_path / "run").iterdir()] == ["config.json"]
+
+
+def test_the_probe_reads_standing_as_standing_and_counts_falls():
+    """``command_response`` (the walk stage's probe) against what the robots do: servos holding the
+    nominal pose stand still whatever they are told (planar speed < 0.03 m/s, yaw rate < 0.1
+    rad/s, no falls); every joint driven to +0.5 rad off its pose topples the robot within 4 s, which
+    the probe counts as falls and leaves out of its reading."""
+    from bruce_rl.training.run import probe_label
+    from bruce_rl.training.survival import command_response
+
+    env = stage_env(tiny(), "stand")
+    half = jnp.arange(4)[:, None] >= 2            # the 2nd command's 2 episodes: the toppling action
+    policy = lambda obs: jnp.where(half, 1.0, 0.0) * jnp.ones((obs.shape[0], env.action_size))  # noqa: E731
+    stand, topple = command_response(env, policy, commands=((0.2, 0.0, 0.0), (0.0, 0.0, 0.5)), repeats=2)
+    assert stand["falls"] == 0 and np.hypot(stand["vx"], stand["vy"]) < 0.03 and abs(stand["yaw_rate"]) < 0.1
+    assert topple["falls"] == 2 and np.isnan(topple["vx"])
+    assert [probe_label(c) for c in ((0.2, 0, 0), (0, -0.1, 0), (0, 0, 0.5), (0, 0, 0))] == \
+        ["vx+0.2", "vy-0.1", "yaw+0.5", "zero"]
+    with pytest.raises(ValueError, match="resample_steps"):
+        command_response(env, policy, steps=env.cfg.commands.resample_steps + 1)

@@ -36,13 +36,17 @@ class Formulation:
     four_bar: str = "loop"
     params: dict = dataclasses.field(default_factory=dict)
     note: str = ""
+    backlash_deg: float = 0.0             # of every closed mechanism
+    joint_friction: bool = True
 
     def bruce_params(self) -> BruceParams:
         return dataclasses.replace(OG_BRUCE, **self.params)
 
     def model(self):
-        return build(BuildOptions(mechanisms=self.mechanisms, five_bar=self.five_bar, four_bar=self.four_bar),
-                     self.bruce_params()).model
+        opts = BuildOptions(mechanisms=self.mechanisms, five_bar=self.five_bar, four_bar=self.four_bar,
+                            joint_friction=self.joint_friction)
+        opts = dataclasses.replace(opts, backlash_deg=dict.fromkeys(opts.mechanisms, self.backlash_deg))
+        return build(opts, self.bruce_params()).model
 
 
 FORMULATIONS = (
@@ -56,6 +60,11 @@ FORMULATIONS = (
     Formulation("all: no warm start", params={"warmstart": False}),
     Formulation("all: Newton 5/10 iterations", params={"solver_iterations": 5, "solver_ls_iterations": 10}),
     Formulation("all: CG solver", params={"solver": "cg"}),
+    Formulation("all: island discovery on", params={"islands": True}, note="MuJoCo's default; one robot is one island"),
+    Formulation("all: no joint friction", joint_friction=False, note="the BEAR joints' 10 friction rows off"),
+    Formulation("all + 0.5 deg backlash", backlash_deg=0.5, note="the training robot's play, every mechanism"),
+    Formulation("all + 0.5 deg backlash: island discovery on", backlash_deg=0.5, params={"islands": True}),
+    Formulation("all + 0.5 deg backlash: no joint friction", backlash_deg=0.5, joint_friction=False),
 )
 
 

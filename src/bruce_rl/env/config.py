@@ -171,6 +171,9 @@ class ModelConfig:
     mechanisms: str = "all"
     four_bar: str = "loop"                        # loop (point constraint) | poly (polynomial coupling, eq. 6)
     five_bar: str = "loop"                        # loop (eq. 4) | poly (polynomial tendon coupling)
+    # the BEAR joints' friction loss (model.BuildOptions.joint_friction; ASSUMED from the public
+    # model, which does not apply it): off is 7-12 % cheaper physics (docs/benchmarks.md)
+    joint_friction: bool = True
 
     def __post_init__(self) -> None:
         self.build_options("flat")                # the model layer checks the names
@@ -179,7 +182,7 @@ class ModelConfig:
         from bruce_rl.model import BuildOptions
 
         return BuildOptions(mechanisms=self.mechanisms, four_bar=self.four_bar, five_bar=self.five_bar,
-                            terrain=terrain)
+                            terrain=terrain, joint_friction=self.joint_friction)
 
 
 @dataclasses.dataclass(frozen=True)

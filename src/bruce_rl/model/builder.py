@@ -80,6 +80,10 @@ class BuildOptions:
     terrain_seed: int = 0
     terrain_max_height_m: float = 0.02  # [paper] Table "Parameter specifications": Δh in [0, 0.02] m
     fixed_base: bool = False
+    # The BEAR joints' friction loss ([og] 0.0659 N m, BruceParams.bear): there it sits in a default
+    # class only the actuators use, so the public model applies none; here it is on unless this is
+    # False. Its 10 friction rows cost 7-12 % of a step (docs/benchmarks.md).
+    joint_friction: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mechanisms", parse_mechanisms(self.mechanisms))
@@ -309,6 +313,8 @@ class _Builder:
                                 "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}[p.jacobian]
         if not p.warmstart:
             spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_WARMSTART
+        if not p.islands:
+            spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_ISLAND
         spec.visual.global_.offwidth = 1280
         spec.visual.global_.offheight = 720
         self._world()
@@ -718,4 +724,8 @@ def _rough_terrain(nrow: int, ncol: int, seed: int) -> np.ndarray:
 
 def build(options: BuildOptions | None = None, params: BruceParams = OG_BRUCE) -> BruceModel:
     """Build and compile BRUCE (``options`` default: all mechanisms closed, no backlash, flat floor)."""
-    return _Builder(params, options or BuildOptions()).build()
+    options = options or BuildOptions()
+    if not options.joint_friction:
+        params = dataclasses.replace(params, bear=dataclasses.replace(
+            params.bear, joint=dataclasses.replace(params.bear.joint, frictionloss=0.0)))
+    return _Builder(params, options).build()

@@ -23,6 +23,8 @@ def _add_build_args(p: argparse.ArgumentParser) -> None:
                         "assumed values of params.py)")
     p.add_argument("--terrain", default="flat", choices=list(TERRAINS), help="flat floor or height field")
     p.add_argument("--terrain-seed", type=int, default=0)
+    p.add_argument("--no-joint-friction", action="store_true",
+                   help="without the BEAR joints' friction loss (assumed from the public model, which does not apply it)")
 
 
 def _options(args: argparse.Namespace):
@@ -39,7 +41,7 @@ def _options(args: argparse.Namespace):
             raise UserError(f"--backlash-deg must be a number of degrees or 'default', got {args.backlash_deg!r}")
         backlash = {k: value for k in mechanisms}
     return BuildOptions(mechanisms=mechanisms, four_bar=args.four_bar, five_bar=args.five_bar, backlash_deg=backlash,
-                        terrain=args.terrain, terrain_seed=args.terrain_seed)
+                        terrain=args.terrain, terrain_seed=args.terrain_seed, joint_friction=not args.no_joint_friction)
 
 
 def cmd_model_export(args: argparse.Namespace) -> int:

@@ -99,6 +99,9 @@ class TrainConfig:
     terrain: StageGoal = CURRICULUM["terrain"].goal
     walk: StageGoal = CURRICULUM["walk"].goal
     checkpoint_every_s: float = 60.0     # and at the end of every stage
+    # ours: every this many iterations of a stage with walking commands, the policy's mode under
+    # fixed commands (training/survival.py: command_response) into probe.csv; 0 = never
+    probe_every: int = 20
     eval_episodes: int = 100             # end-of-stage evaluation in MuJoCo C (20 s each)
     video_seconds: float = 10.0          # end-of-stage MP4 (0: none)
     # overrides of every stage's EnvConfig, "a.b": value (checked against each stage's EnvConfig here,
@@ -107,6 +110,8 @@ class TrainConfig:
     init_from: str | None = None         # warm-start the first stage from this checkpoint (file or folder)
 
     def __post_init__(self) -> None:
+        if self.probe_every < 0:
+            raise UserError(f"probe_every must be >= 0 iterations (0: no probe), got {self.probe_every}")
         bad = [s for s in self.stages if s not in CURRICULUM]
         if bad:
             raise UserError(f"unknown stage(s) {bad}: stages are {', '.join(CURRICULUM)}")

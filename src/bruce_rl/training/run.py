@@ -328,6 +328,7 @@ class _StageLoop:
         self._apply_kick_scale()
         self.steps = int(ts.env_steps)
         self.wall_s = wall0   # the stage's wall time at the last iteration
+        self._iterations = 0  # in this invocation: the probe's clock
 
     def current_wall_s(self) -> float:
         return self.wall0 + time.time() - self.t_stage
@@ -401,7 +402,41 @@ class _StageLoop:
                "window_episodes": n_ep, "kick_scale": self.kick_scale,
                "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
         self.logger.log(row, self.steps)
+        self._iterations += 1
+        if self.cfg.probe_every > 0 and self.env.cfg.commands.zero_probability < 1.0 \
+                and self._iterations % self.cfg.probe_every == 0:
+            self.probe()
         return row, stats, surv, n_ep
+
+    def probe(self) -> list[dict]:
+        """The current policy's mode under fixed commands (``survival.command_response``): a row of
+        ``probe.csv`` beside ``metrics.csv``, TensorBoard scalars and one line on the screen."""
+        from tqdm import tqdm
+
+        from bruce_rl.training.ppo import deterministic_policy
+        from bruce_rl.training.survival import command_response
+
+        ts = self.learner.unreplicate(self.rts)
+        result = command_response(self.env, deterministic_policy(self.learner.network,
+                                                                  (ts.normalizer_params, ts.params.policy)))
+        row = {"env_steps": self.steps, "wall_s": self.wall_s}
+        for r in result:
+            label = probe_label(r["command"])
+            row.update({f"{label}/{k}": r[k] for k in ("vx", "vy", "yaw_rate", "falls")})
+            for k in ("vx", "vy", "yaw_rate"):
+                self.logger.tb.add_scalar(f"{self.stage}/probe/{label}/{k}", r[k], self.steps)
+        path = self.logger.csv_path.with_name("probe.csv")
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        falls = sum(r["falls"] for r in result)
+        tqdm.write(f"[{self.stage}] probe at {self.steps:,} steps: " + ", ".join(
+            f"{probe_label(r['command'])} -> {_probe_reading(r)}" for r in result)
+            + f" (falls {falls}/{sum(r['episodes'] for r in result)})")
+        return result
 
     def advanced(self, stats: dict, surv: float, n_ep: float) -> str | None:
         """Why the stage ends after this iteration (its criterion or its step budget), or None."""
@@ -415,6 +450,24 @@ class _StageLoop:
             kicks = f", kicks at {self.kick_scale:.0%} of their speed" if self.kick_scale < 1.0 else ""
             return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f}{kicks})"
         return None
+
+
+def probe_label(command) -> str:
+    """``vx+0.2``, ``yaw+0.5``, ``zero``: the probe's name for a command [vx, vy, yaw rate]."""
+    parts = [f"{name}{value:+g}" for name, value in zip(("vx", "vy", "yaw"), command) if value != 0.0]
+    return ",".join(parts) or "zero"
+
+
+def _probe_reading(r: dict) -> str:
+    """The reading of the commanded axis (vx, vy or yaw rate; planar speed for zero)."""
+    c = r["command"]
+    if c[2] != 0.0:
+        return f"{r['yaw_rate']:+.2f} rad/s"
+    if c[1] != 0.0:
+        return f"{r['vy']:+.3f} m/s"
+    if c[0] != 0.0:
+        return f"{r['vx']:+.3f} m/s"
+    return f"{np.hypot(r['vx'], r['vy']):.3f} m/s"
 
 
 def cfg_scale(env, term: str) -> float:

@@ -43,3 +43,47 @@ def survival(env: LocomotionEnv, policy: Callable | None, episodes: int = 100, s
             "falls": int((~ok).sum()),
             "mean_time_to_fall_s": float(fell_at[~ok].mean() * cfg.control_dt_s) if (~ok).any() else None,
             "wall_s": time.time() - t0, **({"frames": np.array(frames)} if record_steps else {})}
+
+
+#: The walking commands the probe holds [vx m/s, vy m/s, yaw rate rad/s]: the evaluation's sweep
+#: (forward, backward, sideways, turning) and zero (stands still).
+PROBE_COMMANDS = ((0.1, 0.0, 0.0), (0.2, 0.0, 0.0), (-0.1, 0.0, 0.0), (0.0, 0.1, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, 0.0))
+
+
+def command_response(env: LocomotionEnv, policy: Callable, commands=PROBE_COMMANDS, repeats: int = 2,
+                     steps: int = 200, seed: int = 4321) -> list[dict]:
+    """What the deterministic policy does with each of ``commands`` held fixed: ``repeats`` episodes
+    each from rest (the stage's randomisation, a new robot each) for ``steps`` control steps, fewer
+    than a command's resample period; the mean base velocity over their second half, in the frame
+    the tracking terms use (the IMU's velocimeter and gyro), over the episodes still up.
+
+    Training's own statistics average the stochastic policy over every command drawn (a third of
+    them zero): they do not show whether the mode walks where it is told (docs/training.md).
+    """
+    if steps > env.cfg.commands.resample_steps:
+        raise ValueError(f"probe steps ({steps}) must not exceed commands.resample_steps "
+                         f"({env.cfg.commands.resample_steps}): the command would change mid-probe")
+    cmd = jnp.asarray(np.repeat(np.asarray(commands, np.float32), repeats, axis=0))
+    n = cmd.shape[0]
+    keys = jax.random.split(jax.random.PRNGKey(seed), 2 * n)
+    rnd = jax.vmap(env.randomize)(keys[n:])
+    s = jax.jit(jax.vmap(env.start))(keys[:n], rnd, cmd)
+    _, step = env.batched
+    act = jax.jit(policy)
+    vel, fell = [], np.zeros(n, bool)
+    for i in range(steps):
+        s = step(s, act(s.obs))
+        fell |= np.asarray(s.metrics["fell"]) > 0
+        if i >= steps // 2:
+            sd = s.physics.sensordata
+            lin = jax.vmap(lambda d: env.sensor(d, "imu_linvel"))(sd)
+            gyro = jax.vmap(lambda d: env.sensor(d, "imu_gyro"))(sd)
+            vel.append(np.concatenate([np.asarray(lin[:, :2]), np.asarray(gyro[:, 2:3])], axis=1))
+    mean = np.mean(vel, axis=0).reshape(len(commands), repeats, 3)
+    up = ~fell.reshape(len(commands), repeats)
+    out = []
+    for c, m, u in zip(commands, mean, up):
+        got = m[u].mean(axis=0) if u.any() else np.full(3, np.nan)
+        out.append({"command": [float(x) for x in c], "vx": float(got[0]), "vy": float(got[1]), "yaw_rate": float(got[2]),
+                    "falls": int((~u).sum()), "episodes": repeats})
+    return out
