@@ -70,15 +70,14 @@ def command_response(env: LocomotionEnv, policy: Callable, commands=PROBE_COMMAN
     s = jax.jit(jax.vmap(env.start))(keys[:n], rnd, cmd)
     _, step = env.batched
     act = jax.jit(policy)
+    # vx, vy of the velocimeter and the gyro's yaw rate, per robot
+    read = jax.jit(jax.vmap(lambda d: jnp.concatenate([env.sensor(d, "imu_linvel")[:2], env.sensor(d, "imu_gyro")[2:]])))
     vel, fell = [], np.zeros(n, bool)
     for i in range(steps):
         s = step(s, act(s.obs))
         fell |= np.asarray(s.metrics["fell"]) > 0
         if i >= steps // 2:
-            sd = s.physics.sensordata
-            lin = jax.vmap(lambda d: env.sensor(d, "imu_linvel"))(sd)
-            gyro = jax.vmap(lambda d: env.sensor(d, "imu_gyro"))(sd)
-            vel.append(np.concatenate([np.asarray(lin[:, :2]), np.asarray(gyro[:, 2:3])], axis=1))
+            vel.append(np.asarray(read(s.physics.sensordata)))
     mean = np.mean(vel, axis=0).reshape(len(commands), repeats, 3)
     up = ~fell.reshape(len(commands), repeats)
     out = []
