@@ -58,9 +58,10 @@ class BruceParams:
     jacobian: str = "auto"       # auto | dense | sparse (auto: dense below 60 dofs)
     warmstart: bool = True
     impratio: float = 10.0
-    # One robot is one kinematic tree and so one constraint island: MuJoCo's island discovery
-    # (mj_island, on by default) splits nothing and costs 5 % of a walking step's instructions
-    # (callgrind: docs/benchmarks.md); off, the solver's result is bit-identical. [og]: on.
+    # The floating robot is one kinematic tree and so one constraint island: MuJoCo's island
+    # discovery (mj_island, on by default) splits nothing and costs 5 % of a walking step's
+    # instructions (callgrind: docs/benchmarks.md); off, its steps are bit-identical (a fixed-base
+    # model's trees are then solved together: docs/model.md). [og]: on.
     islands: bool = False
 
     # --- base [og]
