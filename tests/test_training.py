@@ -400,7 +400,7 @@ def test_the_probe_reads_standing_as_standing_and_counts_falls():
     env = stage_env(tiny(), "stand")
     half = jnp.arange(4)[:, None] >= 2            # the 2nd command's 2 episodes: the toppling action
     policy = lambda obs: jnp.where(half, 1.0, 0.0) * jnp.ones((obs.shape[0], env.action_size))  # noqa: E731
-    stand, topple = command_response(env, policy, commands=((0.2, 0.0, 0.0), (0.0, 0.0, 0.5)), repeats=2)
+    stand, topple = command_response(env, jax.jit(policy), commands=((0.2, 0.0, 0.0), (0.0, 0.0, 0.5)), repeats=2)
     assert stand["falls"] == 0 and np.hypot(stand["vx"], stand["vy"]) < 0.03 and abs(stand["yaw_rate"]) < 0.1
     assert topple["falls"] == 2 and np.isnan(topple["vx"])
     assert [probe_label(c) for c in ((0.2, 0, 0), (0, -0.1, 0), (0, 0, 0.5), (0, 0, 0))] == \

@@ -635,6 +635,11 @@ class LocomotionEnv:
         caller (evaluation, videos): each new ``jax.jit`` of them would compile again."""
         return jax.jit(jax.vmap(self.reset)), jax.jit(jax.vmap(self.step))
 
+    @functools.cached_property
+    def batched_start(self):
+        """``start`` jitted over a batch (given robots, commands and orders), shared like ``batched``."""
+        return jax.jit(jax.vmap(self.start))
+
     @property
     def privileged_size(self) -> int:
         return PRIVILEGED_SIZE

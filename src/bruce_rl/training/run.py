@@ -329,6 +329,7 @@ class _StageLoop:
         self.steps = int(ts.env_steps)
         self.wall_s = wall0   # the stage's wall time at the last iteration
         self._iterations = 0  # in this invocation: the probe's clock
+        self._probe_act = None
 
     def current_wall_s(self) -> float:
         return self.wall0 + time.time() - self.t_stage
@@ -416,15 +417,19 @@ class _StageLoop:
         from bruce_rl.training.ppo import deterministic_policy
         from bruce_rl.training.survival import command_response
 
+        if self._probe_act is None:   # compiled once: the parameters are an argument
+            network = self.learner.network
+            self._probe_act = jax.jit(lambda params, obs: deterministic_policy(network, params)(obs))
         ts = self.learner.unreplicate(self.rts)
-        result = command_response(self.env, deterministic_policy(self.learner.network,
-                                                                  (ts.normalizer_params, ts.params.policy)))
+        params = (ts.normalizer_params, ts.params.policy)
+        result = command_response(self.env, lambda obs: self._probe_act(params, obs))
         row = {"env_steps": self.steps, "wall_s": self.wall_s}
         for r in result:
             label = probe_label(r["command"])
             row.update({f"{label}/{k}": r[k] for k in ("vx", "vy", "yaw_rate", "falls")})
             for k in ("vx", "vy", "yaw_rate"):
-                self.logger.tb.add_scalar(f"{self.stage}/probe/{label}/{k}", r[k], self.steps)
+                if np.isfinite(r[k]):   # NaN: every robot of the command fell
+                    self.logger.tb.add_scalar(f"{self.stage}/probe/{label}/{k}", r[k], self.steps)
         path = self.logger.csv_path.with_name("probe.csv")
         new = not path.exists()
         with open(path, "a", newline="") as f:

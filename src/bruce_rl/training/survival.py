@@ -6,6 +6,7 @@ Every episode starts at once in its own environment (new randomisation each) and
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -53,10 +54,11 @@ PROBE_COMMANDS = ((0.1, 0.0, 0.0), (0.2, 0.0, 0.0), (-0.1, 0.0, 0.0), (0.0, 0.1,
 def command_response(env: LocomotionEnv, policy: Callable, commands=PROBE_COMMANDS, repeats: int = 2,
                      steps: int = 200, seed: int = 4321) -> list[dict]:
     """What the deterministic policy does with each of ``commands`` held fixed: ``repeats`` episodes
-    each from rest (the stage's randomisation, a new robot each) for ``steps`` control steps, fewer
-    than a command's resample period; the mean base velocity over their second half, in the frame
-    the tracking terms use (the IMU's velocimeter and gyro), over the episodes still up.
+    each from rest (the stage's randomisation, a new robot each, no kicks) for ``steps`` control
+    steps, fewer than a command's resample period; the mean base velocity over their second half,
+    in the frame the tracking terms use (the IMU's velocimeter and gyro), over the episodes still up.
 
+    ``policy``: batched ``obs -> action``, called as given (jit it: the probe runs during training).
     Training's own statistics average the stochastic policy over every command drawn (a third of
     them zero): they do not show whether the mode walks where it is told (docs/training.md).
     """
@@ -66,18 +68,16 @@ def command_response(env: LocomotionEnv, policy: Callable, commands=PROBE_COMMAN
     cmd = jnp.asarray(np.repeat(np.asarray(commands, np.float32), repeats, axis=0))
     n = cmd.shape[0]
     keys = jax.random.split(jax.random.PRNGKey(seed), 2 * n)
-    rnd = jax.vmap(env.randomize)(keys[n:])
-    s = jax.jit(jax.vmap(env.start))(keys[:n], rnd, cmd)
+    s = env.batched_start(keys[:n], jax.vmap(env.randomize)(keys[n:]), cmd, jnp.zeros(n, bool))
+    s = dataclasses.replace(s, kick_scale=jnp.zeros(n))   # the command's response, not a push's
     _, step = env.batched
-    act = jax.jit(policy)
-    # vx, vy of the velocimeter and the gyro's yaw rate, per robot
-    read = jax.jit(jax.vmap(lambda d: jnp.concatenate([env.sensor(d, "imu_linvel")[:2], env.sensor(d, "imu_gyro")[2:]])))
     vel, fell = [], np.zeros(n, bool)
     for i in range(steps):
-        s = step(s, act(s.obs))
+        s = step(s, policy(s.obs))
         fell |= np.asarray(s.metrics["fell"]) > 0
         if i >= steps // 2:
-            vel.append(np.asarray(read(s.physics.sensordata)))
+            sd = np.asarray(s.physics.sensordata).T          # [sensor, robot]: env.sensor slices its rows
+            vel.append(np.concatenate([env.sensor(sd, "imu_linvel")[:2], env.sensor(sd, "imu_gyro")[2:]]).T)
     mean = np.mean(vel, axis=0).reshape(len(commands), repeats, 3)
     up = ~fell.reshape(len(commands), repeats)
     out = []
