@@ -142,7 +142,9 @@ def _metadata(meta: dict, layers: list, q_nom, ctrl_lo, ctrl_hi, source: dict, i
         "termination": {"min_base_height_m": float(env["min_base_height_m"]), "max_tilt_rad": float(env["max_tilt_rad"]),
                         "test": "base site below min_base_height_m, or tilted past max_tilt_rad"},
         # the robot it was trained on (env.model, env.terrain): mechanisms closed and representation
-        "model": {**env.get("model", {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop"}),
+        # (a policy from before a field existed was trained with that field's default)
+        "model": {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop", "joint_friction": True,
+                  **env.get("model", {}),
                   "terrain": env.get("terrain", "flat")},
         "rates": {"control_dt_s": dt, "control_hz": 1.0 / dt, "imu_hz": float(imu_rate_hz),
                   "physics_substeps": int(env["substeps"])},
