@@ -24,7 +24,7 @@ import numpy as np
 
 from bruce_rl.files import UserError
 from bruce_rl.benchmarks import sim
-from bruce_rl.model import BuildOptions, build
+from bruce_rl.model import BuildOptions, build, parse_mechanisms
 from bruce_rl.model.params import OG_BRUCE, BruceParams
 
 
@@ -43,10 +43,9 @@ class Formulation:
         return dataclasses.replace(OG_BRUCE, **self.params)
 
     def model(self):
-        opts = BuildOptions(mechanisms=self.mechanisms, five_bar=self.five_bar, four_bar=self.four_bar,
-                            joint_friction=self.joint_friction)
-        opts = dataclasses.replace(opts, backlash_deg=dict.fromkeys(opts.mechanisms, self.backlash_deg))
-        return build(opts, self.bruce_params()).model
+        return build(BuildOptions(mechanisms=self.mechanisms, five_bar=self.five_bar, four_bar=self.four_bar,
+                                  backlash_deg=dict.fromkeys(parse_mechanisms(self.mechanisms), self.backlash_deg),
+                                  joint_friction=self.joint_friction), self.bruce_params()).model
 
 
 FORMULATIONS = (
