@@ -43,6 +43,14 @@ def test_shapes_and_rewards(env, fns):
     # penalties are penalties: every penalty term's contribution is <= 0
     for term in ("lin_vel_z", "ang_vel_xy", "orientation", "torques", "action_rate", "foot_slip", "stand_still"):
         assert float(np.asarray(s.metrics[f"reward/{term}"]).max()) <= 0.0, term
+    # the paper's tracking (reward_shape.tracking_filter_s 0): the velocity the sensors read now
+    sd = np.asarray(s.physics.sensordata).T
+    now = np.concatenate([env.sensor(sd, "imu_linvel")[:2], env.sensor(sd, "imu_gyro")[2:]]).T
+    np.testing.assert_allclose(np.asarray(s.tracked), now, atol=1e-6)
+    err = np.sum((np.asarray(s.command)[:, :2] - now[:, :2]) ** 2, axis=1)
+    sigma, scale = env.cfg.reward_shape.tracking_sigma, env.cfg.reward_scales.tracking_lin_vel
+    np.testing.assert_allclose(np.asarray(s.metrics["reward/tracking_lin_vel"]), scale * np.exp(-err / (2 * sigma**2)),
+                               rtol=1e-5)
 
 
 def test_same_seed_same_trajectory_and_new_seed_differs(fns):

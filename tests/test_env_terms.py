@@ -23,6 +23,22 @@ def test_tracking_terms():
     assert float(rewards.tracking_lin_vel(jnp.array([0.2, -0.1]), jnp.array([0.2, -0.1]), 0.1)) == 1.0
 
 
+@pytest.mark.parametrize("tau", [0.0, 0.25, 0.5])
+def test_tracked_velocity_low_pass_matches_scipy_lfilter(tau):
+    # the sway of a stepping gait: 0.15 m/s sideways at 0.95 Hz (half the 1.9 Hz step rate) on 0.1 m/s
+    dt, t = 0.02, np.arange(300) * 0.02
+    v = np.stack([0.1 + 0 * t, 0.15 * np.sin(2 * np.pi * 0.95 * t)], axis=1)
+    y, out = jnp.zeros(2), []
+    for x in v:
+        y = rewards.low_pass(y, jnp.asarray(x), dt, tau)
+        out.append(np.asarray(y))
+    a = dt / (tau + dt)
+    np.testing.assert_allclose(np.array(out), signal.lfilter([a], [1.0, -(1.0 - a)], v, axis=0), atol=1e-6)
+    if tau == 0.5:   # the sway's amplitude falls to 1 / |1 + i w tau| of itself (about a third)
+        amp = np.abs(np.array(out)[150:, 1]).max()
+        assert amp == pytest.approx(0.15 / abs(1 + 1j * 2 * np.pi * 0.95 * tau), rel=0.1)
+
+
 def test_motion_and_posture_penalties():
     assert float(rewards.lin_vel_z(jnp.array(0.3))) == pytest.approx(-0.09)
     assert float(rewards.ang_vel_xy(jnp.array([0.1, -0.2]))) == pytest.approx(-0.05)

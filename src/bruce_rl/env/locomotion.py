@@ -106,6 +106,9 @@ class EnvState:
     # [] every kick's speed relative to the stage's (1 = as configured): a push curriculum sets it
     # between training iterations; a new episode keeps it
     kick_scale: jax.Array
+    # [3] vx, vy, yaw rate the tracking terms compare: the base's, low-passed over
+    # ``reward_shape.tracking_filter_s`` (0: as measured); 0 at rest at an episode's start
+    tracked: jax.Array
 
 
 class LocomotionEnv:
@@ -463,7 +466,7 @@ class LocomotionEnv:
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, timer, step_order,
                         jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
-                        attitude_error, jnp.ones(()))
+                        attitude_error, jnp.ones(()), jnp.zeros(3))
 
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):
@@ -520,8 +523,10 @@ class LocomotionEnv:
         seen = self._observe(state, sd, action, k_obs, k_delay)
         feet = self._feet(state, sd)
         end = self._terminate(physics, step_count)
+        velocity = jnp.concatenate([self.sensor(sd, "imu_linvel")[:2], self.sensor(sd, "imu_gyro")[2:]])
+        tracked = rewards.low_pass(state.tracked, velocity, cfg.control_dt_s, cfg.reward_shape.tracking_filter_s)
         scaled = rewards.compute(self._reward_inputs(state, sd, action, seen.phase, push_timer > 0, feet, end.failed,
-                                                     step_count),
+                                                     step_count, tracked),
                                  cfg.reward_scales, cfg.reward_shape, cfg.episode_steps)
         reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
         metrics = {f"reward/{k}": v for k, v in scaled.items()}
@@ -541,7 +546,7 @@ class LocomotionEnv:
                                         step_order), seen.history,
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
                        push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
-                       key, reward, end.done, end.truncated, metrics, seen.attitude_error, state.kick_scale)
+                       key, reward, end.done, end.truncated, metrics, seen.attitude_error, state.kick_scale, tracked)
         return self._reset_done(new, k_reset)
 
     def _act(self, state: EnvState, action) -> "_Act":
@@ -602,13 +607,13 @@ class LocomotionEnv:
         return _End(failed, failed | timeout, timeout & ~fell & ~physics.diverged)
 
     def _reward_inputs(self, state: EnvState, sd, action, phase, pushed, feet: "_Feet", failed,
-                       step_count) -> rewards.Inputs:
+                       step_count, tracked) -> rewards.Inputs:
         """What the reward terms read, from the sensors after the step."""
         def both(name):
             return jnp.stack([self.sensor(sd, f"{name}_{s}") for s in "rl"])
 
         return rewards.Inputs(
-            command=state.command, base_linvel=self.sensor(sd, "imu_linvel"), base_angvel=self.sensor(sd, "imu_gyro"),
+            command=state.command, tracked=tracked, base_linvel=self.sensor(sd, "imu_linvel"), base_angvel=self.sensor(sd, "imu_gyro"),
             gravity=observation.projected_gravity(self.sensor(sd, "imu_quat")), motor_forces=self._motor_forces(sd),
             q_motor=self._motor_positions(sd), q_nom=self.q_nom, action=action, last_action=state.last_action,
             contact=feet.contact, first_contact=feet.first_contact, air_time=feet.air_time,

@@ -37,6 +37,12 @@ def tracking_ang_vel(cmd_yaw_rate: jnp.ndarray, yaw_rate: jnp.ndarray, sigma: fl
     return jnp.exp(-((cmd_yaw_rate - yaw_rate) ** 2) / (2.0 * sigma**2))
 
 
+def low_pass(previous: jnp.ndarray, now: jnp.ndarray, dt: float, time_constant: float) -> jnp.ndarray:
+    """One step of the first-order low-pass ``y += dt / (tau + dt) * (x - y)`` (backward Euler of
+    ``tau y' = x - y``); ``tau`` 0 passes ``now`` through."""
+    return previous + dt / (time_constant + dt) * (now - previous)
+
+
 def lin_vel_z(v_local_z: jnp.ndarray) -> jnp.ndarray:
     """``-v_z^2``: vertical base motion (the text's "penalizing vertical motion")."""
     return -(v_local_z**2)
@@ -144,6 +150,7 @@ class Inputs(NamedTuple):
     """What the terms read after one control step of one environment (``LocomotionEnv.step``)."""
 
     command: jnp.ndarray        # [3] vx, vy, yaw rate the step followed
+    tracked: jnp.ndarray        # [3] the base's vx, vy (IMU frame) and yaw rate the tracking terms compare
     base_linvel: jnp.ndarray    # [3] IMU frame
     base_angvel: jnp.ndarray    # [3] IMU frame
     gravity: jnp.ndarray        # [3] projected gravity, true orientation
@@ -171,8 +178,8 @@ class Inputs(NamedTuple):
 def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: int) -> dict:
     """Every term of ``TERMS`` (in that order) times its scale."""
     terms = {
-        "tracking_lin_vel": tracking_lin_vel(x.command[:2], x.base_linvel[:2], shape.tracking_sigma),
-        "tracking_ang_vel": tracking_ang_vel(x.command[2], x.base_angvel[2], shape.tracking_sigma),
+        "tracking_lin_vel": tracking_lin_vel(x.command[:2], x.tracked[:2], shape.tracking_sigma),
+        "tracking_ang_vel": tracking_ang_vel(x.command[2], x.tracked[2], shape.tracking_sigma),
         "lin_vel_z": lin_vel_z(x.base_linvel[2]),
         "ang_vel_xy": ang_vel_xy(x.base_angvel[:2]),
         "orientation": orientation(x.gravity),
