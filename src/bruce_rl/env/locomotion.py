@@ -391,6 +391,11 @@ class LocomotionEnv:
         mask = self.sensor_mask
         return filter_state, mask * smooth + (1 - mask) * raw
 
+    def base_velocity(self, sensordata):
+        """``[vx, vy, yaw rate]`` of the base as the tracking terms read it (IMU velocimeter and gyro);
+        ``sensordata`` one robot's or ``[sensor, robot]``."""
+        return jnp.concatenate([self.sensor(sensordata, "imu_linvel")[:2], self.sensor(sensordata, "imu_gyro")[2:]])
+
     def balance_state(self, sensordata):
         """``(com_xy, com_vel_xy, com_height, support_xy)``: the whole robot's CoM and its velocity
         (world frame), the CoM's height above the feet and the midpoint of the feet, from sensors."""
@@ -523,8 +528,8 @@ class LocomotionEnv:
         seen = self._observe(state, sd, action, k_obs, k_delay)
         feet = self._feet(state, sd)
         end = self._terminate(physics, step_count)
-        velocity = jnp.concatenate([self.sensor(sd, "imu_linvel")[:2], self.sensor(sd, "imu_gyro")[2:]])
-        tracked = rewards.low_pass(state.tracked, velocity, cfg.control_dt_s, cfg.reward_shape.tracking_filter_s)
+        tracked = rewards.low_pass(state.tracked, self.base_velocity(sd), cfg.control_dt_s,
+                                   cfg.reward_shape.tracking_filter_s)
         scaled = rewards.compute(self._reward_inputs(state, sd, action, seen.phase, push_timer > 0, feet, end.failed,
                                                      step_count, tracked),
                                  cfg.reward_scales, cfg.reward_shape, cfg.episode_steps)

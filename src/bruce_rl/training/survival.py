@@ -77,7 +77,7 @@ def command_response(env: LocomotionEnv, policy: Callable, commands=PROBE_COMMAN
         fell |= np.asarray(s.metrics["fell"]) > 0
         if i >= steps // 2:
             sd = np.asarray(s.physics.sensordata).T          # [sensor, robot]: env.sensor slices its rows
-            vel.append(np.concatenate([env.sensor(sd, "imu_linvel")[:2], env.sensor(sd, "imu_gyro")[2:]]).T)
+            vel.append(np.asarray(env.base_velocity(sd)).T)
     mean = np.mean(vel, axis=0).reshape(len(commands), repeats, 3)
     up = ~fell.reshape(len(commands), repeats)
     out = []
