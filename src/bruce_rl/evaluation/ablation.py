@@ -75,8 +75,9 @@ def train_runs(out: Path, variants, seeds, stages, settings=(), minutes: float |
     from bruce_rl.training.run import train
 
     runs = {}
-    for v in variants:
-        for seed in seeds:
+    # seed-major: a run stopped part-way leaves every variant trained on the first seeds
+    for seed in seeds:
+        for v in variants:
             run_dir = out / v / f"seed{seed}"
             runs[(v, seed)] = run_dir
             progress = run_dir / "progress.json"
@@ -157,8 +158,9 @@ def pooled(rows: list[dict]) -> list[dict]:
     return out
 
 
-def markdown(summary: list[dict], stages, budget: str) -> str:
+def markdown(summary: list[dict], stages, budget: str, settings=()) -> str:
     lines = [f"# Ablation: the training model ({','.join(stages)}, {budget} per run)", "",
+             *([f"Settings of every run: `{' '.join(settings)}`.", ""] if settings else []),
              "Survival over 20-s episodes in MuJoCo C, the seeds' episodes pooled (95 % Wilson interval); "
              "test robot = all chains closed, every mechanism's backlash fixed, the rest of the training "
              "randomisation and the stage's kicks; own = the policy's training model.", "",
@@ -222,7 +224,7 @@ def run(out: str | Path, variants=tuple(VARIANTS), seeds=(0, 1, 2), stages=("sta
     w.writeheader()
     w.writerows(rows)
     atomic_write(out / "ablation.csv", buf.getvalue())
-    md = markdown(summary, stages, budget)
+    md = markdown(summary, stages, budget, settings)
     atomic_write(out / "ablation.md", md)
     plot(summary, out / "ablation.png")
     say(md)

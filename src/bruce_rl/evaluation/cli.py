@@ -45,7 +45,7 @@ def cmd_ablation(args: argparse.Namespace) -> int:
         from bruce_rl.files import UserError
 
         raise UserError(f"--seeds takes a comma list of integers, got {args.seeds!r}") from None
-    minutes = None if args.steps is not None else args.minutes
+    minutes = None if args.steps is not None or args.stage_budgets else args.minutes
     ablation.run(args.out, variants, seeds, stages, tuple(args.set or ()), minutes=minutes, steps=args.steps,
                  episodes=args.episodes, seconds=args.seconds, say=lambda m: print(m, flush=True))
     return 0
@@ -86,6 +86,9 @@ def add_cli(subparsers) -> None:
     budget = a.add_mutually_exclusive_group()
     budget.add_argument("--minutes", type=float, default=15.0, help="wall time per run (default 15)")
     budget.add_argument("--steps", type=int, default=None, help="env steps per run instead of minutes")
+    budget.add_argument("--stage-budgets", action="store_true",
+                        help="no per-run limit: every stage trains to its own budget (--set STAGE.max_steps=N, "
+                             "STAGE.min_steps=N for the same steps in every run); a resumed run only completes it")
     a.add_argument("--episodes", type=int, default=100, help="evaluation episodes per policy and robot")
     a.add_argument("--seconds", type=float, default=20.0, help="length of an evaluation episode")
     a.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting for every run")
