@@ -121,7 +121,7 @@ def test_metadata_describes_the_training_setup(exported):
     assert meta["rates"]["control_hz"] == pytest.approx(50.0)
     # the robot it was trained on, and the filter gain it was trained with
     assert meta["model"] == {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop", "joint_friction": True,
-                             "terrain": "flat"}
+                             "sole_extension_m": 0.0, "terrain": "flat"}
     assert meta["madgwick"]["beta"] == cfg.madgwick_beta
     assert (meta["termination"]["min_base_height_m"], meta["termination"]["max_tilt_rad"]) == (
         cfg.min_base_height_m, cfg.max_tilt_rad)

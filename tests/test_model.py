@@ -205,3 +205,38 @@ def test_joint_friction_can_be_left_out_of_the_robot():
         assert np.all(losses[losses > 0] == pytest.approx(OG_BRUCE.bear.joint.frictionloss)) if friction else not losses.any()
     assert rows == {True: 10, False: 0}
     assert ModelConfig(joint_friction=False).build_options("flat").joint_friction is False
+
+
+
+def test_training_wheels_lengthen_the_sole_and_the_touch_sensor_reads_them():
+    """``sole_extension_m`` lengthens each sole at toe and heel: the robot standing on its toes
+    then touches the floor that much further forward (the contact point, from the geometry: the
+    capsule's end), its mass is unchanged, and each touch sensor still reads that foot's whole
+    normal load (its contacts' normal forces, from mj_contactForce)."""
+    from bruce_rl.env.config import ModelConfig
+
+    ext, p = 0.03, OG_BRUCE
+    with pytest.raises(ValueError, match="sole_extension_m"):
+        BuildOptions(sole_extension_m=0.1)
+    line, long = build().model, build(BuildOptions(sole_extension_m=ext)).model
+    assert float(np.sum(long.body_mass)) == pytest.approx(float(np.sum(line.body_mass)), rel=1e-12)
+    for m in (line, long):
+        assert m.geom("foot_r").size[1] == pytest.approx(p.foot_half_length + (ext if m is long else 0.0))
+    d = mujoco.MjData(long)
+    mujoco.mj_resetDataKeyframe(long, d, long.key("home").id)
+    for _ in range(250):                           # 0.5 s: settled on the floor
+        mujoco.mj_step(long, d)
+    force = np.zeros(6)
+    for s in "rl":
+        foot, geom = d.body(f"ankle_pitch_{s}"), long.geom(f"foot_{s}").id
+        along, normal = [], 0.0
+        for i in range(d.ncon):
+            if geom in (d.contact[i].geom1, d.contact[i].geom2):
+                along.append((foot.xmat.reshape(3, 3).T @ (d.contact[i].pos - foot.xpos))[0])
+                mujoco.mj_contactForce(long, d, i, force)
+                normal += force[0]
+        # a flat foot touches at the capsule's two end centres
+        assert max(along) == pytest.approx(p.foot_center_x + p.foot_half_length + ext, abs=3e-3)
+        assert min(along) == pytest.approx(p.foot_center_x - p.foot_half_length - ext, abs=3e-3)
+        assert d.sensor(f"foot_touch_{s}").data[0] == pytest.approx(normal, rel=1e-6)
+    assert ModelConfig(sole_extension_m=ext).build_options("flat").sole_extension_m == ext

@@ -354,7 +354,7 @@ def test_the_robot_model_is_one_setting_away_and_recorded_with_the_environment()
     assert serial.model.neq == 0 and closed.model.neq > 0
     assert serial.model.actuator_trntype[serial.model.actuator("hip_motor1_r").id] == mujoco.mjtTrn.mjTRN_TENDON
     assert to_dict(serial.cfg)["model"] == {"mechanisms": "none", "four_bar": "loop", "five_bar": "loop",
-                                            "joint_friction": True}
+                                            "joint_friction": True, "sole_extension_m": 0.0}
     poly = stage_env(apply_overrides(TrainConfig(), ["env.model.four_bar=poly"]), "stand")
     connects = lambda m: int(np.sum(m.eq_type == mujoco.mjtEq.mjEQ_CONNECT))  # noqa: E731
     assert connects(poly.model) == connects(closed.model) - 2   # each four-bar: a coupling, not a point

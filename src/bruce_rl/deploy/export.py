@@ -144,7 +144,7 @@ def _metadata(meta: dict, layers: list, q_nom, ctrl_lo, ctrl_hi, source: dict, i
         # the robot it was trained on (env.model, env.terrain): mechanisms closed and representation
         # (a policy from before a field existed was trained with that field's default)
         "model": {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop", "joint_friction": True,
-                  **env.get("model", {}),
+                  "sole_extension_m": 0.0, **env.get("model", {}),
                   "terrain": env.get("terrain", "flat")},
         "rates": {"control_dt_s": dt, "control_hz": 1.0 / dt, "imu_hz": float(imu_rate_hz),
                   "physics_substeps": int(env["substeps"])},

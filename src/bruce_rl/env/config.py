@@ -183,6 +183,8 @@ class ModelConfig:
     # the BEAR joints' friction loss (model.BuildOptions.joint_friction; ASSUMED from the public
     # model, which does not apply it): off is 7-12 % cheaper physics (docs/benchmarks.md)
     joint_friction: bool = True
+    # training wheels (model.BuildOptions.sole_extension_m, m at toe and heel; not the robot's): 0 = BRUCE's sole
+    sole_extension_m: float = 0.0
 
     def __post_init__(self) -> None:
         self.build_options("flat")                # the model layer checks the names
@@ -191,7 +193,8 @@ class ModelConfig:
         from bruce_rl.model import BuildOptions
 
         return BuildOptions(mechanisms=self.mechanisms, four_bar=self.four_bar, five_bar=self.five_bar,
-                            terrain=terrain, joint_friction=self.joint_friction)
+                            terrain=terrain, joint_friction=self.joint_friction,
+                            sole_extension_m=self.sole_extension_m)
 
 
 @dataclasses.dataclass(frozen=True)

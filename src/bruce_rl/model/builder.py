@@ -84,6 +84,10 @@ class BuildOptions:
     # class only the actuators use, so the public model applies none; here it is on unless this is
     # False. Its 10 friction rows cost 7-12 % of a step (docs/benchmarks.md).
     joint_friction: bool = True
+    # Training wheels (not BRUCE's): > 0 lengthens each sole by this much (m) at the toe and at
+    # the heel, a longer fore-aft support; a curriculum shortens it to 0 (docs/training.md). The
+    # foot's mass and inertia are unchanged (explicit inertial).
+    sole_extension_m: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mechanisms", parse_mechanisms(self.mechanisms))
@@ -97,6 +101,9 @@ class BuildOptions:
             parse_mechanisms([name])
             if not np.isfinite(value) or value < 0.0 or value > 10.0:
                 raise UserError(f"backlash of {name} must be in [0, 10] deg, got {value!r}")
+        if not 0.0 <= self.sole_extension_m <= 0.06:
+            raise UserError(f"sole_extension_m must be in [0, 0.06] m (0: BRUCE's sole; more: training wheels "
+                            f"at toe and heel), got {self.sole_extension_m!r}")
         if not 0.0 <= self.terrain_max_height_m <= 0.2:
             raise UserError(f"terrain_max_height_m must be in [0, 0.2] m, got {self.terrain_max_height_m!r}")
 
@@ -430,15 +437,17 @@ class _Builder:
         _inertial(foot, p.foot, s)
         mjcf.add_hinge(foot, f"ankle_pitch_{s}", (0, 1, 0), mjcf.PASSIVE_JOINT, p.ankle_range)
         zc = -p.sole_depth + p.foot_radius
+        half = p.foot_half_length + self.o.sole_extension_m
         _add_geom(foot, mujoco.mjtGeom.mjGEOM_CAPSULE, [p.foot_radius],
-                  fromto=[p.foot_center_x - p.foot_half_length, 0, zc, p.foot_center_x + p.foot_half_length, 0, zc],
-                  rgba=(0.2, 0.2, 0.25, 1.0), friction=list(p.foot_friction), name=f"foot_{s}", **_FOOT)
+                  fromto=[p.foot_center_x - half, 0, zc, p.foot_center_x + half, 0, zc],
+                  rgba=(0.2, 0.2, 0.25, 1.0) if half == p.foot_half_length else (0.6, 0.3, 0.2, 1.0),
+                  friction=list(p.foot_friction), name=f"foot_{s}", **_FOOT)
         foot.add_site(name=f"foot_{s}", pos=[p.foot_center_x, 0, -p.sole_depth], size=[0.005, 0, 0])
         foot.add_site(name=f"toe_{s}", pos=[p.toe_x, 0, -p.sole_depth], size=[0.005, 0, 0])
         foot.add_site(name=f"heel_{s}", pos=[p.heel_x, 0, -p.sole_depth], size=[0.005, 0, 0])
         touch = foot.add_site(name=f"foot_touch_{s}", pos=[p.foot_center_x, 0, zc],
                               type=mujoco.mjtGeom.mjGEOM_BOX,
-                              size=[p.foot_half_length + 2 * p.foot_radius, 2 * p.foot_radius, 2 * p.foot_radius])
+                              size=[half + 2 * p.foot_radius, 2 * p.foot_radius, 2 * p.foot_radius])
         touch.rgba = [0, 0, 0, 0]
         return foot
 
