@@ -362,6 +362,20 @@ def test_the_robot_model_is_one_setting_away_and_recorded_with_the_environment()
         env_config(apply_overrides(TrainConfig(), ["env.model.mechanisms=hip"]), "stand")
 
 
+def test_training_wheels_train_longer_soles_and_come_off_wherever_the_policy_runs():
+    """``env.model.sole_extension_m`` trains on longer soles (the capsule's half-length grows by it)
+    and the policy's metadata records it, but a trained policy's environment (evaluation, play,
+    deployment) is BRUCE's own sole."""
+    from bruce_rl.model.params import OG_BRUCE
+    from bruce_rl.policy.trained import TrainedPolicy
+
+    cfg = apply_overrides(TrainConfig(), ["env.model.sole_extension_m=0.03"])
+    assert stage_env(cfg, "stand").model.geom("foot_l").size[1] == pytest.approx(OG_BRUCE.foot_half_length + 0.03)
+    meta = {"env": to_dict(env_config(cfg, "stand"))}
+    assert meta["env"]["model"]["sole_extension_m"] == 0.03
+    assert TrainedPolicy(None, None, None, meta).env_config.model.sole_extension_m == 0.0
+
+
 @pytest.mark.parametrize("argv,needle", [
     (["--run-dir", "{run}", "--steps", "1"], "--resume"),                       # a second run in the same folder
     (["--run-dir", "{none}", "--resume"], "holds no run"),

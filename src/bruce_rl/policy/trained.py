@@ -33,11 +33,14 @@ class TrainedPolicy:
     # Both are built on first use: export reads only the parameters and the raw ``meta["env"]``.
     @functools.cached_property
     def env_config(self):
-        """The ``EnvConfig`` the policy was trained with (``meta["env"]``)."""
+        """The ``EnvConfig`` the policy was trained with (``meta["env"]``), on BRUCE's own sole:
+        training wheels (``model.sole_extension_m``) come off wherever a trained policy runs
+        (evaluation, play, deployment), so it is never judged on a robot with longer feet."""
         from bruce_rl.config_io import from_dict
         from bruce_rl.env.config import EnvConfig
 
-        return from_dict(EnvConfig, self.meta["env"])
+        cfg = from_dict(EnvConfig, self.meta["env"])
+        return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, sole_extension_m=0.0))
 
     @functools.cached_property
     def act(self) -> Callable:
