@@ -207,11 +207,10 @@ def test_joint_friction_can_be_left_out_of_the_robot():
     assert ModelConfig(joint_friction=False).build_options("flat").joint_friction is False
 
 
-
 def test_training_wheels_lengthen_the_sole_and_the_touch_sensor_reads_them():
-    """``sole_extension_m`` lengthens each sole at toe and heel: the robot standing on its toes
-    then touches the floor that much further forward (the contact point, from the geometry: the
-    capsule's end), its mass is unchanged, and each touch sensor still reads that foot's whole
+    """``sole_extension_m`` lengthens each sole at toe and heel: the settled robot's flat feet then
+    touch the floor that much further forward and back (the contact points, from the geometry: the
+    capsule's end centres), its mass is unchanged, and each touch sensor still reads that foot's whole
     normal load (its contacts' normal forces, from mj_contactForce)."""
     from bruce_rl.env.config import ModelConfig
 

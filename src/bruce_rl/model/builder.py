@@ -85,8 +85,8 @@ class BuildOptions:
     # False. Its 10 friction rows cost 7-12 % of a step (docs/benchmarks.md).
     joint_friction: bool = True
     # Training wheels (not BRUCE's): > 0 lengthens each sole by this much (m) at the toe and at
-    # the heel, a longer fore-aft support; a curriculum shortens it to 0 (docs/training.md). The
-    # foot's mass and inertia are unchanged (explicit inertial).
+    # the heel, a longer fore-aft support for exploration, which a policy must then lose (trained
+    # policies run on BRUCE's sole; docs/training.md). Mass and inertia unchanged (explicit inertial).
     sole_extension_m: float = 0.0
 
     def __post_init__(self) -> None:
