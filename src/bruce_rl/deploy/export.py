@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from bruce_rl.config_io import to_dict
 from bruce_rl.deploy import policy as deploy_policy
+from bruce_rl.env.config import ModelConfig
 from bruce_rl.files import UserError, atomic_write
 
 TOLERANCE = 1e-5
@@ -143,9 +145,7 @@ def _metadata(meta: dict, layers: list, q_nom, ctrl_lo, ctrl_hi, source: dict, i
                         "test": "base site below min_base_height_m, or tilted past max_tilt_rad"},
         # the robot it was trained on (env.model, env.terrain): mechanisms closed and representation
         # (a policy from before a field existed was trained with that field's default)
-        "model": {"mechanisms": "all", "four_bar": "loop", "five_bar": "loop", "joint_friction": True,
-                  "sole_extension_m": 0.0, **env.get("model", {}),
-                  "terrain": env.get("terrain", "flat")},
+        "model": {**to_dict(ModelConfig()), **env.get("model", {}), "terrain": env.get("terrain", "flat")},
         "rates": {"control_dt_s": dt, "control_hz": 1.0 / dt, "imu_hz": float(imu_rate_hz),
                   "physics_substeps": int(env["substeps"])},
         "filters": {"action": lowpass(f["action_cutoff_hz"], f["action_deadband_rad"]),

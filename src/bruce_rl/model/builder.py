@@ -440,7 +440,7 @@ class _Builder:
         half = p.foot_half_length + self.o.sole_extension_m
         _add_geom(foot, mujoco.mjtGeom.mjGEOM_CAPSULE, [p.foot_radius],
                   fromto=[p.foot_center_x - half, 0, zc, p.foot_center_x + half, 0, zc],
-                  rgba=(0.2, 0.2, 0.25, 1.0) if half == p.foot_half_length else (0.6, 0.3, 0.2, 1.0),
+                  rgba=(0.6, 0.3, 0.2, 1.0) if self.o.sole_extension_m > 0.0 else (0.2, 0.2, 0.25, 1.0),
                   friction=list(p.foot_friction), name=f"foot_{s}", **_FOOT)
         foot.add_site(name=f"foot_{s}", pos=[p.foot_center_x, 0, -p.sole_depth], size=[0.005, 0, 0])
         foot.add_site(name=f"toe_{s}", pos=[p.toe_x, 0, -p.sole_depth], size=[0.005, 0, 0])
