@@ -131,6 +131,28 @@ def test_backlash_and_constraint_stiffness_are_randomized(env):
     assert tc.min() >= lo - 1e-6 and tc.max() <= hi + 1e-6
 
 
+def test_a_rods_drawn_deadband_has_the_built_models_constraint_parameters():
+    """A drawn backlash is the robot built with that backlash: solimp and solref both (a rod's
+    deadband is damped more than a rigid constraint), the time constant scaled by the draw."""
+    import dataclasses
+
+    from bruce_rl.model import BuildOptions
+
+    cfg = EnvConfig()
+    rod_env = LocomotionEnv.from_config(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, four_bar="rod",
+                                                                                          five_bar="rod")))
+    draw = next(d for d in (rod_env.randomize(jax.random.PRNGKey(i)) for i in range(20))
+                if float(d.backlash_deg) > 0.0)
+    deg = float(draw.backlash_deg)
+    model = build(BuildOptions(four_bar="rod", five_bar="rod",
+                               backlash_deg=dict.fromkeys(("differential", "five_bar", "four_bar"), deg))).model
+    expected = model.eq_solref.copy()
+    expected[:, 0] *= float(draw.timeconst_scale)
+    np.testing.assert_allclose(np.asarray(draw.eq_solref), expected, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(draw.eq_solimp), model.eq_solimp, rtol=1e-5)
+    assert np.asarray(draw.eq_solref)[:, 1].max() > 1.0  # the linkages' overdamped deadbands
+
+
 def test_bench_balance_capture_point_feedback_stabilises_with_its_sign_and_topples_against_it():
     """The reference ankle feedback acts on the true capture point: the right sign keeps the robot
     up, the opposite sign (leaning into every deviation) throws it over."""

@@ -94,8 +94,11 @@ def test_closed_differential_matches_eq1_for_equal_and_unequal_ratios():
         assert report.backlash_error < 0.10
 
 
-def test_closed_linkages_match_the_closed_forms():
-    five, four = check.check_linkages(OG_BRUCE, "loop")
+@pytest.mark.parametrize("rep", ["loop", "rod"])
+def test_closed_linkages_match_the_closed_forms(rep):
+    """Point constraints (loop) and distance constraints (rod) give the closed forms' kinematics,
+    torques and configured play."""
+    five, four = check.check_linkages(OG_BRUCE, rep)
     assert five.max_position_error_rad < 1e-3
     assert four.max_position_error_rad < 1e-3
     assert five.torque_rel_error < 0.01 and four.torque_rel_error < 0.01
@@ -109,8 +112,8 @@ def test_poly_linkage_errors_equal_their_fit_errors():
     assert four.max_position_error_rad == pytest.approx(kin.four_bar.fit_polynomial(inverse=True)[1], rel=0.1)
     assert five.max_position_error_rad <= kin.five_bar.fit_polynomial()[1] * 1.1
     assert five.max_position_error_rad < 1e-3
-    # Backlash is calibrated for the point constraints only (docs/model.md): here it is approximate.
-    assert five.backlash_error < 0.5 and four.backlash_error < 0.5
+    # The polynomial couplings' play, overdamped like the rods' (builder.LIGHT_DEADBAND_DAMPRATIO).
+    assert five.backlash_error < 0.10 and four.backlash_error < 0.10
 
 
 def test_ideal_mapping_transmits_motor_torques_as_j_transpose():

@@ -54,6 +54,8 @@ FORMULATIONS = (
     Formulation("all: five-bar poly", five_bar="poly", note="five-bar as q2 = P(p4 - q1) on two tendons"),
     Formulation("all: four-bar poly", four_bar="poly", note="four-bar as motor = P(crank), eq. 6 inverted"),
     Formulation("all: both poly", five_bar="poly", four_bar="poly", note="both linkages as polynomial couplings"),
+    Formulation("all: rods", five_bar="rod", four_bar="rod",
+                note="both couplers as distance constraints: the loops' kinematics, one row each, no coupler dof"),
     Formulation("all: sparse Jacobian", params={"jacobian": "sparse"}),
     Formulation("all: dense Jacobian", params={"jacobian": "dense"}),
     Formulation("all: no warm start", params={"warmstart": False}),
@@ -64,6 +66,9 @@ FORMULATIONS = (
     Formulation("all + 0.5 deg backlash", backlash_deg=0.5, note="the training robot's play, every mechanism"),
     Formulation("all + 0.5 deg backlash: island discovery on", backlash_deg=0.5, params={"islands": True}),
     Formulation("all + 0.5 deg backlash: no joint friction", backlash_deg=0.5, joint_friction=False),
+    Formulation("all + 0.5 deg backlash: rods", backlash_deg=0.5, five_bar="rod", four_bar="rod"),
+    Formulation("all + 0.5 deg backlash: rods, no joint friction", backlash_deg=0.5, five_bar="rod", four_bar="rod",
+                joint_friction=False),
 )
 
 

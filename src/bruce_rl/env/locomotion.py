@@ -226,7 +226,9 @@ class LocomotionEnv:
         """
         lo, hi = self.cfg.randomization.backlash_deg
         self.backlash_grid = np.linspace(lo, hi, n)
-        self.solimp_table = jnp.asarray(_solimp_table(bm.options, bm.params, float(lo), float(hi), n), jnp.float32)
+        solimp, solref = _constraint_table(bm.options, bm.params, float(lo), float(hi), n)
+        self.solimp_table = jnp.asarray(solimp, jnp.float32)
+        self.solref_table = jnp.asarray(solref, jnp.float32)  # a deadband's damping ratio is its own
 
     # ------------------------------------------------------------------ sensors
     def sensor(self, sensordata, name: str):
@@ -257,7 +259,7 @@ class LocomotionEnv:
         imu_offset = jax.random.uniform(k[8], (3,), minval=-1.0, maxval=1.0) * dist.imu_displacement_m
         row = jax.random.randint(k[6], (), 0, self.solimp_table.shape[0])
         tc = jax.random.uniform(k[7], minval=r.constraint_timeconst_scale[0], maxval=r.constraint_timeconst_scale[1])
-        solref = self.fields0.eq_solref.at[:, 0].multiply(tc)
+        solref = self.solref_table[row].at[:, 0].multiply(tc)
         terrain = self.terrain_pos0
         if self.rough:
             top = float(self.hfield_size[2])
@@ -721,24 +723,27 @@ def robot(config: EnvConfig) -> BruceModel:
     return _ROBOTS[key]
 
 
-_SOLIMP_TABLES: dict[str, np.ndarray] = {}
+_CONSTRAINT_TABLES: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 _ENVS: collections.OrderedDict = collections.OrderedDict()   # (EnvConfig, engine) -> LocomotionEnv
 _ENVS_KEPT = 6
 
 
-def _solimp_table(options, params, lo: float, hi: float, n: int) -> np.ndarray:
-    """``[n, neq, 5]`` eq_solimp of the robot built with every mechanism's backlash at each grid value
-    (cached: every stage and evaluation of a run builds the same table)."""
+def _constraint_table(options, params, lo: float, hi: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``[n, neq, 5]`` eq_solimp and ``[n, neq, 2]`` eq_solref of the robot built with every
+    mechanism's backlash at each grid value (cached: every stage and evaluation of a run builds the
+    same table)."""
     from bruce_rl.model import build
 
     key = repr((options, params, lo, hi, n))
-    if key not in _SOLIMP_TABLES:
-        rows = []
+    if key not in _CONSTRAINT_TABLES:
+        solimp, solref = [], []
         for deg in np.linspace(lo, hi, n):
             opts = dataclasses.replace(options, backlash_deg={k: float(deg) for k in options.mechanisms})
-            rows.append(build(opts, params).model.eq_solimp.copy())
-        _SOLIMP_TABLES[key] = np.array(rows)
-    return _SOLIMP_TABLES[key]
+            model = build(opts, params).model
+            solimp.append(model.eq_solimp.copy())
+            solref.append(model.eq_solref.copy())
+        _CONSTRAINT_TABLES[key] = (np.array(solimp), np.array(solref))
+    return _CONSTRAINT_TABLES[key]
 
 
 # ---------------------------------------------------------------------- quaternion helpers

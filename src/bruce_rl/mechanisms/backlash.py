@@ -107,7 +107,21 @@ def softness_for_deadband(deadband: float, timestep_s: float, inv_weight: float 
 
     ``inv_weight`` is MuJoCo's diagonal approximation of the constraint's inverse inertia and
     ``load`` the reference load the constraint carries (N or N m); see the module docstring.
+    ``dampratio`` > 1 overdamps the engaged band, which lowers its stiffness ``k_v`` and so needs
+    an impedance closer to 1 for the same play: where a small deadband cannot have it, the largest
+    damping ratio between 1 and ``dampratio`` that holds the load is taken.
     """
+    ratios = np.geomspace(dampratio, 1.0, 13) if dampratio > 1.0 and deadband > 0.0 else np.array([dampratio])
+    for ratio in ratios[:-1]:
+        try:
+            return _softness_for_deadband(deadband, timestep_s, inv_weight, load, float(ratio))
+        except ValueError:
+            continue
+    return _softness_for_deadband(deadband, timestep_s, inv_weight, load, float(ratios[-1]))
+
+
+def _softness_for_deadband(deadband: float, timestep_s: float, inv_weight: float | None,
+                           load: float | None, dampratio: float) -> ConstraintSoftness:
     if not np.isfinite(deadband) or deadband < 0.0:
         raise ValueError(f"backlash deadband must be a finite number >= 0, got {deadband!r}")
     if timestep_s <= 0.0:

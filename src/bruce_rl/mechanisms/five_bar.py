@@ -271,6 +271,19 @@ def add_closed(spec: mujoco.MjSpec, params: FiveBarParams, names: FiveBarNames, 
     mjcf.add_connect(spec, names.equality, names.coupler_tip_site, names.attachment_site, softness)
 
 
+def add_closed_rod(spec: mujoco.MjSpec, params: FiveBarParams, names: FiveBarNames, crank_body: mujoco.MjsBody,
+                   distal_body: mujoco.MjsBody, distal_origin_uv: np.ndarray, softness: ConstraintSoftness) -> None:
+    """Close the loop with the coupler (link 3) as a distance constraint |P4 C| = l3 (eq. 4's loop
+    without the coupler body: :func:`bruce_rl.mechanisms.mjcf.add_rod`). Arguments as :func:`add_closed`."""
+    pts = nominal_points(params)
+    pin = f"{names.equality}_crank_pin"
+    crank_body.add_site(name=pin, pos=list(planar.plane_to_body(pts["P4"] - pts["F"])))
+    distal_body.add_site(name=names.attachment_site,
+                         pos=list(planar.plane_to_body(pts["C"] - np.asarray(distal_origin_uv))))
+    mjcf.add_rod(spec, names.equality, pin, names.attachment_site, params.l3,
+                 float(np.linalg.norm(pts["C"] - pts["P4"])), softness)
+
+
 def add_closed_poly(spec: mujoco.MjSpec, params: FiveBarParams, names: FiveBarNames,
                     softness: ConstraintSoftness) -> None:
     """Close the chain with ``q_2 = P(p_4 - q_1)`` on two fixed tendons (module docstring)."""

@@ -301,7 +301,8 @@ def nominal_points(params: FourBarParams) -> dict[str, np.ndarray]:
 def add_closed(spec: mujoco.MjSpec, params: FourBarParams, names: FourBarNames, placement: FourBarPlacement,
                ground_body: mujoco.MjsBody, output_body: mujoco.MjsBody, motor_dyn: mjcf.JointDynamics,
                softness: ConstraintSoftness, representation: str, motor_range: tuple[float, float] | None = None) -> None:
-    """Add the motor rotor and close the loop (``loop``: coupler + point constraint; ``poly``: eq. 6, inverted).
+    """Add the motor rotor and close the loop (``loop``: coupler + point constraint; ``rod``: the coupler
+    as a distance constraint between B and C; ``poly``: eq. 6, inverted).
 
     ``output_body`` carries the output joint ``names.output`` with its origin at D.
     """
@@ -314,9 +315,16 @@ def add_closed(spec: mujoco.MjSpec, params: FourBarParams, names: FourBarNames, 
         coupler.add_site(name=names.coupler_tip_site, pos=list(pts["C"] - pts["B"]))
         output_body.add_site(name=names.rocker_tip_site, pos=list(pts["C"] - pts["D"]))
         mjcf.add_connect(spec, names.equality, names.coupler_tip_site, names.rocker_tip_site, softness)
+    elif representation == "rod":
+        pin = f"{names.equality}_crank_pin"  # B, on the motor's crank
+        rotor.add_site(name=pin, pos=list(pts["B"] - pts["A"]))
+        output_body.add_site(name=names.rocker_tip_site, pos=list(pts["C"] - pts["D"]))
+        mjcf.add_rod(spec, names.equality, pin, names.rocker_tip_site, params.coupler_m,
+                     float(np.linalg.norm(pts["C"] - pts["B"])), softness,
+                     rgba=(0.2, 0.6, 0.9, 1.0))
     elif representation == "poly":
         # motor = P(output): the inverse fit (see FourBarParams.fit_polynomial).
         a, _, _ = params.fit_polynomial(inverse=True)
         mjcf.add_polynomial(spec, names.equality, "joint", names.motor, names.output, a, softness)
     else:
-        raise ValueError(f"four-bar representation must be 'poly' or 'loop', got {representation!r}")
+        raise ValueError(f"four-bar representation must be 'loop', 'rod' or 'poly', got {representation!r}")

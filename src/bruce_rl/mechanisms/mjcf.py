@@ -136,6 +136,29 @@ def add_polynomial(spec: mujoco.MjSpec, name: str, kind: str, obj1: str, obj2: s
     return eq
 
 
+def add_rod(spec: mujoco.MjSpec, name: str, site1: str, site2: str, length_m: float, length0_m: float,
+            softness: ConstraintSoftness, width_m: float = 0.004,
+            rgba: Sequence[float] = (0.9, 0.6, 0.2, 1.0)) -> mujoco.MjsEquality:
+    """A massless rigid rod of ``length_m`` between two sites: a spatial tendon held at that length.
+
+    ``length0_m`` is the sites' distance at qpos0, where MuJoCo's tendon equality is referenced
+    (a loop's q = 0 need not close it exactly).
+
+    A planar loop's coupler is a two-force member: fixing the distance between its pins closes the
+    loop with one constraint row and no coupler body, where a coupler body and a point constraint
+    need one dof and three rows (one of them redundant in the plane). The kinematics, singularities
+    included, are the loop's; only the coupler's own inertia is lost.
+    """
+    tendon = spec.add_tendon(name=f"{name}_rod")
+    tendon.wrap_site(site1)
+    tendon.wrap_site(site2)
+    tendon.width = width_m
+    tendon.rgba = list(rgba)
+    eq = add_tendon_equality(spec, name, f"{name}_rod", softness)
+    eq.data[0] = float(length_m - length0_m)  # L - L(qpos0) = data[0]
+    return eq
+
+
 def add_connect(spec: mujoco.MjSpec, name: str, site1: str, site2: str,
                 softness: ConstraintSoftness) -> mujoco.MjsEquality:
     """Point coincidence of two sites (paper eq. 4: p~_C = p~_D)."""

@@ -33,8 +33,16 @@ from bruce_rl.mechanisms.backlash import ConstraintSoftness, rigid_softness, sof
 from bruce_rl.model.params import OG_BRUCE, BruceParams, mirror
 
 MECHANISMS = ("differential", "five_bar", "four_bar")
-FOUR_BAR_REPRESENTATIONS = ("loop", "poly")
-FIVE_BAR_REPRESENTATIONS = ("loop", "poly")
+# loop: coupler body + point constraint (eq. 4); rod: the coupler as a distance constraint (the
+# same kinematics, one row, no coupler dof); poly: a polynomial coupling (eq. 6).
+FOUR_BAR_REPRESENTATIONS = ("loop", "rod", "poly")
+FIVE_BAR_REPRESENTATIONS = ("loop", "rod", "poly")
+#: A rod's or polynomial coupling's deadband joins two light links (no coupler mass between them):
+#: critically damped, its engaged impedance chatters at a 2 ms step (the output jitters +-0.14 to
+#: 0.24 deg under the reference load, and the play reads 0.64-0.71 deg for 0.5); damping ratio 2:
+#: +-0.01 deg, 4: none, the play within 3 % of the configured (measured: docs/model.md). The point
+#: constraints keep 1: their coupler's mass damps them.
+LIGHT_DEADBAND_DAMPRATIO = 4.0
 TERRAINS = ("flat", "rough")
 SIDES = ("r", "l")
 LEG_MOTORS = ("hip_yaw", "hip_motor1", "hip_motor2", "knee_motor", "ankle_motor")
@@ -266,7 +274,7 @@ class _Builder:
         self.o = options
         self.kin = LegKinematics(params)
         self.levers = self.kin.deadband_levers()
-        self.backlash_targets: dict[str, tuple[float, float]] = {}  # equality -> (deadband, load)
+        self.backlash_targets: dict[str, tuple[float, float, float]] = {}  # equality -> (deadband, load, dampratio)
         self.spec = mujoco.MjSpec()
         self.spec.modelname = f"bruce_{options.variant}"
         self.mechanisms: list[MechanismInstance] = []
@@ -276,16 +284,18 @@ class _Builder:
     def deadband_deg(self, mechanism: str) -> float:
         return float(self.o.backlash_deg.get(mechanism, 0.0))
 
-    def softness(self, mechanism: str, lever_m: float | None = None, equality: str | None = None) -> ConstraintSoftness:
+    def softness(self, mechanism: str, lever_m: float | None = None, equality: str | None = None,
+                 dampratio: float = 1.0) -> ConstraintSoftness:
         """Rigid constraint parameters; a deadband is set after the first compile (:meth:`_tune_backlash`).
 
         ``lever_m`` converts the deadband (degrees of output) and the reference torque into the
-        units of a point constraint (m, N); ``equality`` names the constraint to tune.
+        units of a point constraint (m, N); ``equality`` names the constraint to tune; ``dampratio``
+        is its deadband's (:data:`LIGHT_DEADBAND_DAMPRATIO`).
         """
         if self.deadband_deg(mechanism) > 0.0 and equality is not None:
             lever = 1.0 if lever_m is None else lever_m
             self.backlash_targets[equality] = (np.deg2rad(self.deadband_deg(mechanism)) * lever,
-                                               self.p.backlash_reference_torque_nm / lever)
+                                               self.p.backlash_reference_torque_nm / lever, dampratio)
         return rigid_softness(self.p.timestep_s)
 
     def _tune_backlash(self, model: mujoco.MjModel) -> None:
@@ -295,12 +305,12 @@ class _Builder:
         data = mujoco.MjData(model)
         mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
         mujoco.mj_forward(model, data)
-        for name, (eps, load) in self.backlash_targets.items():
+        for name, (eps, load, dampratio) in self.backlash_targets.items():
             eid = model.equality(name).id
             row = int(np.flatnonzero((data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (data.efc_id == eid))[0])
             imp = data.efc_KBIP[row, 2]
             inv_weight = float(data.efc_R[row] * imp / (1.0 - imp))  # R = (1 - d) / d * diagApprox
-            soft = softness_for_deadband(eps, self.p.timestep_s, inv_weight, load)
+            soft = softness_for_deadband(eps, self.p.timestep_s, inv_weight, load, dampratio)
             eq = self.spec.equality(name)
             eq.solref = soft.solref
             eq.solimp = soft.solimp
@@ -488,7 +498,7 @@ class _Builder:
 
     def _knee_five_bar(self, s: str, crank: mujoco.MjsBody | None, foot: mujoco.MjsBody) -> None:
         """The five-bar from the ankle crank to the foot (eqs. 2-4): a point constraint (loop), a
-        polynomial tendon coupling (poly), or, open, its ideal mapping."""
+        distance constraint (rod), a polynomial tendon coupling (poly), or, open, its ideal mapping."""
         p, o = self.p, self.o
         closed = o.closed("five_bar")
         crank_name = f"ankle_crank_{s}"
@@ -498,6 +508,7 @@ class _Builder:
                                        attachment_site=f"ankle_attachment_{s}", equality=f"five_bar_{s}",
                                        link1_joint=f"knee_pitch_{s}", link2_joint=f"ankle_pitch_{s}")
         five_loop = o.five_bar == "loop"
+        metric = o.five_bar in ("loop", "rod")  # a constraint in metres (a gap), not in radians
         if closed and five_loop:
             five_bar.add_closed(self.spec, fb, fnames, crank, foot, planar.body_to_plane(p.ankle_pos),
                                 self.softness("five_bar", self.levers["five_bar"], fnames.equality))
@@ -505,8 +516,14 @@ class _Builder:
             coupler_body = self.spec.body(fnames.coupler)
             _capsule(coupler_body, (0, 0, 0), planar.plane_to_body(pts["D"] - pts["P4"]), 0.004, rgba=(0.9, 0.6, 0.2, 1))
             equalities = [fnames.equality]
+        elif closed and o.five_bar == "rod":
+            five_bar.add_closed_rod(self.spec, fb, fnames, crank, foot, planar.body_to_plane(p.ankle_pos),
+                                    self.softness("five_bar", self.levers["five_bar"], fnames.equality,
+                                                  LIGHT_DEADBAND_DAMPRATIO))
+            equalities = [fnames.equality]
         elif closed:
-            five_bar.add_closed_poly(self.spec, fb, fnames, self.softness("five_bar", equality=fnames.equality))
+            five_bar.add_closed_poly(self.spec, fb, fnames, self.softness("five_bar", equality=fnames.equality,
+                                                                          dampratio=LIGHT_DEADBAND_DAMPRATIO))
             equalities = [fnames.equality]
         elif o.closed("four_bar"):
             # The four-bar drives the crank; the open five-bar maps it to the ankle ideally.
@@ -523,7 +540,7 @@ class _Builder:
         self._record("five_bar", s, closed, [f"knee_motor_{s}", crank_name if crank is not None else f"ankle_motor_{s}"],
                      [f"knee_pitch_{s}", f"ankle_pitch_{s}"],
                      ([f"ankle_pitch_{s}", fnames.coupler] if five_loop else [f"ankle_pitch_{s}"]) if closed else [],
-                     equalities, "m" if five_loop else "rad",
+                     equalities, "m" if metric else "rad",
                      {"l1_shank_m": fb.l1, "l2_foot_lever_m": fb.l2, "l3_coupler_m": fb.l3, "l4_crank_m": fb.l4,
                       "ground_m": list(fb.ground), "branch": fb.branch, "representation": o.five_bar,
                       "nominal_jacobian": fb.jacobian(0.0, 0.0).tolist(), "polycoef": a5.tolist(),
@@ -542,10 +559,11 @@ class _Builder:
                                        rocker_tip_site=f"ankle_4bar_rocker_tip_{s}", equality=f"four_bar_{s}")
         motor = f"ankle_motor_{s}"
         if closed:
-            lever = self.levers["four_bar"] if o.four_bar == "loop" else self.levers["four_bar_poly"]
+            lever = self.levers["four_bar"] if o.four_bar in ("loop", "rod") else self.levers["four_bar_poly"]
             placement = self.kin.four_bar_placement
+            dampratio = 1.0 if o.four_bar == "loop" else LIGHT_DEADBAND_DAMPRATIO
             four_bar.add_closed(self.spec, fourb, rnames, placement, thigh, crank, p.bear.joint,
-                                self.softness("four_bar", lever, rnames.equality), o.four_bar)
+                                self.softness("four_bar", lever, rnames.equality, dampratio), o.four_bar)
             self._four_bar_visuals(s, placement)
             self.transmissions[motor] = ("joint", motor)
         elif o.closed("five_bar"):
@@ -562,7 +580,7 @@ class _Builder:
         passive4 = ([crank_name, rnames.coupler] if o.four_bar == "loop" else [crank_name]) if closed else []
         self._record("four_bar", s, closed, [motor], [crank_name if crank is not None else f"ankle_pitch_{s}"],
                      passive4, [rnames.equality] if closed else [],
-                     "m" if o.four_bar == "loop" else "rad of motor",
+                     "m" if o.four_bar in ("loop", "rod") else "rad of motor",
                      {"crank_m": fourb.crank_m, "coupler_m": fourb.coupler_m, "rocker_m": fourb.rocker_m,
                       "ground_m": fourb.ground_m, "representation": o.four_bar, "grashof": fourb.grashof_class(),
                       "ratio_nominal": rho4, "motor_range_rad": list(fourb.motor_range()),

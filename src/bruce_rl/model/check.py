@@ -254,7 +254,7 @@ def _linkage_targets(bm: BruceModel, rng: np.random.Generator, n: int) -> list[d
 def check_linkages(params: BruceParams = OG_BRUCE, rep: str = "loop", seed: int = 0) -> list[MechanismReport]:
     """Five-bar (knee, crank -> knee, ankle) and four-bar (motor -> crank) on the all-closed leg.
 
-    ``rep``: both linkages as point constraints (``loop``) or as polynomial couplings (``poly``).
+    ``rep``: both linkages as point constraints (``loop``), distance constraints (``rod``) or polynomial couplings (``poly``).
     """
     rng = np.random.default_rng(seed)
     bm = build(BuildOptions(mechanisms="all", four_bar=rep, five_bar=rep, fixed_base=True), params)
@@ -341,10 +341,10 @@ def _linkage_reports(bm: BruceModel, params: BruceParams, rep: str, stats: dict)
     fo_sing = len(kin.four_bar.singularities())
     note5 = note4 = ""
     if rep == "poly":
-        caveat = "; backlash on a polynomial coupling is approximate (see docs/model.md)"
+        caveat = "; its play is that of the fitted map's slope (docs/model.md)"
         note5 = f"poly representation: fit error reported {kin.five_bar.fit_polynomial()[1]:.2e} rad{caveat}"
         note4 = f"poly representation: fit error reported {kin.four_bar.fit_polynomial(inverse=True)[1]:.2e} rad{caveat}"
-    units = {"five_bar": "m" if rep == "loop" else "rad", "four_bar": "m" if rep == "loop" else "rad (motor)"}
+    units = {"five_bar": "rad" if rep == "poly" else "m", "four_bar": "rad (motor)" if rep == "poly" else "m"}
     return [
         MechanismReport(f"five_bar ({rep})", variant, stats["five_bar"]["pos"],
                         math.sqrt(stats["five_bar"]["vn"] / max(stats["five_bar"]["vd"], 1e-30)), t5,
@@ -399,7 +399,7 @@ def _backlash_linkage(params: BruceParams, mech: str, joint: str, rep: str) -> t
 
 
 # ---------------------------------------------------------------------- driver
-def run_checks(params: BruceParams = OG_BRUCE, representations: tuple[str, ...] = ("loop", "poly"),
+def run_checks(params: BruceParams = OG_BRUCE, representations: tuple[str, ...] = ("loop", "rod", "poly"),
                unequal_rho: float = 1.5, progress=print) -> list[MechanismReport]:
     reports = []
     progress("checking the differential (rho_L = rho_R) ...")

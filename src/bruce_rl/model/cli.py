@@ -100,7 +100,8 @@ def cmd_model_check(args: argparse.Namespace) -> int:
     reps = tuple(r.strip() for r in args.representation.split(",") if r.strip())
     bad = [r for r in reps if r not in FIVE_BAR_REPRESENTATIONS or r not in FOUR_BAR_REPRESENTATIONS]  # both linkages
     if bad or not reps:
-        raise UserError(f"--representation takes loop, poly or loop,poly; got {args.representation!r}")
+        raise UserError(f"--representation takes a comma list of {', '.join(FIVE_BAR_REPRESENTATIONS)} "
+                        f"(e.g. loop,rod,poly); got {args.representation!r}")
     reports = check.run_checks(representations=reps, progress=lambda msg: print(msg, flush=True))
     print(check.format_table(reports))
     if args.json:
@@ -150,8 +151,9 @@ def add_cli(subparsers) -> None:
     p.set_defaults(func=cmd_model_info)
 
     p = sub.add_parser("check", help="drive every mechanism in MuJoCo C and compare with the closed forms")
-    p.add_argument("--representation", default="loop,poly",
-                   help="linkage representations to check (five-bar and four-bar together): loop, poly or loop,poly")
+    p.add_argument("--representation", default="loop,rod,poly",
+                   help="linkage representations to check (five-bar and four-bar together), a comma list of "
+                        "loop (point constraints), rod (distance constraints), poly (polynomial couplings)")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.set_defaults(func=cmd_model_check)
 
