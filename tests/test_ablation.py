@@ -44,3 +44,9 @@ def test_two_variants_train_on_their_models_and_meet_the_test_robot(tmp_path, mo
     said: list[str] = []
     ablation.train_runs(tmp_path, ("serial",), (0,), ("stand",), TRAIN_SETTINGS, say=said.append)
     assert (tmp_path / "serial" / "seed0" / "progress.json").read_text() == before and "trained" in said[0]
+    # and a second ablation over them reuses their evaluation (ablation.json) instead of repeating it
+    said = []
+    again = ablation.run(tmp_path, variants=("serial", "backlash"), seeds=(0,), stages=("stand",),
+                         settings=TRAIN_SETTINGS, minutes=None, episodes=2, seconds=0.1, say=said.append)
+    assert sum("evaluated before" in m for m in said) == 2
+    assert again["runs"] == json.loads(json.dumps(rows))

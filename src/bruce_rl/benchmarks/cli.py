@@ -83,7 +83,7 @@ def cmd_bench_formulations(args: argparse.Namespace) -> int:
 
     only = tuple(n.strip() for n in args.only.split(",")) if args.only else None
     rows = formulations.run(envs=args.envs, steps=args.steps, repeats=args.repeats, callgrind=args.callgrind,
-                            check=args.check, only=only, progress=_progress)
+                            check=args.check, only=only, progress=_progress, sensors=not args.no_sensors)
     table = formulations.markdown(rows)
     print(table)
     if args.json:
@@ -158,6 +158,8 @@ def _add_formulations(sub) -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--callgrind", action="store_true", help="also count mj_step instructions with valgrind")
     p.add_argument("--check", action="store_true", help="also run the model check's accuracy criteria")
+    p.add_argument("--no-sensors", action="store_true",
+                   help="step with MuJoCo's sensor stage off (as 9 of training's 10 substeps run)")
     p.add_argument("--only", help="comma list of formulation names (default all), e.g. 'serial,all: both poly'")
     p.add_argument("--json")
     p.add_argument("--markdown")

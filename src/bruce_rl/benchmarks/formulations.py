@@ -67,7 +67,7 @@ FORMULATIONS = (
     Formulation("all + 0.5 deg backlash: island discovery on", backlash_deg=0.5, params={"islands": True}),
     Formulation("all + 0.5 deg backlash: no joint friction", backlash_deg=0.5, joint_friction=False),
     Formulation("all + 0.5 deg backlash: rods", backlash_deg=0.5, five_bar="rod", four_bar="rod"),
-    Formulation("all + 0.5 deg backlash: rods, no joint friction", backlash_deg=0.5, five_bar="rod", four_bar="rod",
+    Formulation("all + 0.5 deg backlash: rods + no joint friction", backlash_deg=0.5, five_bar="rod", four_bar="rod",
                 joint_friction=False),
 )
 
@@ -93,14 +93,23 @@ for a in np.load(sys.argv[2]):
 """
 
 
-def instructions(name: str, steps: int = 400, hold: int = 10, seed: int = 0) -> int:
+def _model(f: Formulation, sensors: bool):
+    import mujoco
+
+    m = f.model()
+    if not sensors:  # as in 9 of a training control step's 10 substeps (engines/base.py)
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
+    return m
+
+
+def instructions(name: str, steps: int = 400, hold: int = 10, seed: int = 0, sensors: bool = True) -> int:
     """Instructions executed inside ``mj_step`` for ``steps`` steps of one simulation under the
     protocol (valgrind's callgrind, counting only inside ``mj_step``)."""
     if shutil.which("valgrind") is None:
         raise UserError("--callgrind needs valgrind: apt-get install valgrind")
     import mujoco
 
-    m = _by_name(name).model()
+    m = _model(_by_name(name), sensors)
     with tempfile.TemporaryDirectory() as tmp:
         model_path, actions_path = Path(tmp) / "model.mjb", Path(tmp) / "actions.npy"
         mujoco.mj_saveModel(m, str(model_path), None)
@@ -136,14 +145,16 @@ def passes_check(f: Formulation) -> dict:
 
 
 def run(envs: int = 256, steps: int = 400, repeats: int = 5, callgrind: bool = False, check: bool = False,
-        only: tuple[str, ...] | None = None, progress: Callable[[str], None] = print) -> list[dict]:
+        only: tuple[str, ...] | None = None, progress: Callable[[str], None] = print,
+        sensors: bool = True) -> list[dict]:
     """Interleave the formulations ``repeats`` times (so drift in machine load hits all alike);
-    ``only``: these formulations (by name) and the serial baseline they are compared with."""
+    ``only``: these formulations (by name) and the serial baseline they are compared with;
+    ``sensors`` False steps with MuJoCo's sensor stage off."""
     names = [f.name for f in FORMULATIONS]
     if only is not None and any(n not in names for n in only):
         raise UserError(f"--only takes a comma list of {', '.join(names)}; got {', '.join(only)}")
     chosen = [f for f in FORMULATIONS if only is None or f.name in only or f.name == "serial"]
-    models = {f.name: f.model() for f in chosen}
+    models = {f.name: _model(f, sensors) for f in chosen}
     prepared = {name: sim.prepare_mujoco(m, sim.protocol_actions(m, steps, 10, envs, 0), 10)
                 for name, m in models.items()}
     walls: dict[str, list[float]] = {f.name: [] for f in chosen}
@@ -165,7 +176,7 @@ def run(envs: int = 256, steps: int = 400, repeats: int = 5, callgrind: bool = F
                "unstable": unstable[f.name]}
         if callgrind:
             progress(f"counting instructions: {f.name} ...")
-            row["instructions_per_step"] = instructions(f.name, steps) / steps
+            row["instructions_per_step"] = instructions(f.name, steps, sensors=sensors) / steps
             base_ir = base_ir or row["instructions_per_step"]
             row["instructions_change_pct"] = 100 * (row["instructions_per_step"] / base_ir - 1)
         if check:

@@ -37,12 +37,14 @@ VARIANTS = {
     "closed": ("env.randomization.backlash_deg=[0.0, 0.0]",),
     "backlash": (),                              # closed chains, backlash randomised as in training
     "poly": ("env.model.four_bar=poly", "env.model.five_bar=poly"),
+    "rods": ("env.model.four_bar=rod", "env.model.five_bar=rod"),
 }
 DESCRIPTIONS = {
     "serial": "serial robot (every mechanism open: the ideal serial mappings)",
     "closed": "closed chains, no backlash",
     "backlash": "closed chains, backlash randomised 0-1 deg (today's training)",
     "poly": "closed chains, polynomial four-bar and five-bar couplings, backlash randomised",
+    "rods": "closed chains, four-bar and five-bar couplers as distance constraints (rods), backlash randomised",
 }
 TEST_BACKLASH_DEG = (0.5, 1.0)
 
@@ -103,11 +105,22 @@ def test_config(policy_cfg, backlash_deg: float | None, seconds: float):
     if backlash_deg is None:
         return cfg
     rnd = dataclasses.replace(cfg.randomization, backlash_deg=(backlash_deg, backlash_deg))
-    return dataclasses.replace(cfg, model=ModelConfig(), randomization=rnd)
+    # point constraints: the loops with their couplers' mass, whatever the training default
+    return dataclasses.replace(cfg, model=ModelConfig(four_bar="loop", five_bar="loop"), randomization=rnd)
 
 
-def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str], None] = print) -> list[dict]:
-    """Every run's last finished (or exported) stage policy on the test robots and on its own model."""
+def _reusable(previous: list[dict], v: str, seed: int, stage: str, steps, episodes: int, seconds: float) -> list[dict]:
+    """The rows of an earlier evaluation of this very run (same stage and steps, same protocol), if complete."""
+    rows = [r for r in previous if r["variant"] == v and r["seed"] == seed and r["stage"] == stage
+            and r["train_steps"] == steps and r["episodes"] == episodes and r["seconds"] == seconds]
+    wanted = {("test", b) for b in TEST_BACKLASH_DEG} | {("own", None)}
+    return rows if {(r["where"], r["test_backlash_deg"]) for r in rows} == wanted and len(rows) == len(wanted) else []
+
+
+def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str], None] = print,
+                  previous: list[dict] = ()) -> list[dict]:
+    """Every run's last finished (or exported) stage policy on the test robots and on its own model;
+    a run whose evaluation is in ``previous`` (an earlier ``ablation.json``'s rows) is not evaluated again."""
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.policy import load
     from bruce_rl.training.survival import survival
@@ -116,8 +129,13 @@ def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str]
     for (v, seed), run_dir in runs.items():
         progress = json.loads((run_dir / "progress.json").read_text())["stages"]
         stage = [s for s, r in progress.items() if (run_dir / s / "policy" / "policy.json").is_file()][-1]
-        trained = load(run_dir / stage / "policy")
         rec = progress[stage]
+        earlier = _reusable(list(previous), v, seed, stage, rec.get("steps", rec.get("eval_steps")), episodes, seconds)
+        if earlier:
+            say(f"[ablation] {v} seed {seed}: evaluated before ({len(earlier)} rows of ablation.json), not again")
+            rows.extend(earlier)
+            continue
+        trained = load(run_dir / stage / "policy")
         for where, backlash in [*(("test", b) for b in TEST_BACKLASH_DEG), ("own", None)]:
             # the same test robot for every variant: from_config keeps it, one compile of its step
             env = LocomotionEnv.from_config(test_config(trained.env_config, backlash, seconds))
@@ -212,7 +230,8 @@ def run(out: str | Path, variants=tuple(VARIANTS), seeds=(0, 1, 2), stages=("sta
     out = Path(out)
     t0 = time.time()
     runs = train_runs(out, variants, seeds, stages, settings, minutes, steps, say)
-    rows = evaluate_runs(runs, episodes, seconds, say)
+    previous = json.loads((out / "ablation.json").read_text())["runs"] if (out / "ablation.json").is_file() else []
+    rows = evaluate_runs(runs, episodes, seconds, say, previous)
     summary = pooled(rows)
     budget = f"{minutes:g} min" if minutes is not None else (f"{steps:,} steps" if steps else "the stages' budgets")
     result = {"variants": list(variants), "seeds": list(seeds), "stages": list(stages), "settings": list(settings),
