@@ -50,3 +50,8 @@ def test_two_variants_train_on_their_models_and_meet_the_test_robot(tmp_path, mo
                          settings=TRAIN_SETTINGS, minutes=None, episodes=2, seconds=0.1, say=said.append)
     assert sum("evaluated before" in m for m in said) == 2
     assert again["runs"] == json.loads(json.dumps(rows))
+    # one variant's table does not forget the other's evaluation
+    ablation.run(tmp_path, variants=("serial",), seeds=(0,), stages=("stand",), settings=TRAIN_SETTINGS,
+                 minutes=None, episodes=2, seconds=0.1, say=lambda _m: None)
+    kept = json.loads((tmp_path / "evaluations.json").read_text())
+    assert {r["variant"] for r in kept} == {"serial", "backlash"} and len(kept) == len(rows)

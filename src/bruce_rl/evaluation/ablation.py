@@ -12,10 +12,11 @@ with the same seeds and the same budget; every policy is then evaluated, in MuJo
 * its **own training model** (its training randomisation as it was): the gap between the two is
   the sim-to-"real" gap of the paper.
 
-Results: ``OUT/ablation.json`` (every run), ``ablation.csv``, ``ablation.md`` (the table, survival
+Results: ``OUT/ablation.json`` (every run of the invocation), ``ablation.csv``, ``ablation.md`` (the table, survival
 with 95 % Wilson intervals over the pooled episodes of the seeds) and ``ablation.png`` (survival vs
 the test robot's backlash, one line per training model). A run folder ``OUT/<variant>/seed<k>``
-that already holds a finished run is evaluated as it is; an unfinished one is resumed.
+that already holds a finished run is evaluated as it is, once: ``OUT/evaluations.json`` keeps every
+evaluation made there, which a later invocation reuses; an unfinished run is resumed.
 """
 
 from __future__ import annotations
@@ -109,6 +110,15 @@ def test_config(policy_cfg, backlash_deg: float | None, seconds: float):
     return dataclasses.replace(cfg, model=ModelConfig(four_bar="loop", five_bar="loop"), randomization=rnd)
 
 
+def _evaluations(out: Path) -> list[dict]:
+    """The evaluation rows made in ``out`` before (``evaluations.json``; else the last ``ablation.json``'s)."""
+    for name, field in (("evaluations.json", None), ("ablation.json", "runs")):
+        if (out / name).is_file():
+            data = json.loads((out / name).read_text())
+            return data if field is None else data[field]
+    return []
+
+
 def _reusable(previous: list[dict], v: str, seed: int, stage: str, steps, episodes: int, seconds: float) -> list[dict]:
     """The rows of an earlier evaluation of this very run (same stage and steps, same protocol), if complete."""
     rows = [r for r in previous if r["variant"] == v and r["seed"] == seed and r["stage"] == stage
@@ -132,7 +142,7 @@ def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str]
         rec = progress[stage]
         earlier = _reusable(list(previous), v, seed, stage, rec.get("steps", rec.get("eval_steps")), episodes, seconds)
         if earlier:
-            say(f"[ablation] {v} seed {seed}: evaluated before ({len(earlier)} rows of ablation.json), not again")
+            say(f"[ablation] {v} seed {seed}: evaluated before ({len(earlier)} rows), not again")
             rows.extend(earlier)
             continue
         trained = load(run_dir / stage / "policy")
@@ -230,8 +240,15 @@ def run(out: str | Path, variants=tuple(VARIANTS), seeds=(0, 1, 2), stages=("sta
     out = Path(out)
     t0 = time.time()
     runs = train_runs(out, variants, seeds, stages, settings, minutes, steps, say)
-    previous = json.loads((out / "ablation.json").read_text())["runs"] if (out / "ablation.json").is_file() else []
+    previous = _evaluations(out)
     rows = evaluate_runs(runs, episodes, seconds, say, previous)
+    # every evaluation made in OUT, this invocation's and earlier ones' (of runs it did not ask for too)
+    def key(r):
+        return (r["variant"], r["seed"], r["stage"], r["train_steps"], r["episodes"], r["seconds"], r["where"],
+                r["test_backlash_deg"])
+
+    kept = {key(r): r for r in [*previous, *rows]}
+    atomic_write(out / "evaluations.json", json.dumps(list(kept.values()), indent=1))
     summary = pooled(rows)
     budget = f"{minutes:g} min" if minutes is not None else (f"{steps:,} steps" if steps else "the stages' budgets")
     result = {"variants": list(variants), "seeds": list(seeds), "stages": list(stages), "settings": list(settings),
