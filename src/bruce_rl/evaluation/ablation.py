@@ -130,7 +130,7 @@ def _reusable(previous: list[dict], v: str, seed: int, stage: str, steps, episod
 def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str], None] = print,
                   previous: list[dict] = ()) -> list[dict]:
     """Every run's last finished (or exported) stage policy on the test robots and on its own model;
-    a run whose evaluation is in ``previous`` (an earlier ``ablation.json``'s rows) is not evaluated again."""
+    a run whose evaluation is in ``previous`` (the rows of :func:`_evaluations`) is not evaluated again."""
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.policy import load
     from bruce_rl.training.survival import survival
@@ -140,7 +140,7 @@ def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str]
         progress = json.loads((run_dir / "progress.json").read_text())["stages"]
         stage = [s for s, r in progress.items() if (run_dir / s / "policy" / "policy.json").is_file()][-1]
         rec = progress[stage]
-        earlier = _reusable(list(previous), v, seed, stage, rec.get("steps", rec.get("eval_steps")), episodes, seconds)
+        earlier = _reusable(previous, v, seed, stage, rec.get("steps", rec.get("eval_steps")), episodes, seconds)
         if earlier:
             say(f"[ablation] {v} seed {seed}: evaluated before ({len(earlier)} rows), not again")
             rows.extend(earlier)
