@@ -341,6 +341,18 @@ def test_each_stage_is_defined_once_in_the_curriculum(tmp_path):
     path.write_text(json.dumps({**to_dict(cfg), "env": {"reward_scales.feet_phse": 3}}))
     with pytest.raises(UserError, match="stage stand: unknown environment setting env.reward_scales.feet_phse"):
         tconfig.load(path, [])
+    # a nested group in a config file overrides only the keys it names: the walk stage keeps its own
+    # feet-phase weight (3) and tracking sigma (0.1), not the paper's defaults (1 and 0.25), and a
+    # --set on top of the file merges into the same group
+    path.write_text(json.dumps({"env": {"reward_scales": {"tracking_lin_vel": 3.0},
+                                        "reward_shape": {"tracking_filter_s": 0.5}}}))
+    walk = env_config(tconfig.load(path, ["env.reward_scales.capture_point=2.0"]), "walk")
+    assert (walk.reward_scales.tracking_lin_vel, walk.reward_scales.capture_point) == (3.0, 2.0)
+    assert (walk.reward_scales.feet_phase, walk.reward_scales.swing_load) == (3.0, 5.0)
+    assert (walk.reward_shape.tracking_filter_s, walk.reward_shape.tracking_sigma) == (0.5, 0.1)
+    path.write_text(json.dumps({"env": {"reward_scales": {"feet_phse": 3}}}))
+    with pytest.raises(UserError, match="unknown environment setting env.reward_scales.feet_phse"):
+        tconfig.load(path, [])
 
 
 def test_the_robot_model_is_one_setting_away_and_recorded_with_the_environment():

@@ -197,6 +197,16 @@ def env_config(cfg: TrainConfig, stage: str):
     from bruce_rl.env.config import EnvConfig
 
     base = to_dict(curriculum_stage(stage).env)
-    for key, value in cfg.env.items():
+    for key, value in _dotted(cfg.env):
         _set_path(base, key, value, f"unknown environment setting env.{key}")
     return from_dict(EnvConfig, base, "env.")
+
+
+def _dotted(tree: dict, prefix: str = ""):
+    """``{"a": {"b": 1}}`` as ``("a.b", 1)``: a group given in a config file overrides only the keys
+    it names, so ``{"reward_scales": {"tracking_lin_vel": 3}}`` keeps the stage's other weights."""
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            yield from _dotted(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
