@@ -3,6 +3,7 @@ bad checkpoints and settings. Tiny networks and batches: the point is the machin
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -350,6 +351,10 @@ def test_each_stage_is_defined_once_in_the_curriculum(tmp_path):
     assert (walk.reward_scales.tracking_lin_vel, walk.reward_scales.capture_point) == (3.0, 2.0)
     assert (walk.reward_scales.feet_phase, walk.reward_scales.swing_load) == (3.0, 5.0)
     assert (walk.reward_shape.tracking_filter_s, walk.reward_shape.tracking_sigma) == (0.5, 0.1)
+    # ... and so does a stage's goal: the walk stage keeps its own budget and criterion
+    path.write_text(json.dumps({"walk": {"kick_scale_start": 1.0}}))
+    goal = tconfig.load(path, []).goal("walk")
+    assert goal.kick_scale_start == 1.0 and goal == dataclasses.replace(CURRICULUM["walk"].goal, kick_scale_start=1.0)
     path.write_text(json.dumps({"env": {"reward_scales": {"feet_phse": 3}}}))
     with pytest.raises(UserError, match="unknown environment setting env.reward_scales.feet_phse"):
         tconfig.load(path, [])

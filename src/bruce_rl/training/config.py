@@ -188,8 +188,20 @@ def load(path: str | Path | None, settings: list[str]) -> TrainConfig:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise UserError(f"config file {path} is not valid JSON: {e}") from None
-        cfg = from_dict(TrainConfig, data)
+        if not isinstance(data, dict):
+            raise UserError(f"config file {path} must hold a JSON object of settings, e.g. {{\"ppo\": {{\"num_envs\": 256}}}}")
+        cfg = from_dict(TrainConfig, _merged(to_dict(cfg), data))
     return apply_overrides(cfg, settings)
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """``over`` laid on ``base`` group by group: a file that names one key of a group (``{"walk":
+    {"kick_scale_start": 1}}``) keeps the group's other defaults (the walk stage's own budget and
+    criterion), not the bare dataclass's."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return out
 
 
 def env_config(cfg: TrainConfig, stage: str):
