@@ -243,18 +243,59 @@ def run_keys(doc: Path) -> list[str]:
     return [shlex.join(argv) for _, argv, kind in plan(doc) if kind is None]
 
 
-def run_file(doc: Path, cwd: Path, capfd, folders: dict | None = None,
-             store: Path | None = None) -> list[tuple[str, float]]:
-    """Run every command of ``doc`` in ``cwd`` (the current folder); returns (command, seconds).
+def _paths_read(argv: list[str]) -> list[str]:
+    """Every argument that may name a file (``--mjcf=x`` gives ``x``), without a trailing ``/``;
+    not the subcommand's own words (``eval``, ``model export``: a command group has a second)."""
+    args = argv[3:] if argv[1:2] in (["model"], ["bench"]) else argv[2:]
+    words = [a.split("=", 1)[1] if a.startswith("-") and "=" in a else a for a in args]
+    return [w.rstrip("/") for w in words if w]
 
-    ``folders``: the bruce-rl commands a file ran first -> a copy of its folder after them (kept
-    in ``store``). A file that starts with the same commands starts from that copy instead of
+
+def _touches(word: str, path: str) -> bool:
+    return word == path or word.startswith(path + "/") or path.startswith(word + "/")
+
+
+def chains(doc: Path) -> list[list[tuple[Command, list[str], str | None]]]:
+    """``plan(doc)`` cut into independent chains, each in the file's order: a command joins the
+    chain of every earlier command whose written file or folder (``outputs``) it names (``play
+    --policy runs/main/kicks/policy`` follows ``train --run-dir runs/main``; ``report eval/a``
+    follows ``eval --out eval/a``). Repeats are left out. Each chain runs as its own test, in its
+    own folder, so xdist spreads one file's commands over the workers."""
+    steps = [s for s in plan(doc) if s[2] != "again"]
+    parent = list(range(len(steps)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    written: list[tuple[int, str]] = []
+    for i, (_, argv, kind) in enumerate(steps):
+        for j, path in written:
+            if any(_touches(w, path) for w in _paths_read(argv)):
+                parent[root(i)] = root(j)
+        if kind is None:
+            written += [(i, p.rstrip("/")) for p in outputs(argv)]
+    groups: dict[int, list] = {}
+    for i, step in enumerate(steps):
+        groups.setdefault(root(i), []).append(step)
+    return list(groups.values())
+
+
+def run_file(doc: Path, cwd: Path, capfd, folders: dict | None = None,
+             store: Path | None = None, chain: list | None = None) -> list[tuple[str, float]]:
+    """Run every command of ``doc`` (or only those of ``chain``, one of ``chains(doc)``) in ``cwd``
+    (the current folder); returns (command, seconds).
+
+    ``folders``: the bruce-rl commands a chain ran first -> a copy of its folder after them (kept
+    in ``store``). A chain that starts with the same commands starts from that copy instead of
     running them again (training.md starts with the README's main job)."""
-    steps = plan(doc)
+    steps = plan(doc) if chain is None else chain
     assert steps, f"{doc.name} has command blocks without a command"
     shutil.copytree(REPO / "policies", cwd / "policies")
-    keys = run_keys(doc)
-    others = [run_keys(d) for d in DOCS if d != doc] if folders is not None else []
+    keys = [shlex.join(argv) for _, argv, kind in steps if kind is None]
+    others = [[shlex.join(a) for _, a, k in ch if k is None] for d in DOCS if d != doc for ch in chains(d)] \
+        if folders is not None else []
     reused = max((n for n in range(1, len(keys) + 1) if tuple(keys[:n]) in (folders or {})), default=0)
     if reused:
         shutil.copytree(folders[tuple(keys[:reused])], cwd, dirs_exist_ok=True)
@@ -298,18 +339,27 @@ def folders(tmp_path_factory):
     return {}, tmp_path_factory.mktemp("doc-folders")
 
 
-#: training.md starts from the README's folder (``folders``, per process): one xdist worker runs both
-SAME_WORKER = ("README.md", "training.md")
+def _chain_params():
+    """One test per chain of every doc. Chains of different files that start with the same
+    command (the README's main job, which training.md starts with) share an xdist group, so the
+    later one finds the earlier one's folder (``folders`` is per process)."""
+    out = []
+    for doc in DOCS:
+        if not commands(doc):
+            out.append(pytest.param(doc, None, id=doc.name))
+            continue
+        for chain in chains(doc):
+            first = next((shlex.join(a) for _, a, k in chain if k is None), None)
+            marks = [pytest.mark.xdist_group("docs-" + first)] if first and any(
+                first in (shlex.join(a) for _, a, k in ch if k is None)
+                for d in DOCS if d != doc for ch in chains(d)) else []
+            out.append(pytest.param(doc, chain, id=f"{doc.name}:{chain[0][0].line}", marks=marks))
+    return out
 
 
-def _doc_param(doc: Path):
-    marks = [pytest.mark.xdist_group("docs-readme")] if doc.name in SAME_WORKER else []
-    return pytest.param(doc, id=doc.name, marks=marks)
-
-
-@pytest.mark.parametrize("doc", [_doc_param(d) for d in DOCS])
-def test_every_command_of_the_doc_runs(doc, tmp_path, monkeypatch, capfd, folders):
-    if not commands(doc):
+@pytest.mark.parametrize("doc,chain", _chain_params())
+def test_every_command_of_the_doc_runs(doc, chain, tmp_path, monkeypatch, capfd, folders):
+    if chain is None:
         pytest.skip(f"{doc.name}: no command blocks")
     import jax
 
@@ -321,7 +371,7 @@ def test_every_command_of_the_doc_runs(doc, tmp_path, monkeypatch, capfd, folder
     before = jax.config.values["jax_disable_most_optimizations"]
     jax.config.update("jax_disable_most_optimizations", True)
     try:
-        times = run_file(doc, tmp_path, capfd, *folders)
+        times = run_file(doc, tmp_path, capfd, *folders, chain=chain)
     finally:
         jax.config.update("jax_disable_most_optimizations", before)
     print("\n".join(f"{s:7.1f} s  {t}" for t, s in times))   # the cost of each command: `pytest -rP`
@@ -356,6 +406,22 @@ def test_an_unknown_or_failing_command_fails(tmp_path, monkeypatch, capfd, block
     monkeypatch.chdir(work)
     with pytest.raises(AssertionError, match=needle):
         run_file(doc, work, capfd)
+
+
+def test_commands_that_read_what_another_wrote_share_its_chain(tmp_path):
+    md = tmp_path / "x.md"
+    md.write_text("```bash\n"
+                  "bruce-rl train --run-dir runs/a\n"             # 1
+                  "bruce-rl eval --policy policies/stand --out eval/s\n"
+                  "bruce-rl play --policy runs/a/kicks/policy\n"  # reads inside runs/a
+                  "bruce-rl eval --policy zero --out eval/z\n"     # 'eval' is the subcommand, not eval/s
+                  "bruce-rl report eval/s\n"
+                  "bruce-rl model export -o m.xml\n"
+                  "python -m mujoco.viewer --mjcf=m.xml\n"        # a NOT_RUN check of the file
+                  "bruce-rl train --run-dir runs/a --resume\n"
+                  "bruce-rl train --run-dir runs/a\n"             # a repeat: left out
+                  "```\n")
+    assert [[c.line for c, _, _ in ch] for ch in chains(md)] == [[2, 4, 9], [3, 6], [5], [7, 8]]
 
 
 def test_the_outputs_a_command_names():

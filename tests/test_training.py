@@ -393,6 +393,34 @@ def test_training_wheels_train_longer_soles_and_come_off_wherever_the_policy_run
     assert TrainedPolicy(None, None, None, meta).env_config.model.sole_extension_m == 0.0
 
 
+def test_the_propelling_assistant_pulls_along_the_heading_and_comes_off_wherever_the_policy_runs():
+    """``env.assist_gain`` g: the base's velocity along its heading moves g of the way to the
+    commanded vx; its sideways velocity and every other dof are left alone. Hand-computed: heading
+    yaw 90 deg (the base faces world +y), velocity (0.3, 0.1) m/s, command 0.2, g 0.25: the gap along
+    +y is 0.2 - 0.1 = 0.1, so y gains 0.025 and x keeps 0.3."""
+    from bruce_rl.engines.base import PhysicsState
+    from bruce_rl.env.locomotion import LocomotionEnv
+    from bruce_rl.policy.trained import TrainedPolicy
+
+    cfg = apply_overrides(TrainConfig(), ["env.assist_gain=0.25"])
+    env = LocomotionEnv.from_config(env_config(cfg, "stand"))
+    m = env.model
+    qpos = np.array(m.qpos0, np.float32)
+    qpos[env.base_qadr + 3:env.base_qadr + 7] = [np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]   # yaw 90 deg
+    qvel = np.zeros(m.nv, np.float32)
+    qvel[env.base_dadr:env.base_dadr + 6] = [0.3, 0.1, 0.0, 0.0, 0.0, 0.5]
+    ps = PhysicsState(jnp.asarray(qpos), jnp.asarray(qvel), jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
+                      jnp.zeros(m.nsensordata), jnp.zeros((), bool))
+    out = np.asarray(env.assisted(ps, jnp.asarray([0.2, 0.0, 0.0])).qvel)
+    np.testing.assert_allclose(out[env.base_dadr:env.base_dadr + 2], [0.3, 0.125], atol=1e-6)
+    np.testing.assert_array_equal(np.delete(out, [env.base_dadr, env.base_dadr + 1]),
+                                  np.delete(qvel, [env.base_dadr, env.base_dadr + 1]))
+    with pytest.raises(UserError, match="assist_gain"):
+        env_config(apply_overrides(TrainConfig(), ["env.assist_gain=2"]), "stand")
+    meta = {"env": to_dict(env_config(cfg, "stand"))}
+    assert meta["env"]["assist_gain"] == 0.25 and TrainedPolicy(None, None, None, meta).env_config.assist_gain == 0.0
+
+
 @pytest.mark.parametrize("argv,needle", [
     (["--run-dir", "{run}", "--steps", "1"], "--resume"),                       # a second run in the same folder
     (["--run-dir", "{none}", "--resume"], "holds no run"),

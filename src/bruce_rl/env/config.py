@@ -224,6 +224,11 @@ class EnvConfig:
     gravity_estimate: str = "exact"
     # ASSUMED: the filter's gain, the deployment runtime's default (deploy/export.py DEFAULT_BETA)
     madgwick_beta: float = 0.05
+    # a training aid (not the paper; 0 = off): after each control step the base's velocity along
+    # its heading moves this fraction of the way to the commanded vx (a propelling assistant after
+    # Yu, Turk & Liu 2018, "Learning symmetric and low-energy locomotion"). Never on a trained
+    # policy's robot (policy/trained.py); the training probe reads the policy without it
+    assist_gain: float = 0.0
     action_scale: float = 0.5                     # q_t = q_nom + scale * a_t, ASSUMED
     action_space: str = "position"                # position | residual | residual_previous (§IV-B)
     min_base_height_m: float = 0.2                # a fall ends the episode (ASSUMED)
@@ -241,6 +246,9 @@ class EnvConfig:
     def __post_init__(self) -> None:
         if self.action_space not in ("position", "residual", "residual_previous"):
             raise ValueError(f"action_space must be position, residual or residual_previous, got {self.action_space!r}")
+        if not 0.0 <= self.assist_gain <= 1.0:
+            raise ValueError(f"assist_gain must be in [0, 1] (the share of the vx error removed per control step; "
+                             f"0 = no assistant), got {self.assist_gain}")
         if self.history < 1:
             raise ValueError(f"history must be >= 1, got {self.history}")
         if self.terrain not in ("flat", "rough"):

@@ -525,6 +525,7 @@ class LocomotionEnv:
         act = self._act(state, action)
         physics = self.engine.step(state.physics, act.target, self.model_fields(state.randomized))
         physics, kicked = self._kick(physics, step_count, k_kick, k_small, state.kick_scale)
+        physics = self.assisted(physics, state.command)
         push_timer = gait.push_timer(state.push_timer, kicked, cfg.gait, cfg.control_dt_s, jnp)
         sd = physics.sensordata
         seen = self._observe(state, sd, action, k_obs, k_delay)
@@ -577,6 +578,19 @@ class LocomotionEnv:
                     big = kicks.due(kick, step) & (scale > 0)
         qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame
         return dataclasses.replace(physics, qvel=qvel), big
+
+    def assisted(self, physics: PhysicsState, command) -> PhysicsState:
+        """``assist_gain`` (a training aid; 0: none) of the gap between the commanded vx and the
+        base's velocity along its heading, added to the base's velocity along that heading."""
+        gain = self.cfg.assist_gain
+        if gain == 0.0:
+            return physics
+        w, x, y, z = (physics.qpos[self.base_qadr + 3 + i] for i in range(4))
+        yaw = jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+        v = physics.qvel[self.base_dadr:self.base_dadr + 2]
+        dv = gain * (command[0] - heading @ v) * heading
+        return dataclasses.replace(physics, qvel=physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv))
 
     def _observe(self, state: EnvState, sd, action, k_obs, k_delay) -> "_Seen":
         """The policy's view after the physics: the gait phase advanced, the Madgwick estimate, a

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import platform
 import shutil
@@ -409,6 +410,15 @@ class _StageLoop:
             self.probe()
         return row, stats, surv, n_ep
 
+    @functools.cached_property
+    def _probe_env(self):
+        """The stage's environment without the propelling assistant: the probe reads the policy alone."""
+        from bruce_rl.env.locomotion import LocomotionEnv
+
+        cfg = self.env.cfg
+        return self.env if cfg.assist_gain == 0.0 else \
+            LocomotionEnv.from_config(dataclasses.replace(cfg, assist_gain=0.0), self.cfg.engine)
+
     def probe(self) -> list[dict]:
         """The current policy's mode under fixed commands (``survival.command_response``): a row of
         ``probe.csv`` beside ``metrics.csv``, TensorBoard scalars and one line on the screen."""
@@ -422,7 +432,7 @@ class _StageLoop:
             self._probe_act = jax.jit(lambda params, obs: deterministic_policy(network, params)(obs))
         ts = self.learner.unreplicate(self.rts)
         params = (ts.normalizer_params, ts.params.policy)
-        result = command_response(self.env, lambda obs: self._probe_act(params, obs))
+        result = command_response(self._probe_env, lambda obs: self._probe_act(params, obs))
         row = {"env_steps": self.steps, "wall_s": self.wall_s}
         for r in result:
             label = probe_label(r["command"])
