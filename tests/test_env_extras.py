@@ -420,13 +420,13 @@ def test_a_kick_adds_the_same_velocity_to_every_body():
     np.testing.assert_array_equal(planar[2], 0.0)
 
 
-def test_a_new_episode_keeps_the_push_curriculums_kick_scale():
+def test_a_new_episode_keeps_the_curriculums_kick_and_assist_scales():
     env = LocomotionEnv(build(), stage("kicks"))
-    s = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), kick_scale=jnp.asarray(0.3))
+    s = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), kick_scale=jnp.asarray(0.3), assist_scale=jnp.asarray(0.6))
     last = dataclasses.replace(s, step=jnp.asarray(env.cfg.episode_steps - 1, jnp.int32))
     after = jax.jit(env.step)(last, jnp.zeros(env.action_size))
     assert bool(after.truncated) and int(after.step) == 0        # the time limit started a new episode
-    assert float(after.kick_scale) == pytest.approx(0.3)
+    assert float(after.kick_scale) == pytest.approx(0.3) and float(after.assist_scale) == pytest.approx(0.6)
 
 
 def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():

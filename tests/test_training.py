@@ -95,9 +95,11 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
 def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_path):
     run = tmp_path / "run"
     # the kicks stage's push curriculum grows at every iteration here (a window of 1, any survival)
-    cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={2 * ITER}",
+    # and the propelling assistant falls by half at every iteration (kicks first, then the assist)
+    cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={4 * ITER}",
                "stand.min_steps=0", "kicks.min_steps=0", "eval_episodes=2", "video_seconds=0.1",
                "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5",
+               "kicks.assist_survival=0", "kicks.assist_step=0.5", "env.assist_gain=0.05",
                "ppo.symmetry_weight=0.5")
     logs = []
     result = train(cfg, run, say=logs.append)
@@ -107,8 +109,8 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     template = _template(cfg)
     stand, _ = checkpoint.load(checkpoint.latest(run / "stand" / "checkpoints"), template)
     kicks, _ = checkpoint.load(checkpoint.latest(run / "kicks" / "checkpoints"), template)
-    # kicks continued stand's Adam (2 iterations x 2 epochs x 2 minibatches on top of stand's 4)
-    assert _adam_count(stand) == 4 and _adam_count(kicks) == 4 + 8
+    # kicks continued stand's Adam (4 iterations x 2 epochs x 2 minibatches on top of stand's 4)
+    assert _adam_count(stand) == 4 and _adam_count(kicks) == 4 + 16
     # and its normaliser: it has seen stand's samples too
     count = lambda s: int(np.asarray(s.normalizer_params.count.lo))  # noqa: E731 (a UInt64)
     assert count(kicks) > count(stand) > 0
@@ -123,9 +125,11 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
         ev = result["stages"][stage]["eval"]
         assert ev["policy"]["episodes"] == 2 and ev["zero_action"]["episodes"] == 2
     # the push curriculum: the stand stage (no curriculum) at full speed; kicks from 0, then 50 %
-    scales = {st: [float(r["kick_scale"]) for r in curves.read_rows(run / st / "metrics.csv")] for st in ("stand", "kicks")}
-    assert scales == {"stand": [1.0], "kicks": [0.0, 0.5]}
-    assert "kicks at 50% of their speed" in result["stages"]["kicks"]["reason"]
+    scales = {st: [(float(r["kick_scale"]), float(r["assist_scale"])) for r in curves.read_rows(run / st / "metrics.csv")]
+              for st in ("stand", "kicks")}
+    # (a stage's first window is full after its first iteration: the kicks grow, then the assist falls)
+    assert scales == {"stand": [(1.0, 1.0)], "kicks": [(0.0, 1.0), (0.5, 1.0), (1.0, 1.0), (1.0, 0.5)]}
+    assert "kicks at" not in result["stages"]["kicks"]["reason"] and "assistant at 50%" in result["stages"]["kicks"]["reason"]
     assert "kicks at" not in result["stages"]["stand"]["reason"]
     # servos holding the nominal pose stand through a 0.8 s episode without kicks
     assert result["stages"]["stand"]["eval"]["zero_action"]["survival"] == 1.0
@@ -144,7 +148,7 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     assert "eval_pending" not in again["stages"]["stand"]
     assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
     meta = json.loads((run / "kicks" / "policy" / "policy.json").read_text())
-    assert meta["provenance"]["stage_steps"] == 2 * ITER and meta["actuators"][0] == "hip_yaw_r"
+    assert meta["provenance"]["stage_steps"] == 4 * ITER and meta["actuators"][0] == "hip_yaw_r"
     # the report of the run draws each stage's curves as the run did (training/curves.py)
     from bruce_rl.evaluation.report import build_html
 

@@ -109,6 +109,9 @@ class EnvState:
     # [3] vx, vy, yaw rate the tracking terms compare: the base's, low-passed over
     # ``reward_shape.tracking_filter_s`` (0: as measured); 0 at rest at an episode's start
     tracked: jax.Array
+    # [] the propelling assistant's share of ``assist_gain`` (1 = as configured): an assist
+    # curriculum lowers it between training iterations; a new episode keeps it
+    assist_scale: jax.Array
 
 
 class LocomotionEnv:
@@ -473,7 +476,7 @@ class LocomotionEnv:
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, timer, step_order,
                         jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
-                        attitude_error, jnp.ones(()), jnp.zeros(3))
+                        attitude_error, jnp.ones(()), jnp.zeros(3), jnp.ones(()))
 
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):
@@ -525,7 +528,7 @@ class LocomotionEnv:
         act = self._act(state, action)
         physics = self.engine.step(state.physics, act.target, self.model_fields(state.randomized))
         physics, kicked = self._kick(physics, step_count, k_kick, k_small, state.kick_scale)
-        physics = self.assisted(physics, state.command)
+        physics = self.assisted(physics, state.command, state.assist_scale)
         push_timer = gait.push_timer(state.push_timer, kicked, cfg.gait, cfg.control_dt_s, jnp)
         sd = physics.sensordata
         seen = self._observe(state, sd, action, k_obs, k_delay)
@@ -554,7 +557,8 @@ class LocomotionEnv:
                                         step_order), seen.history,
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
                        push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
-                       key, reward, end.done, end.truncated, metrics, seen.attitude_error, state.kick_scale, tracked)
+                       key, reward, end.done, end.truncated, metrics, seen.attitude_error, state.kick_scale, tracked,
+                       state.assist_scale)
         return self._reset_done(new, k_reset)
 
     def _act(self, state: EnvState, action) -> "_Act":
@@ -579,12 +583,12 @@ class LocomotionEnv:
         qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame
         return dataclasses.replace(physics, qvel=qvel), big
 
-    def assisted(self, physics: PhysicsState, command) -> PhysicsState:
-        """``assist_gain`` (a training aid; 0: none) of the gap between the commanded vx and the
-        base's velocity along its heading, added to the base's velocity along that heading."""
-        gain = self.cfg.assist_gain
-        if gain == 0.0:
+    def assisted(self, physics: PhysicsState, command, scale=1.0) -> PhysicsState:
+        """``scale x assist_gain`` (a training aid; 0: none) of the gap between the commanded vx and
+        the base's velocity along its heading, added to the base's velocity along that heading."""
+        if self.cfg.assist_gain == 0.0:
             return physics
+        gain = self.cfg.assist_gain * scale
         w, x, y, z = (physics.qpos[self.base_qadr + 3 + i] for i in range(4))
         yaw = jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
@@ -648,7 +652,7 @@ class LocomotionEnv:
         """Environments that ended, fell or diverged start a new episode (new randomisation). The
         step's reward, flags and metrics describe the episode that just ended."""
         fresh = dataclasses.replace(self.reset(key), reward=new.reward, done=new.done, truncated=new.truncated,
-                                    metrics=new.metrics, kick_scale=new.kick_scale)
+                                    metrics=new.metrics, kick_scale=new.kick_scale, assist_scale=new.assist_scale)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(new.done, a, b), fresh, new)
 
     @property

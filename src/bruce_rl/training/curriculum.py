@@ -45,11 +45,19 @@ class StageGoal:
     kick_scale_start: float = 1.0
     kick_scale_step: float = 0.1
     kick_scale_survival: float = 0.5
+    # Assist curriculum (ours; only where ``env.assist_gain`` > 0, the propelling assistant): its
+    # share of the gain starts at 1 and falls by ``assist_step`` each time a full window at the
+    # current share shows ``assist_survival``; the criterion above counts only once it is 0
+    assist_step: float = 0.1
+    assist_survival: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.kick_scale_start <= 1.0:
             raise UserError(f"kick_scale_start must be in [0, 1] (1: the stage's kicks at full speed), "
                             f"got {self.kick_scale_start}")
+        if not 0.0 < self.assist_step <= 1.0:
+            raise UserError(f"assist_step must be in (0, 1] (the share of env.assist_gain removed per step), "
+                            f"got {self.assist_step}")
         if self.kick_scale_start < 1.0 and self.kick_scale_step <= 0:
             raise UserError(f"kick_scale_step must be > 0 for the kicks to grow from {self.kick_scale_start}, "
                             f"got {self.kick_scale_step}")

@@ -40,8 +40,10 @@ def draw(rows: list[dict], stage: str, target, **savefig) -> None:
                 a.plot(steps, [r[k] for r in rows], label=k[cut:])
 
     plot(ax[0, 0], ["survival"])
-    if any(r.get("kick_scale", 1.0) < 1.0 for r in rows):      # the push curriculum's kick speed
-        plot(ax[0, 0], ["kick_scale"])
+    # the push curriculum's kick speed, the assist curriculum's share of the assistant
+    shown = [k for k, off in (("kick_scale", 1.0), ("assist_scale", 0.0)) if any(r.get(k, off) != off for r in rows)]
+    if shown:
+        plot(ax[0, 0], shown)
         ax[0, 0].legend(fontsize=7)
     ax[0, 0].set(title="20 s survival (training episodes)", ylim=(0, 1.02))
     plot(ax[0, 1], ["reward_per_step"])

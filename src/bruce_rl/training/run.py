@@ -320,13 +320,16 @@ class _StageLoop:
         # the push curriculum's scale: where the logged iterations left it (a resumed stage)
         self.kick_scale = float(rows[-1].get("kick_scale", self.goal.kick_scale_start)) if rows \
             else self.goal.kick_scale_start
+        # the assist curriculum's share of env.assist_gain (1 where the stage has no assistant)
+        self.assist_scale = float(rows[-1].get("assist_scale", 1.0)) if rows else 1.0
         for r in rows[-self.goal.window:]:
-            if float(r.get("kick_scale", self.kick_scale)) == self.kick_scale:
+            if float(r.get("kick_scale", self.kick_scale)) == self.kick_scale and \
+                    float(r.get("assist_scale", self.assist_scale)) == self.assist_scale:
                 self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"]})
         key = jax.random.PRNGKey(cfg.ppo.seed + int(ts.env_steps))
         self.rts = learner.replicate(ts)
         self.env_state = learner.reset_envs(key)
-        self._apply_kick_scale()
+        self._apply_scales()
         self.steps = int(ts.env_steps)
         self.wall_s = wall0   # the stage's wall time at the last iteration
         self._iterations = 0  # in this invocation: the probe's clock
@@ -335,10 +338,30 @@ class _StageLoop:
     def current_wall_s(self) -> float:
         return self.wall0 + time.time() - self.t_stage
 
-    def _apply_kick_scale(self) -> None:
+    @property
+    def assisted(self) -> bool:
+        """Whether the propelling assistant still acts (``env.assist_gain`` > 0 and its share > 0)."""
+        return self.env.cfg.assist_gain > 0.0 and self.assist_scale > 0.0
+
+    def _apply_scales(self) -> None:
         ps = self.env_state.pipeline_state
-        scale = np.full(np.shape(ps.kick_scale), self.kick_scale, np.float32)
-        self.env_state = self.env_state.replace(pipeline_state=dataclasses.replace(ps, kick_scale=scale))
+        full = lambda v: np.full(np.shape(ps.kick_scale), v, np.float32)  # noqa: E731
+        self.env_state = self.env_state.replace(pipeline_state=dataclasses.replace(
+            ps, kick_scale=full(self.kick_scale), assist_scale=full(self.assist_scale)))
+
+    def _lower_assist(self, surv: float) -> None:
+        """The assist curriculum (``StageGoal.assist_*``): a full window of iterations at the
+        current share of the assistant with the survival asked for lowers it by one step."""
+        goal = self.goal
+        if not self.assisted or len(self.window) < self.window.maxlen or surv < goal.assist_survival:
+            return
+        self.assist_scale = max(0.0, round(self.assist_scale - goal.assist_step, 6))
+        self.window.clear()
+        self._apply_scales()
+        from tqdm import tqdm
+
+        tqdm.write(f"[{self.stage}] survival {surv:.2f} >= {goal.assist_survival}: the assistant at "
+                   f"{self.assist_scale:.0%} of env.assist_gain from {self.steps:,} steps")
 
     def _grow_kicks(self, surv: float) -> None:
         """The push curriculum (``StageGoal.kick_scale_*``): a full window of iterations at the
@@ -348,7 +371,7 @@ class _StageLoop:
             return
         self.kick_scale = min(1.0, round(self.kick_scale + goal.kick_scale_step, 6))
         self.window.clear()
-        self._apply_kick_scale()
+        self._apply_scales()
         from tqdm import tqdm
 
         tqdm.write(f"[{self.stage}] survival {surv:.2f} >= {goal.kick_scale_survival}: kicks at "
@@ -376,6 +399,7 @@ class _StageLoop:
                                 sps=f"{row['steps_per_s']:.0f}", refresh=False)
                 reason = self.advanced(stats, surv, n_ep)
                 self._grow_kicks(surv)
+                self._lower_assist(surv)
                 if reason is not None:
                     return reason
                 if time.time() - last_ckpt >= self.cfg.checkpoint_every_s:
@@ -402,6 +426,7 @@ class _StageLoop:
         self.wall_s = self.current_wall_s()
         row = {"env_steps": self.steps, "wall_s": self.wall_s, "steps_per_s": n / dt, "survival": surv,
                "window_episodes": n_ep, "kick_scale": self.kick_scale,
+               "assist_scale": self.assist_scale if self.env.cfg.assist_gain > 0.0 else 0.0,
                "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
         self.logger.log(row, self.steps)
         self._iterations += 1
@@ -413,11 +438,7 @@ class _StageLoop:
     @functools.cached_property
     def _probe_env(self):
         """The stage's environment without the propelling assistant: the probe reads the policy alone."""
-        from bruce_rl.env.locomotion import LocomotionEnv
-
-        cfg = self.env.cfg
-        return self.env if cfg.assist_gain == 0.0 else \
-            LocomotionEnv.from_config(dataclasses.replace(cfg, assist_gain=0.0), self.cfg.engine)
+        return unassisted(self.env, self.cfg.engine)
 
     def probe(self) -> list[dict]:
         """The current policy's mode under fixed commands (``survival.command_response``): a row of
@@ -457,12 +478,13 @@ class _StageLoop:
         """Why the stage ends after this iteration (its criterion or its step budget), or None."""
         goal, steps = self.goal, self.steps
         tracking = stats.get("reward/tracking_lin_vel", 0.0) / max(cfg_scale(self.env, "tracking_lin_vel"), 1e-9)
-        if self.kick_scale >= 1.0 and steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
+        if self.kick_scale >= 1.0 and not self.assisted and steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
                 (goal.tracking <= 0 or tracking >= goal.tracking):
             return (f"criterion: survival {surv:.3f} >= {goal.survival} over {n_ep:.0f} episodes' steps"
                     + (f", tracking {tracking:.2f} >= {goal.tracking}" if goal.tracking > 0 else ""))
         if steps >= goal.max_steps:
             kicks = f", kicks at {self.kick_scale:.0%} of their speed" if self.kick_scale < 1.0 else ""
+            kicks += f", the assistant at {self.assist_scale:.0%}" if self.assisted else ""
             return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f}{kicks})"
         return None
 
@@ -512,12 +534,24 @@ def _actuators():
     return ACTUATORS
 
 
+def unassisted(env, engine: str = "mujoco"):
+    """``env`` without the propelling assistant (``env.assist_gain``, a training aid): what the
+    policy does alone (``env`` itself where it has none)."""
+    from bruce_rl.env.locomotion import LocomotionEnv
+
+    if env.cfg.assist_gain == 0.0:
+        return env
+    return LocomotionEnv.from_config(dataclasses.replace(env.cfg, assist_gain=0.0), engine)
+
+
 def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env) -> None:
-    """Evaluation in MuJoCo C (policy and zero action under the stage's disturbances) and a video."""
+    """Evaluation in MuJoCo C (policy and zero action under the stage's disturbances, without the
+    propelling assistant) and a video."""
     from bruce_rl.training.checkpoint import load_policy
     from bruce_rl.training.ppo import deterministic_policy
     from bruce_rl.training.survival import survival
 
+    env = unassisted(env)
     network, params, _ = load_policy(stage_dir / "policy")
     policy = deterministic_policy(network, params)
     video_steps = min(int(round(cfg.video_seconds / env.cfg.control_dt_s)), env.cfg.episode_steps)
