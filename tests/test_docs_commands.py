@@ -29,6 +29,7 @@ its reason and what is checked instead; any other command that is not ``bruce-rl
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import json
 import importlib.util
@@ -255,6 +256,7 @@ def _touches(word: str, path: str) -> bool:
     return word == path or word.startswith(path + "/") or path.startswith(word + "/")
 
 
+@functools.lru_cache(maxsize=None)
 def chains(doc: Path) -> list[list[tuple[Command, list[str], str | None]]]:
     """``plan(doc)`` cut into independent chains, each in the file's order: a command joins the
     chain of every earlier command whose written file or folder (``outputs``) it names (``play
@@ -353,7 +355,9 @@ def _chain_params():
             marks = [pytest.mark.xdist_group("docs-" + first)] if first and any(
                 first in (shlex.join(a) for _, a, k in ch if k is None)
                 for d in DOCS if d != doc for ch in chains(d)) else []
-            out.append(pytest.param(doc, chain, id=f"{doc.name}:{chain[0][0].line}", marks=marks))
+            c, argv, kind = chain[0]
+            what = kind or " ".join(argv[1:3] if argv[1] in ("model", "bench") else argv[1:2])
+            out.append(pytest.param(doc, chain, id=f"{doc.name}:{c.line} {what}", marks=marks))
     return out
 
 
