@@ -36,6 +36,7 @@ import importlib.util
 import re
 import shlex
 import shutil
+import tempfile
 import time
 import traceback
 from collections.abc import Callable
@@ -330,8 +331,8 @@ def run_file(doc: Path, cwd: Path, capfd, folders: dict | None = None,
             if not _nonempty(cwd / p):
                 raise AssertionError(f"{where}: wrote no {p} (or an empty one)\n{log.out[-2000:]}")
         if any(o[:len(history)] == history for o in others):     # another file starts so: keep this folder
-            dest = store / f"{doc.stem}-{len(history)}"
-            shutil.copytree(cwd, dest)
+            dest = Path(tempfile.mkdtemp(prefix=f"{doc.stem}-{len(history)}-", dir=store))   # one per chain
+            shutil.copytree(cwd, dest, dirs_exist_ok=True)
             folders[tuple(history)] = dest
     return times
 
