@@ -590,8 +590,8 @@ class LocomotionEnv:
             return physics
         gain = self.cfg.assist_gain * scale
         w, x, y, z = (physics.qpos[self.base_qadr + 3 + i] for i in range(4))
-        yaw = jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-        heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+        forward = jnp.stack([1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z)])   # the body x axis, in the floor's plane
+        heading = forward / jnp.linalg.norm(forward)
         v = physics.qvel[self.base_dadr:self.base_dadr + 2]
         dv = gain * (command[0] - heading @ v) * heading
         return dataclasses.replace(physics, qvel=physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv))

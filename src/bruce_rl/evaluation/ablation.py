@@ -119,6 +119,12 @@ def _evaluations(out: Path) -> list[dict]:
     return []
 
 
+def _evaluation_key(r: dict) -> tuple:
+    """What makes an evaluation row one of its own: the run, its policy, the protocol, the robot."""
+    return (r["variant"], r["seed"], r["stage"], r["train_steps"], r["episodes"], r["seconds"], r["where"],
+            r["test_backlash_deg"])
+
+
 def _reusable(previous: list[dict], v: str, seed: int, stage: str, steps, episodes: int, seconds: float) -> list[dict]:
     """The rows of an earlier evaluation of this very run (same stage and steps, same protocol), if complete."""
     rows = [r for r in previous if r["variant"] == v and r["seed"] == seed and r["stage"] == stage
@@ -243,11 +249,7 @@ def run(out: str | Path, variants=tuple(VARIANTS), seeds=(0, 1, 2), stages=("sta
     previous = _evaluations(out)
     rows = evaluate_runs(runs, episodes, seconds, say, previous)
     # every evaluation made in OUT, this invocation's and earlier ones' (of runs it did not ask for too)
-    def key(r):
-        return (r["variant"], r["seed"], r["stage"], r["train_steps"], r["episodes"], r["seconds"], r["where"],
-                r["test_backlash_deg"])
-
-    kept = {key(r): r for r in [*previous, *rows]}
+    kept = {_evaluation_key(r): r for r in [*previous, *rows]}
     atomic_write(out / "evaluations.json", json.dumps(list(kept.values()), indent=1))
     summary = pooled(rows)
     budget = f"{minutes:g} min" if minutes is not None else (f"{steps:,} steps" if steps else "the stages' budgets")

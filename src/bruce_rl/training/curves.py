@@ -41,7 +41,7 @@ def draw(rows: list[dict], stage: str, target, **savefig) -> None:
 
     plot(ax[0, 0], ["survival"])
     # the push curriculum's kick speed, the assist curriculum's share of the assistant
-    shown = [k for k, off in (("kick_scale", 1.0), ("assist_scale", 0.0)) if any(r.get(k, off) != off for r in rows)]
+    shown = [k for k in ("kick_scale", "assist_scale") if any(r.get(k, 1.0) < 1.0 for r in rows)]
     if shown:
         plot(ax[0, 0], shown)
         ax[0, 0].legend(fontsize=7)

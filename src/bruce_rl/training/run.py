@@ -320,7 +320,7 @@ class _StageLoop:
         # the push curriculum's scale: where the logged iterations left it (a resumed stage)
         self.kick_scale = float(rows[-1].get("kick_scale", self.goal.kick_scale_start)) if rows \
             else self.goal.kick_scale_start
-        # the assist curriculum's share of env.assist_gain (1 where the stage has no assistant)
+        # the assist curriculum's share of env.assist_gain (without an assistant it stays 1 and acts on nothing)
         self.assist_scale = float(rows[-1].get("assist_scale", 1.0)) if rows else 1.0
         for r in rows[-self.goal.window:]:
             if float(r.get("kick_scale", self.kick_scale)) == self.kick_scale and \
@@ -345,9 +345,10 @@ class _StageLoop:
 
     def _apply_scales(self) -> None:
         ps = self.env_state.pipeline_state
-        full = lambda v: np.full(np.shape(ps.kick_scale), v, np.float32)  # noqa: E731
+        shape = np.shape(ps.kick_scale)
         self.env_state = self.env_state.replace(pipeline_state=dataclasses.replace(
-            ps, kick_scale=full(self.kick_scale), assist_scale=full(self.assist_scale)))
+            ps, kick_scale=np.full(shape, self.kick_scale, np.float32),
+            assist_scale=np.full(shape, self.assist_scale, np.float32)))
 
     def _lower_assist(self, surv: float) -> None:
         """The assist curriculum (``StageGoal.assist_*``): a full window of iterations at the
@@ -426,7 +427,7 @@ class _StageLoop:
         self.wall_s = self.current_wall_s()
         row = {"env_steps": self.steps, "wall_s": self.wall_s, "steps_per_s": n / dt, "survival": surv,
                "window_episodes": n_ep, "kick_scale": self.kick_scale,
-               "assist_scale": self.assist_scale if self.env.cfg.assist_gain > 0.0 else 0.0,
+               "assist_scale": self.assist_scale,
                "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
         self.logger.log(row, self.steps)
         self._iterations += 1
