@@ -166,6 +166,72 @@ def test_held_exploration_noise_is_one_gaussian_draw_per_hold_and_the_learner_st
     assert after > zero + 0.8 * (best - zero), (after, zero, best)
 
 
+def _sde_unroll(cfg, seed=3):
+    """One pmapped unroll of a fresh gSDE learner's exploring policy: (learner, params, data)."""
+    from brax.training import acting
+
+    learner = ppo.Learner(PointMass(), cfg)
+    ts = learner.init(0)
+    params = (ts.normalizer_params, ts.params.policy)
+
+    def unroll(key):
+        sample = ppo._sde_sampling(learner.network, params, cfg.num_envs, cfg.noise_hold_steps, key)
+        state = learner.benv.reset(jax.random.split(key, cfg.num_envs))
+        return acting.generate_unroll(learner.benv, state, sample, key, STEPS, extra_fields=())[1]
+
+    return learner, params, jax.pmap(unroll, axis_name=ppo.AXIS)(jax.random.PRNGKey(seed)[None])
+
+
+def test_state_dependent_noise_is_one_matrix_per_hold_and_gaussian_with_the_std_it_starts_from():
+    """``ppo.exploration=sde``, a last hidden layer of 2 features and 2 actions, hold 5: in each
+    environment the noise of steps 0-1 fixes the 2x2 matrix (noise = f @ theta), which then
+    predicts the noise of steps 2-4 and not of 5-9; across environments the noise is normal with
+    the initial std 0.5 (every sigma_ij 0.5, unit-norm features), and the log-probability the
+    rollout records is scipy's normal log-density of the raw action at that std."""
+    from scipy import stats
+
+    cfg = dataclasses.replace(CFG, exploration="sde", noise_hold_steps=5, policy_hidden=(8, 2))
+    learner, params, data = _sde_unroll(cfg)
+    obs = data.observation[ppo.POLICY_KEY][0]                                        # [T, envs, 2]
+    mean, std, feats, sigma = learner.network.policy_network.apply(*params, {ppo.POLICY_KEY: obs}, with_features=True)
+    raw = np.asarray(data.extras["policy_extras"]["raw_action"][0])
+    noise, feats = raw - np.asarray(mean), np.asarray(feats)
+    np.testing.assert_allclose(np.asarray(std), 0.5, rtol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(feats, axis=-1), 1.0, rtol=1e-4)
+    predicted_in, predicted_out = [], []
+    for e in range(cfg.num_envs):
+        theta = np.linalg.solve(feats[0:2, e], noise[0:2, e])                        # [features, actions]
+        predicted_in.append(np.abs(feats[2:5, e] @ theta - noise[2:5, e]).max())
+        predicted_out.append(np.abs(feats[5:10, e] @ theta - noise[5:10, e]).max())
+    assert np.median(predicted_in) < 1e-3, np.median(predicted_in)
+    assert np.median(predicted_out) > 0.05, np.median(predicted_out)
+    z = noise[[0, 5]].ravel() / 0.5
+    assert 0.7 < float(np.std(z)) < 1.3 and abs(float(np.mean(z))) < 0.3
+    want = stats.norm.logpdf(raw[0], loc=np.asarray(mean[0]), scale=0.5).sum(-1)
+    np.testing.assert_allclose(np.asarray(data.extras["policy_extras"]["log_prob"][0][0]), want, rtol=1e-4)
+
+
+def test_a_gaussian_policy_becomes_gsde_with_its_mean_and_std_and_the_learner_learns_with_it(monkeypatch):
+    """``ppo.gaussian_to_sde``: a Gaussian policy (std set to 0.3) read into gSDE acts with the same
+    mean on any observation and explores with std 0.3 on every action; PPO with gSDE (noise matrix
+    held 5 steps) solves the point mass."""
+    gauss = ppo.Learner(PointMass(), CFG)
+    ts = gauss.init(0)
+    ts = ts.replace(params=ts.params.replace(policy=ppo.with_noise_std(ts.params.policy, 0.3)))
+    cfg = dataclasses.replace(CFG, exploration="sde", noise_hold_steps=5)
+    learner = ppo.Learner(PointMass(), cfg)
+    new = ppo.gaussian_to_sde(learner, ts)
+    obs = {ppo.POLICY_KEY: jax.random.normal(jax.random.PRNGKey(5), (64, 2)) * 3}
+    mean0, std0 = gauss.network.policy_network.apply(ts.normalizer_params, ts.params.policy, obs)
+    mean1, std1 = learner.network.policy_network.apply(new.normalizer_params, new.params.policy, obs)
+    np.testing.assert_allclose(np.asarray(std0), 0.3, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(mean1), np.asarray(mean0), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(std1), 0.3, rtol=1e-4)
+    zero, best = _zero_action_return(), _optimal_return()
+    _, after = _train(False, monkeypatch, cfg)
+    assert after > zero + 0.8 * (best - zero), (after, zero, best)
+
+
 _TWO_DEVICES = r"""
 import dataclasses, json, sys
 import jax, numpy as np

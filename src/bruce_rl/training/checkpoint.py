@@ -101,6 +101,11 @@ def _read(path: Path, fmt: str) -> tuple[bytes, dict]:
     return blob, meta
 
 
+def stored_shapes(path: str | Path) -> dict:
+    """The parameter shapes a checkpoint holds, by their flattened names."""
+    return _read(Path(path), FORMAT)[1]["shapes"]
+
+
 def load(path: str | Path, template) -> tuple[object, dict]:
     """Restore a TrainingState shaped like ``template`` (a fresh one built from the configuration)."""
     blob, meta = _read(Path(path), FORMAT)

@@ -59,6 +59,10 @@ class PPOConfig:
     # ours (Brax: 1, new noise every step): the exploration noise is held for this many control
     # steps (training/ppo.py, _per_env_sampling)
     noise_hold_steps: int = 1
+    # gaussian (Brax's, the paper's PPO: i.i.d. noise of a learned std per action) | sde (ours:
+    # gSDE, noise = the policy's normalised last hidden layer @ a matrix drawn every
+    # noise_hold_steps; training/sde.py). Needs distribution=normal.
+    exploration: str = "gaussian"
     # ours (paper, Brax: none): Yu, Turk & Liu's mirror loss |mu(o) - M mu(M o)|^2 on the policy's
     # mean, with this weight (training/ppo.py; env/symmetry.py gives BRUCE's mirror)
     symmetry_weight: float = 0.0
@@ -75,6 +79,11 @@ class PPOConfig:
             raise UserError(f"ppo.learning_rate_schedule must be NONE or ADAPTIVE_KL, got {self.learning_rate_schedule!r}")
         if self.distribution not in ("normal", "tanh_normal"):
             raise UserError(f"ppo.distribution must be normal or tanh_normal, got {self.distribution!r}")
+        if self.exploration not in ("gaussian", "sde"):
+            raise UserError(f"ppo.exploration must be gaussian or sde, got {self.exploration!r}")
+        if self.exploration == "sde" and self.distribution != "normal":
+            raise UserError("ppo.exploration=sde adds its noise before any squashing: set ppo.distribution=normal "
+                            "(or ppo.exploration=gaussian for tanh_normal)")
         if self.symmetry_weight < 0:
             raise UserError(f"ppo.symmetry_weight must be >= 0 (0: no mirror loss), got {self.symmetry_weight}")
         for name in ("num_envs", "unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch",

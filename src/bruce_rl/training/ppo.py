@@ -11,11 +11,13 @@ the observation normaliser (``running_statistics``). ``Learner.iteration`` is on
 step (rollout, normaliser update, ``num_updates_per_batch`` epochs of minibatch SGD), pmapped
 over the local devices like Brax's (``jax.distributed.initialize()`` before building the
 learner extends it over hosts). Beyond Brax (and the paper), ``ppo.symmetry_weight`` adds a
-mirror loss on the policy's mean (``symmetry_loss``).
+mirror loss on the policy's mean (``symmetry_loss``), ``ppo.noise_hold_steps`` holds the
+exploration noise and ``ppo.exploration="sde"`` makes it state-dependent (``training/sde.py``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import bruce_rl.engines.base  # noqa: F401, I001  (imports mjx, which brax imports too, without its warp notes)
@@ -36,6 +38,7 @@ from bruce_rl.files import UserError
 from bruce_rl.env import symmetry
 from bruce_rl.env.locomotion import LocomotionEnv
 from bruce_rl.model import ACTUATORS
+from bruce_rl.training import sde
 from bruce_rl.training.config import PPOConfig
 
 AXIS = "devices"
@@ -86,17 +89,23 @@ class TrainingState:
 
 
 def make_networks(cfg: PPOConfig, obs_size: int, privileged_size: int, action_size: int):
-    return ppo_networks.make_ppo_networks(
+    preprocess = running_statistics.normalize if cfg.normalize_observations else (lambda x, _: x)
+    # A near-zero last layer: the first policy is (almost) the zero action, the servos holding the
+    # nominal pose, instead of random offsets of up to the whole action range.
+    mean_init = {"scale": 0.01, "mode": "fan_in", "distribution": "uniform"}
+    networks = ppo_networks.make_ppo_networks(
         {POLICY_KEY: (obs_size,), CRITIC_KEY: (privileged_size,)}, action_size,
-        preprocess_observations_fn=running_statistics.normalize if cfg.normalize_observations
-        else (lambda x, _: x),
+        preprocess_observations_fn=preprocess,
         policy_hidden_layer_sizes=cfg.policy_hidden, value_hidden_layer_sizes=cfg.value_hidden,
         policy_obs_key=POLICY_KEY, value_obs_key=CRITIC_KEY, distribution_type=cfg.distribution,
         noise_std_type="log", init_noise_std=cfg.init_noise_std,
-        # A near-zero last layer: the first policy is (almost) the zero action, the servos holding
-        # the nominal pose, instead of random offsets of up to the whole action range.
-        mean_kernel_init_fn=jax.nn.initializers.variance_scaling,
-        mean_kernel_init_kwargs={"scale": 0.01, "mode": "fan_in", "distribution": "uniform"})
+        mean_kernel_init_fn=jax.nn.initializers.variance_scaling, mean_kernel_init_kwargs=mean_init)
+    if cfg.exploration == "sde":
+        policy = sde.make_policy_network(
+            action_size, obs_size, preprocess, cfg.policy_hidden, POLICY_KEY, cfg.init_noise_std,
+            jax.nn.initializers.variance_scaling(**mean_init))
+        networks = networks.replace(policy_network=policy)
+    return networks
 
 
 def obs_spec(obs_size: int, privileged_size: int) -> dict:
@@ -144,10 +153,33 @@ def forget_observations(norm: running_statistics.RunningStatisticsState, keep: i
 
 
 def with_noise_std(policy_params: dict, std: float) -> dict:
-    """The policy's parameters with its (state-independent, learned) action std set to ``std``."""
+    """The policy's parameters with its (learned) action std set to ``std`` (gSDE: every entry of
+    its noise scale, so that each action's std is ``std``)."""
+    if sde.PARAM in policy_params["params"]:
+        return sde.with_std(policy_params, std)
     log_value = policy_params["params"]["std_logparam"]["log_value"]
     std_logparam = {"log_value": jnp.full_like(log_value, np.log(std))}
     return {**policy_params, "params": {**policy_params["params"], "std_logparam": std_logparam}}
+
+
+def gaussian_template(learner: "Learner", ts: TrainingState) -> TrainingState:
+    """``ts`` of a gSDE learner with the policy and optimiser state of the same network with
+    Brax's Gaussian noise: the template a Gaussian policy's checkpoint is read into."""
+    cfg = dataclasses.replace(learner.cfg, exploration="gaussian")
+    net = make_networks(cfg, learner.env.observation_size, learner.env.privileged_size, learner.env.action_size)
+    params = ts.params.replace(policy=net.policy_network.init(jax.random.PRNGKey(0)))
+    return ts.replace(params=params, optimizer_state=learner.optimizer.init(params))
+
+
+def gaussian_to_sde(learner: "Learner", ts: TrainingState) -> TrainingState:
+    """A Gaussian policy's state as a gSDE learner's start (``sde.from_gaussian``: the same mean,
+    the same std per action); the optimiser's moments start afresh, its learning rate is kept."""
+    params = ts.params.replace(policy=sde.from_gaussian(ts.params.policy, learner.cfg.policy_hidden[-1]))
+    fresh = learner.optimizer.init(params)
+    inject = fresh[-1]
+    lr = ts.optimizer_state[-1].hyperparams["learning_rate"]
+    fresh = (*fresh[:-1], inject._replace(hyperparams={**inject.hyperparams, "learning_rate": lr}))
+    return ts.replace(params=params, optimizer_state=fresh)
 
 
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
@@ -164,7 +196,7 @@ class Learner:
 
     def __init__(self, env: LocomotionEnv, cfg: PPOConfig, devices=None):
         self.cfg, self.env = cfg, env
-        self.benv = BraxEnv(env, with_step=cfg.noise_hold_steps > 1)
+        self.benv = BraxEnv(env, with_step=cfg.noise_hold_steps > 1 or cfg.exploration == "sde")
         self.devices = list(devices) if devices is not None else jax.local_devices()
         n = len(self.devices)
         if cfg.num_envs % n:
@@ -263,8 +295,12 @@ class Learner:
     def _iteration(self, ts: TrainingState, env_state: BraxState):
         cfg = self.cfg
         key_sgd, key_unroll, key_next = jax.random.split(ts.key, 3)
-        policy = _per_env_sampling(self.make_policy((ts.normalizer_params, ts.params.policy)),
-                                   cfg.num_envs // len(self.devices), cfg.noise_hold_steps, key_unroll)
+        params = (ts.normalizer_params, ts.params.policy)
+        envs = cfg.num_envs // len(self.devices)
+        if cfg.exploration == "sde":
+            policy = _sde_sampling(self.network, params, envs, cfg.noise_hold_steps, key_unroll)
+        else:
+            policy = _per_env_sampling(self.make_policy(params), envs, cfg.noise_hold_steps, key_unroll)
         rollouts = cfg.batch_size * cfg.num_minibatches // cfg.num_envs
 
         def unroll(carry, _):
@@ -295,7 +331,10 @@ class Learner:
 
         m = data.extras["state_extras"]["metrics"]
         ended = jax.lax.psum(jnp.sum(data.discount == 0.0), AXIS)
+        dist = data.extras["policy_extras"]["distribution_params"]
         stats = {
+            # the exploration's std per action (the Gaussians' (loc, std); tanh_normal's logits: not logged)
+            **({"policy_std": jax.lax.pmean(jnp.mean(dist[1]), AXIS)} if isinstance(dist, tuple) else {}),
             "episodes": ended,
             "falls": jax.lax.psum(jnp.sum(m["fell"]), AXIS),
             "episode_length_sum": jax.lax.psum(jnp.sum(m["episode_length"]), AXIS),
@@ -350,13 +389,29 @@ def _per_env_sampling(policy, envs_per_device: int, hold: int = 1, rollout_key=N
     ``step // hold``, so each action is still the Gaussian ``mu + std * n`` PPO's ratio assumes, but
     consecutive actions share ``n``: a perturbation that lasts long enough to move a foot."""
     def sample(obs, key):
-        envs = jax.lax.axis_index(AXIS) * envs_per_device + jnp.arange(envs_per_device)
         if hold > 1:
-            keys = jax.vmap(lambda i, b: jax.random.fold_in(jax.random.fold_in(rollout_key, i), b))(
-                envs, obs[STEP_KEY] // hold)
+            keys = _env_keys(rollout_key, envs_per_device, obs[STEP_KEY], hold)
         else:
+            envs = jax.lax.axis_index(AXIS) * envs_per_device + jnp.arange(envs_per_device)
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(envs)
         return jax.vmap(policy)(obs, keys)
+    return sample
+
+
+def _env_keys(rollout_key, envs_per_device: int, step, hold: int):
+    """One key per environment and hold: the rollout's key folded with the environment's global
+    index and ``step // hold``."""
+    envs = jax.lax.axis_index(AXIS) * envs_per_device + jnp.arange(envs_per_device)
+    return jax.vmap(lambda i, b: jax.random.fold_in(jax.random.fold_in(rollout_key, i), b))(envs, step // hold)
+
+
+def _sde_sampling(network, params, envs_per_device: int, hold: int, rollout_key):
+    """gSDE's rollout policy (``training/sde.py``): each environment's noise matrix drawn from
+    its key for the current hold of ``hold`` episode steps."""
+    def sample(obs, _):
+        keys = _env_keys(rollout_key, envs_per_device, obs[STEP_KEY], hold)
+        return sde.sample(network.policy_network, network.parametric_action_distribution, params,
+                          {POLICY_KEY: obs[POLICY_KEY]}, keys)
     return sample
 
 

@@ -134,8 +134,9 @@ class Logger:
         self.rows.append(row)
         for k, v in row.items():
             self.tb.add_scalar(f"{self.stage}/{k}", v, total_steps)
-        keys = list(row)
         new = not self.csv_path.exists()
+        # a resumed run's file keeps its header: a column this version adds is left out, not shifted
+        keys = list(row) if new else _header(self.csv_path)
         with open(self.csv_path, "a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             if new:
@@ -146,6 +147,11 @@ class Logger:
     def close(self):
         self.tb.flush()
         self.tb.close()
+
+
+def _header(path: Path) -> list[str]:
+    with open(path, newline="") as f:
+        return next(csv.reader(f), [])
 
 
 def plot_curves(rows: list[dict], path: Path, stage: str) -> None:
@@ -226,7 +232,8 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     stage_dir.mkdir(parents=True, exist_ok=True)
     env = stage_env(cfg, stage, run_dir=run_dir)
     learner = _learner(env, cfg.ppo)
-    ts, warm_start, wall0 = _starting_state(cfg, run_dir, stage, previous, learner.init(cfg.ppo.seed), goal, say)
+    ts, warm_start, wall0 = _starting_state(cfg, run_dir, stage, previous, learner.init(cfg.ppo.seed), goal, say,
+                                            learner)
     rec["status"] = "running"
     if warm_start is not None or "warm_start" not in rec:
         rec["warm_start"] = warm_start
@@ -278,7 +285,18 @@ def _learner(env, ppo_cfg):
 _LEARNERS: dict = {}
 
 
-def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, goal, say):
+def _warm_state(path: Path, ts, learner):
+    """A checkpoint read into this stage's state; a Gaussian policy's into a gSDE learner's
+    (``ppo.gaussian_to_sde``)."""
+    from bruce_rl.training import ppo, sde
+
+    if learner.cfg.exploration != "sde" or any(sde.PARAM in k for k in checkpoint.stored_shapes(path)):
+        return checkpoint.load(path, ts)[0]
+    old, _ = checkpoint.load(path, ppo.gaussian_template(learner, ts))
+    return ppo.gaussian_to_sde(learner, old)
+
+
+def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, goal, say, learner):
     """The stage's first ``TrainingState`` (its own latest checkpoint, else a warm start from the
     previous stage or ``--init-from``, else ``ts``), what it warm-started from, and the stage's
     wall time so far (the checkpoint's: a killed run's progress file is older). Resumed, the
@@ -292,12 +310,12 @@ def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, go
         prev = checkpoint.latest(run_dir / previous / "checkpoints")
         if prev is None:
             raise UserError(f"stage {previous} has no checkpoint to warm-start {stage} from: run it first")
-        ts, _ = checkpoint.load(prev, ts)
+        ts = _warm_state(prev, ts, learner)
         ts = _warm_started(ts, cfg.ppo, goal)
         say(f"[{stage}] warm start from {previous} ({prev.name}): parameters, value, normaliser, optimiser state")
     elif cfg.init_from:
         src = init_source(cfg.init_from)
-        ts, _ = checkpoint.load(src, ts)
+        ts = _warm_state(src, ts, learner)
         ts = _warm_started(ts, cfg.ppo, goal)
         previous = str(src)
         say(f"[{stage}] warm start from {src}: parameters, value, normaliser, optimiser state")
