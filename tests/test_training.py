@@ -310,6 +310,41 @@ def test_a_stage_can_reset_the_policys_action_std():
     assert int(reset.env_steps) == 0
 
 
+def test_a_gaussian_checkpoint_warm_starts_a_gsde_run_with_its_mean_and_std(tmp_path):
+    """``--init-from`` a Gaussian run's checkpoint with ``ppo.exploration=sde``: the checkpoint is
+    read (``run._warm_state``) into the gSDE learner's state with the same mean action, the same
+    std on every action, value, normaliser and learning rate; a gSDE checkpoint is read as it is."""
+    from bruce_rl.training.ppo import Learner, with_noise_std
+    from bruce_rl.training.run import _warm_state
+
+    cfg = tiny()
+    env = stage_env(cfg, "stand")
+    gauss = Learner(env, cfg.ppo)
+    ts = gauss.init(0)
+    ts = ts.replace(params=ts.params.replace(policy=with_noise_std(ts.params.policy, 0.02)))
+    opt = ts.optimizer_state
+    ts = ts.replace(optimizer_state=(opt[0], opt[1]._replace(hyperparams={**opt[1].hyperparams, "learning_rate": 7e-5})))
+    path = checkpoint.save(tmp_path / "g", ts, {"stage": "stand"})
+    sde_cfg = tiny("ppo.exploration=sde")
+    learner = Learner(env, sde_cfg.ppo)
+    got = _warm_state(path, learner.init(1), learner)
+    obs = {"state": jax.random.normal(jax.random.PRNGKey(2), (5, env.observation_size))}
+    mean0, _ = gauss.network.policy_network.apply(ts.normalizer_params, ts.params.policy, obs)
+    mean1, std1 = learner.network.policy_network.apply(got.normalizer_params, got.params.policy, obs)
+    np.testing.assert_allclose(np.asarray(mean1), np.asarray(mean0), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(std1), 0.02, rtol=1e-4)
+    for a, b in zip(_leaves(got.params.value), _leaves(ts.params.value)):
+        np.testing.assert_array_equal(a, b)
+    assert float(got.optimizer_state[1].hyperparams["learning_rate"]) == pytest.approx(7e-5)
+    again = _warm_state(checkpoint.save(tmp_path / "s", got, {"stage": "stand"}), learner.init(3), learner)
+    for a, b in zip(_leaves(again.params.policy), _leaves(got.params.policy)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(UserError, match="ppo.distribution=normal"):
+        apply_overrides(TrainConfig(), ["ppo.exploration=sde", "ppo.distribution=tanh_normal"])
+    with pytest.raises(UserError, match="gaussian or sde"):
+        apply_overrides(TrainConfig(), ["ppo.exploration=gsde"])
+
+
 def test_settings_are_checked():
     with pytest.raises(UserError, match="unknown setting 'ppo.learnin_rate'"):
         apply_overrides(TrainConfig(), ["ppo.learnin_rate=1"])
