@@ -331,10 +331,7 @@ class Learner:
 
         m = data.extras["state_extras"]["metrics"]
         ended = jax.lax.psum(jnp.sum(data.discount == 0.0), AXIS)
-        dist = data.extras["policy_extras"]["distribution_params"]
         stats = {
-            # the exploration's std per action (the Gaussians' (loc, std); tanh_normal's logits: not logged)
-            **({"policy_std": jax.lax.pmean(jnp.mean(dist[1]), AXIS)} if isinstance(dist, tuple) else {}),
             "episodes": ended,
             "falls": jax.lax.psum(jnp.sum(m["fell"]), AXIS),
             "episode_length_sum": jax.lax.psum(jnp.sum(m["episode_length"]), AXIS),
