@@ -232,6 +232,28 @@ def test_a_gaussian_policy_becomes_gsde_with_its_mean_and_std_and_the_learner_le
     assert after > zero + 0.8 * (best - zero), (after, zero, best)
 
 
+@pytest.mark.parametrize("exploration", ["gaussian", "sde"])
+def test_a_frozen_noise_std_stays_where_it_starts_while_the_mean_learns(exploration):
+    """``ppo.learn_noise_std=false``: after 3 iterations the noise scale is bit-identical to its
+    initial value while the mean's layers moved; learned (the default), the scale moves too."""
+    moved = {}
+    for learn in (False, True):
+        cfg = dataclasses.replace(CFG, exploration=exploration, learn_noise_std=learn)
+        learner = ppo.Learner(PointMass(), cfg)
+        start = learner.init(0)
+        rts, env_state = learner.replicate(start), learner.reset_envs(jax.random.PRNGKey(1))
+        for _ in range(3):
+            rts, env_state, _ = learner.iteration(rts, env_state)
+        end = learner.unreplicate(rts).params.policy["params"]
+        noise = "std_logparam" if exploration == "gaussian" else ppo.sde.PARAM
+        moved[learn] = {k: float(np.abs(np.asarray(jax.tree_util.tree_leaves(end[k])[0])
+                                        - np.asarray(jax.tree_util.tree_leaves(start.params.policy["params"][k])[0])).max())
+                        for k in (noise, "Dense_0")}
+    noise = "std_logparam" if exploration == "gaussian" else ppo.sde.PARAM
+    assert moved[False][noise] == 0.0 and moved[False]["Dense_0"] > 1e-4, moved
+    assert moved[True][noise] > 1e-4, moved
+
+
 _TWO_DEVICES = r"""
 import dataclasses, json, sys
 import jax, numpy as np

@@ -63,6 +63,9 @@ class PPOConfig:
     # gSDE, noise = the policy's normalised last hidden layer @ a matrix drawn every
     # noise_hold_steps; training/sde.py). Needs distribution=normal.
     exploration: str = "gaussian"
+    # Brax's (and the paper's PPO): the action std is learned. false: it stays at its initial (or a
+    # stage's noise_std) value, so exploration cannot shrink away (training/ppo.py, _frozen_std)
+    learn_noise_std: bool = True
     # ours (paper, Brax: none): Yu, Turk & Liu's mirror loss |mu(o) - M mu(M o)|^2 on the policy's
     # mean, with this weight (training/ppo.py; env/symmetry.py gives BRUCE's mirror)
     symmetry_weight: float = 0.0

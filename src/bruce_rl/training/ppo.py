@@ -276,6 +276,8 @@ class Learner:
             optimizer_state, params, key = carry
             key, key_loss = jax.random.split(key)
             (_, metrics), grads = self._loss_and_grad(params, normalizer_params, batch, key_loss)
+            if not self.cfg.learn_noise_std:
+                grads = _frozen_std(grads)
             if self.cfg.learning_rate_schedule == "ADAPTIVE_KL":
                 # Brax's schedule (as rsl_rl's): divide the rate by 1.5 when the update moved the
                 # policy by more than twice the desired KL, multiply when by less than half
@@ -393,6 +395,15 @@ def _per_env_sampling(policy, envs_per_device: int, hold: int = 1, rollout_key=N
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(envs)
         return jax.vmap(policy)(obs, keys)
     return sample
+
+
+def _frozen_std(grads: ppo_losses.PPONetworkParams) -> ppo_losses.PPONetworkParams:
+    """The gradients with the policy's noise scale (Brax's ``std_logparam``, gSDE's matrix) zeroed:
+    Adam then never moves it (its moments stay 0)."""
+    noise = ("std_logparam", sde.PARAM)
+    policy = jax.tree_util.tree_map_with_path(
+        lambda path, g: jnp.zeros_like(g) if any(getattr(k, "key", None) in noise for k in path) else g, grads.policy)
+    return grads.replace(policy=policy)
 
 
 def _env_keys(rollout_key, envs_per_device: int, step, hold: int):
