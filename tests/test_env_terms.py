@@ -239,7 +239,20 @@ def test_frame_layout_and_history():
     np.testing.assert_array_equal(np.asarray(c[:9]), np.asarray(g[:9]))
     np.testing.assert_array_equal(np.asarray(c[11:]), np.asarray(g[9:]))
     np.testing.assert_array_equal(clock.sensor_mask, np.r_[np.ones(6), np.zeros(5), np.ones(16), np.zeros(16)])
-    assert observation.Layout.from_entries(clock.entries) == clock and len(set(observation.Layout.every())) == 4
+    # every layout: 2 gyro choices x (no clock; clock with 0-4 harmonics of the command x clock products)
+    assert observation.Layout.from_entries(clock.entries) == clock and len(set(observation.Layout.every())) == 12
+    # the command x clock products after the clock, command-major: c_i cos(k pi/6), c_i sin(k pi/6), k = 1, 2
+    prod = observation.Layout("xyz", clock=True, clock_command=2)
+    p = np.asarray(prod.frame(*args, phase=jnp.asarray(math.pi / 6)))
+    h3 = math.sqrt(3) / 2
+    np.testing.assert_allclose(p[11:23], [0.2 * h3, 0.1, 0.1, 0.2 * h3, 0, 0, 0, 0, 0.1 * h3, 0.05, 0.05, 0.1 * h3],
+                               atol=1e-6)
+    np.testing.assert_array_equal(p[23:], np.asarray(c[11:]))
+    assert prod.size == 55 and not prod.sensor_mask[11:23].any()
+    np.testing.assert_array_equal(prod.columns("clock_command", 2), np.r_[np.arange(11, 23), np.arange(66, 78)])
+    assert observation.Layout.from_entries(prod.entries) == prod
+    with pytest.raises(ValueError, match="only with the gait clock"):
+        observation.Layout("xyz", clock=False, clock_command=1)
     with pytest.raises(ValueError, match="gait phase"):
         clock.frame(*args)
     h = jnp.zeros((3, 39))

@@ -75,7 +75,8 @@ def test_the_mirrored_joint_angles_are_the_mirrored_robot(robot):
     np.testing.assert_array_equal(bm.q_nom[perm], bm.q_nom)
 
 
-@pytest.mark.parametrize("layout", [Layout("xyz", True), Layout("yaw", False)], ids=["xyz+clock", "paper"])
+@pytest.mark.parametrize("layout", [Layout("xyz", True), Layout("yaw", False), Layout("xyz", True, 2)],
+                         ids=["xyz+clock", "paper", "xyz+clock+products"])
 def test_the_observation_of_the_mirrored_robot_is_the_mirrored_observation(robot, layout):
     """Observation frames built from the simulator's sensors for a state and for its mirror (the
     command reflected, the clock half a cycle on, a held clock held) agree with ``Mirror``."""
@@ -87,7 +88,9 @@ def test_the_observation_of_the_mirrored_robot_is_the_mirrored_observation(robot
     motors = lambda data: np.array([sensor(data, f"{a}_pos")[0] for a in ACTUATORS])           # noqa: E731
     mirror = symmetry.Mirror(layout, history=2, actuators=ACTUATORS)
     last = np.linspace(-0.5, 0.7, 16)
-    for command, phase, phase_m in [((0.2, 0.05, 0.3), 1.0, 1.0 + np.pi), ((0.0, 0.0, 0.0), np.pi, np.pi)]:
+    # (a command below the clock's threshold holds the clock too)
+    for command, phase, phase_m in [((0.2, 0.05, 0.3), 1.0, 1.0 + np.pi), ((0.0, 0.0, 0.0), np.pi, np.pi),
+                                    ((0.03, 0.01, -0.02), np.pi, np.pi)]:
         frame = lambda data, c, a, ph: layout.frame(sensor(data, "imu_gyro"), sensor(data, "imu_quat"),  # noqa: E731
                                                     np.asarray(c), motors(data), bm.q_nom, a, np, ph)
         c_m = (command[0], -command[1], -command[2])

@@ -345,6 +345,44 @@ def test_a_gaussian_checkpoint_warm_starts_a_gsde_run_with_its_mean_and_std(tmp_
         apply_overrides(TrainConfig(), ["ppo.exploration=gsde"])
 
 
+def test_a_policy_without_the_command_clock_products_warm_starts_one_with_them_acting_as_before(tmp_path):
+    """``--init-from`` a checkpoint whose observation lacked ``env.clock_command``'s entries: the
+    policy reads them with zero weights, so on any observation it acts as the old policy did on
+    the same observation without them; their normaliser entries have mean 0 and std 1. Both with
+    the Gaussian policy and turned into gSDE on the way."""
+    from bruce_rl.training.ppo import Learner
+    from bruce_rl.training.run import _warm_state
+
+    old_env = stage_env(tiny(), "stand")
+    old = Learner(old_env, tiny().ppo)
+    ts = old.init(0)
+    # a normaliser that has seen something (mean 0.1, std 2 on every entry)
+    norm = ts.normalizer_params
+    norm = norm.replace(mean={**norm.mean, "state": norm.mean["state"] + 0.1},
+                        std={**norm.std, "state": norm.std["state"] * 2.0})
+    ts = ts.replace(normalizer_params=norm)
+    path = checkpoint.save(tmp_path, ts, {"stage": "stand"})
+    for extra in ([], ["ppo.exploration=sde"]):
+        cfg = tiny("env.clock_command=2", *extra)
+        env = stage_env(cfg, "stand")
+        learner = Learner(env, cfg.ppo)
+        got = _warm_state(path, learner.init(1), learner)
+        new_cols = env.layout.columns("clock_command", env.cfg.history)
+        assert env.observation_size == old_env.observation_size + len(new_cols) == old_env.observation_size + env.cfg.history * 12
+        keep = np.setdiff1d(np.arange(env.observation_size), new_cols)
+        obs = jax.random.normal(jax.random.PRNGKey(2), (6, env.observation_size))
+        mean_new = learner.network.policy_network.apply(got.normalizer_params, got.params.policy, {"state": obs})[0]
+        mean_old = old.network.policy_network.apply(ts.normalizer_params, ts.params.policy, {"state": obs[:, keep]})[0]
+        np.testing.assert_allclose(np.asarray(mean_new), np.asarray(mean_old), atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(got.normalizer_params.mean["state"])[new_cols], 0.0)
+        np.testing.assert_array_equal(np.asarray(got.normalizer_params.std["state"])[new_cols], 1.0)
+        np.testing.assert_allclose(np.asarray(got.normalizer_params.std["state"])[keep], 2.0, rtol=1e-6)
+    with pytest.raises(UserError, match="observation settings it was trained with"):
+        cfg = tiny("env.gyro=yaw")
+        learner = Learner(stage_env(cfg, "stand"), cfg.ppo)
+        _warm_state(path, learner.init(1), learner)
+
+
 def test_settings_are_checked():
     with pytest.raises(UserError, match="unknown setting 'ppo.learnin_rate'"):
         apply_overrides(TrainConfig(), ["ppo.learnin_rate=1"])

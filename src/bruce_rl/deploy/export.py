@@ -123,7 +123,8 @@ def _metadata(meta: dict, layers: list, q_nom, ctrl_lo, ctrl_hi, source: dict, i
         return {"cutoff_hz": cutoff, "b": list(bw.b), "a": list(bw.a), "deadband": width}
 
     # policies from before these settings: the paper's layout
-    layout = observation.Layout(env.get("gyro", "yaw"), bool(env.get("gait_clock", False)))
+    layout = observation.Layout(env.get("gyro", "yaw"), bool(env.get("gait_clock", False)),
+                                int(env.get("clock_command", 0)))
     shape = env["reward_shape"]
     clock = ({"gait_clock_hz": float(shape["gait_frequency_hz"]), "gait_clock_cmd_epsilon": float(shape["cmd_epsilon"]),
               "gait_clock_step_in_place": bool(env.get("commands", {}).get("step_probability", 0.0) > 0)}

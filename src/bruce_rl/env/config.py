@@ -209,6 +209,10 @@ class EnvConfig:
     # the gait clock (sin, cos of the phase feet_phase follows) in the observation: not in eq. (obs),
     # where the policy cannot see the clock the feet-phase reward [R] follows (docs/training.md)
     gait_clock: bool = False
+    # ours, 0 = none (the paper has no clock): the command x the clock's first K harmonics in the
+    # observation (observation.clock_command), so a stride scaled by the command is linear in the
+    # policy's input. Needs gait_clock.
+    clock_command: int = 0
     # stepping allowed after a large kick (gait.py); the default is the paper's gates
     gait: Gait = Gait()
     # a stepping reference added to the motor targets while the command moves (env/gait_reference.py;
@@ -257,6 +261,10 @@ class EnvConfig:
             raise ValueError(f"gyro must be yaw (the paper's observation) or xyz (all three IMU rates), got {self.gyro!r}")
         if not isinstance(self.gait_clock, bool):
             raise ValueError(f"gait_clock must be true or false, got {self.gait_clock!r}")
+        if not isinstance(self.clock_command, int) or self.clock_command < 0 or \
+                (self.clock_command and not self.gait_clock):
+            raise ValueError(f"clock_command must be an integer >= 0 (harmonics of the command x clock products), "
+                             f"> 0 only with gait_clock=true; got {self.clock_command!r}")
         if not isinstance(self.gait_reference, bool):
             raise ValueError(f"gait_reference must be true or false, got {self.gait_reference!r}")
         if self.gait_reference and not self.gait_clock:

@@ -132,7 +132,7 @@ class LocomotionEnv:
 
     def __init__(self, bm: BruceModel, config: EnvConfig = EnvConfig(), engine: str = "mujoco"):
         self.bm, self.cfg = bm, config
-        self.layout = observation.Layout(config.gyro, config.gait_clock)
+        self.layout = observation.Layout(config.gyro, config.gait_clock, config.clock_command)
         self.sensor_mask = self.layout.sensor_mask
         m = self.model = bm.model
         if not np.isclose(config.control_dt_s, config.substeps * m.opt.timestep):

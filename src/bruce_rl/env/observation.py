@@ -7,7 +7,8 @@ rates where the paper has the yaw rate alone (BRUCE's IMU measures them; the rol
 carry the body's sway, which balancing needs: docs/training.md). ``Layout(clock=True)`` adds the
 gait clock ``(sin φ, cos φ)`` after the command (not in the paper: the feet-phase reward of [R]
 follows a clock the paper's policy cannot see; the runtime keeps the same clock), at φ = π while
-the clock does not run (``gait.py`` says when it does). Every function takes the array
+the clock does not run (``gait.py`` says when it does); ``clock_command=K`` adds the command times
+the clock's first K harmonics (``clock_command``; not in the paper either). Every function takes the array
 module ``xp`` (``jax.numpy`` in the environment, ``numpy`` in the deployment runtime, which runs
 without JAX), so both compute exactly the same thing.
 
@@ -33,17 +34,33 @@ class Layout:
 
     gyro: str = "yaw"   # yaw: the paper's ψ̇ | xyz: the IMU's three rates
     clock: bool = False  # (sin, cos) of the gait phase of the first foot (the second is half a cycle on)
+    # harmonics K of the command x clock products (``clock_command``; needs the clock): each command
+    # entry times cos kφ and sin kφ, k = 1..K
+    clock_command: int = 0
 
     def __post_init__(self) -> None:
         if self.gyro not in GYRO:
             raise ValueError(f"observation gyro must be {' or '.join(GYRO)}, got {self.gyro!r}")
+        if self.clock_command < 0 or (self.clock_command and not self.clock):
+            raise ValueError(f"observation clock_command ({self.clock_command}) must be >= 0, and > 0 only with "
+                             "the gait clock")
 
     @property
     def entries(self) -> tuple[tuple[str, int], ...]:
         name, axes = GYRO[self.gyro]
         clock = (("gait_clock", 2),) if self.clock else ()
-        return ((name, len(axes)), ("projected_gravity", 3), ("command", 3), *clock, ("q_minus_q_nom", 16),
-                ("last_action", 16))
+        products = (("clock_command", 3 * 2 * self.clock_command),) if self.clock_command else ()
+        return ((name, len(axes)), ("projected_gravity", 3), ("command", 3), *clock, *products,
+                ("q_minus_q_nom", 16), ("last_action", 16))
+
+    def columns(self, name: str, history: int) -> np.ndarray:
+        """The indices of entry ``name`` in an observation of ``history`` frames."""
+        start = 0
+        for n_, k in self.entries:
+            if n_ == name:
+                return np.concatenate([np.arange(start, start + k) + h * self.size for h in range(history)])
+            start += k
+        raise KeyError(f"observation layout has no entry {name!r}")
 
     @property
     def size(self) -> int:
@@ -53,7 +70,7 @@ class Layout:
     def sensor_mask(self) -> np.ndarray:
         """1 on the entries a sensor measures (noise and filters act there), 0 on the command, the
         clock and the last action."""
-        measured = {"command": 0.0, "gait_clock": 0.0, "last_action": 0.0}
+        measured = {"command": 0.0, "gait_clock": 0.0, "clock_command": 0.0, "last_action": 0.0}
         return np.concatenate([np.full(n, measured.get(name, 1.0)) for name, n in self.entries]).astype(np.float32)
 
     @classmethod
@@ -65,7 +82,7 @@ class Layout:
     @classmethod
     def every(cls) -> "tuple[Layout, ...]":
         """All the layouts this code builds."""
-        return tuple(cls(g, c) for g in GYRO for c in (False, True))
+        return tuple(cls(g, c, k) for g in GYRO for c in (False, True) for k in ((0, 1, 2, 3, 4) if c else (0,)))
 
     def frame(self, gyro, quat_wxyz, command, q_motor, q_nom, last_action, xp=None, phase=None):
         """One observation frame ``o_t`` (``[size]``); ``phase`` (rad, the first foot's) where ``clock``."""
@@ -74,8 +91,22 @@ class Layout:
         if self.clock and phase is None:
             raise ValueError("this observation layout has the gait clock: pass the gait phase")
         clock = [xp.stack([xp.sin(phase), xp.cos(phase)], axis=-1)] if self.clock else []
+        if self.clock_command:
+            clock.append(clock_command(command, phase, self.clock_command, xp))
         return xp.concatenate([gyro[..., axes[0]:axes[-1] + 1], projected_gravity(quat_wxyz, xp), command,
                                *clock, q_motor - q_nom, last_action], axis=-1)
+
+
+def clock_command(command, phase, harmonics: int, xp=None):
+    """``[c_i cos kφ, c_i sin kφ]`` for each command entry ``c_i`` (vx, vy, yaw rate) and k = 1..K,
+    command-major: a policy's motor offsets that are a Fourier series of the phase scaled by the
+    command (a longer stride at a larger vx) are then linear in its input, where from the command
+    and the clock alone a network must first learn their product."""
+    xp = array_module(xp)
+    k = xp.arange(1, harmonics + 1, dtype=xp.float32 if xp is not np else np.float64)
+    angles = xp.asarray(phase)[..., None] * k
+    basis = xp.stack([xp.cos(angles), xp.sin(angles)], axis=-1).reshape(angles.shape[:-1] + (2 * harmonics,))
+    return (command[..., :, None] * basis[..., None, :]).reshape(command.shape[:-1] + (3 * 2 * harmonics,))
 
 
 def array_module(xp):

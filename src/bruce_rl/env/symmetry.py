@@ -15,7 +15,8 @@ The mirror is the reflection ``y -> -y`` through the sagittal plane:
 * the command ``(vx, vy, yaw rate)``: ``(vx, -vy, -yaw rate)``;
 * the gait clock of the first foot: the mirrored robot's first foot is the other one, half a cycle
   on, so ``(sin, cos) -> (-sin, -cos)``; the held clock (``gait.shown``: pi, both feet standing)
-  stays as it is.
+  stays as it is;
+* the command x clock products (``Layout.clock_command``): those of the mirrored command and clock.
 
 No JAX at import: ``xp`` is numpy or ``jax.numpy``.
 """
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bruce_rl.env.observation import GYRO, Layout
+from bruce_rl.env.observation import GYRO, Layout, clock_command
 
 #: sign of each IMU rate's mirror (x, y, z): a pseudovector's reflection through the x-z plane
 _RATE_SIGN = np.array([-1.0, 1.0, -1.0])
@@ -68,7 +69,7 @@ class Mirror:
                 sign.append({"yaw_rate": _RATE_SIGN[list(GYRO["yaw"][1])], "gyro": _RATE_SIGN,
                              "projected_gravity": np.array([1.0, -1.0, 1.0]),
                              "command": np.array([1.0, -1.0, -1.0]),
-                             "gait_clock": np.ones(2)}[name])
+                             "gait_clock": np.ones(2), "clock_command": np.ones(n)}[name])
             start += n
         self._index = np.concatenate(index)
         self._sign = np.concatenate(sign).astype(np.float32)
@@ -77,6 +78,7 @@ class Mirror:
         if "gait_clock" in names:
             k = names.index("gait_clock")
             self._clock = sum(n for _, n in layout.entries[:k])
+        self._command = sum(n for _, n in layout.entries[:names.index("command")])
 
     def observation(self, obs, xp=np):
         """The mirrored observation ``[..., history * size]`` (the layout's frames, newest first)."""
@@ -89,6 +91,11 @@ class Mirror:
             held = (xp.abs(s) < 1e-5) & (co < -1.0 + 1e-6)    # gait.shown: pi while no gait is ordered
             k = xp.where(held, 1.0, -1.0)
             out = xp.concatenate([out[..., :c], (s * k)[..., None], (co * k)[..., None], out[..., c + 2:]], axis=-1)
+            if self.layout.clock_command:
+                # the products of the mirrored command and the mirrored clock's phase
+                phase = xp.arctan2(out[..., c], out[..., c + 1])
+                products = clock_command(out[..., self._command:self._command + 3], phase, self.layout.clock_command, xp)
+                out = xp.concatenate([out[..., :c + 2], products, out[..., c + 2 + products.shape[-1]:]], axis=-1)
         return out.reshape(obs.shape)
 
     def action(self, action):

@@ -162,24 +162,65 @@ def with_noise_std(policy_params: dict, std: float) -> dict:
     return {**policy_params, "params": {**policy_params["params"], "std_logparam": std_logparam}}
 
 
-def gaussian_template(learner: "Learner", ts: TrainingState) -> TrainingState:
-    """``ts`` of a gSDE learner with the policy and optimiser state of the same network with
-    Brax's Gaussian noise: the template a Gaussian policy's checkpoint is read into."""
-    cfg = dataclasses.replace(learner.cfg, exploration="gaussian")
-    net = make_networks(cfg, learner.env.observation_size, learner.env.privileged_size, learner.env.action_size)
+def stored_template(learner: "Learner", ts: TrainingState, sde_noise: bool, obs_size: int) -> TrainingState:
+    """``ts`` reshaped as a checkpoint of the same networks with another noise (gSDE's or Brax's
+    Gaussian) or another policy observation size stores it: the template that checkpoint is read
+    into before ``gaussian_to_sde`` / ``widen_observation`` bring it to ``learner``'s shapes."""
+    cfg = dataclasses.replace(learner.cfg, exploration="sde" if sde_noise else "gaussian")
+    env = learner.env
+    net = make_networks(cfg, obs_size, env.privileged_size, env.action_size)
     params = ts.params.replace(policy=net.policy_network.init(jax.random.PRNGKey(0)))
-    return ts.replace(params=params, optimizer_state=learner.optimizer.init(params))
+    norm = running_statistics.init_state(obs_spec(obs_size, env.privileged_size))
+    return ts.replace(params=params, optimizer_state=make_optimizer(cfg).init(params), normalizer_params=norm)
 
 
-def gaussian_to_sde(learner: "Learner", ts: TrainingState) -> TrainingState:
-    """A Gaussian policy's state as a gSDE learner's start (``sde.from_gaussian``: the same mean,
-    the same std per action); the optimiser's moments start afresh, its learning rate is kept."""
-    params = ts.params.replace(policy=sde.from_gaussian(ts.params.policy, learner.cfg.policy_hidden[-1]))
+def _fresh_optimizer(learner: "Learner", ts: TrainingState, params) -> TrainingState:
+    """``ts`` with ``params`` and a fresh optimiser state for them (Adam's moments at 0), its
+    learning rate kept (the adaptive-KL schedule's)."""
     fresh = learner.optimizer.init(params)
     inject = fresh[-1]
     lr = ts.optimizer_state[-1].hyperparams["learning_rate"]
     fresh = (*fresh[:-1], inject._replace(hyperparams={**inject.hyperparams, "learning_rate": lr}))
     return ts.replace(params=params, optimizer_state=fresh)
+
+
+def gaussian_to_sde(learner: "Learner", ts: TrainingState) -> TrainingState:
+    """A Gaussian policy's state as a gSDE learner's start (``sde.from_gaussian``: the same mean,
+    the same std per action); the optimiser's moments start afresh, its learning rate is kept."""
+    return _fresh_optimizer(learner, ts, ts.params.replace(
+        policy=sde.from_gaussian(ts.params.policy, learner.cfg.policy_hidden[-1])))
+
+
+def widen_observation(learner: "Learner", ts: TrainingState, new_columns) -> TrainingState:
+    """A state whose policy read an observation without the entries at ``new_columns`` (their
+    indices in ``learner``'s observation), brought to it: zero input weights for the new entries,
+    so the policy acts exactly as before, and normaliser entries of mean 0 and std 1 with the old
+    sample count (as ``forget_observations`` gives an entry it never saw vary). The critic's input
+    is unchanged; the optimiser's moments start afresh, its learning rate is kept."""
+    n_new = learner.env.observation_size
+    added = np.zeros(n_new, bool)
+    added[np.asarray(new_columns)] = True
+    keep = np.flatnonzero(~added)
+
+    def grow(old, fill):
+        out = jnp.full((n_new,) + old.shape[1:], fill, old.dtype)
+        return out.at[keep].set(old)
+
+    policy = ts.params.policy
+    layer = policy["params"]["MLP_0"]["hidden_0"]
+    if layer["kernel"].shape[0] != len(keep):
+        raise UserError(f"the checkpoint's policy reads {layer['kernel'].shape[0]} observation entries; this "
+                        f"environment's has {n_new}, of which {int(added.sum())} are new: not the same observation "
+                        f"with entries added. Warm-start from a run with this observation, or start afresh.")
+    mlp = {**policy["params"]["MLP_0"], "hidden_0": {**layer, "kernel": grow(layer["kernel"], 0.0)}}
+    policy = {**policy, "params": {**policy["params"], "MLP_0": mlp}}
+    norm = ts.normalizer_params
+    count = float(np.asarray(norm.count.lo if hasattr(norm.count, "lo") else norm.count))
+    norm = norm.replace(mean={**norm.mean, POLICY_KEY: grow(norm.mean[POLICY_KEY], 0.0)},
+                        std={**norm.std, POLICY_KEY: grow(norm.std[POLICY_KEY], 1.0)},
+                        summed_variance={**norm.summed_variance,
+                                         POLICY_KEY: grow(norm.summed_variance[POLICY_KEY], count)})
+    return _fresh_optimizer(learner, ts.replace(normalizer_params=norm), ts.params.replace(policy=policy))
 
 
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:

@@ -287,13 +287,26 @@ _LEARNERS: dict = {}
 
 def _warm_state(path: Path, ts, learner):
     """A checkpoint read into this stage's state; a Gaussian policy's into a gSDE learner's
-    (``ppo.gaussian_to_sde``)."""
+    (``ppo.gaussian_to_sde``), and a policy's whose observation lacked this environment's command x
+    clock products with zero weights for them (``ppo.widen_observation``)."""
     from bruce_rl.training import ppo, sde
 
-    if learner.cfg.exploration != "sde" or any(sde.PARAM in k for k in checkpoint.stored_shapes(path)):
+    shapes = checkpoint.stored_shapes(path)
+    stored_sde = any(sde.PARAM in k for k in shapes)
+    stored_obs = shapes.get("normalizer_params/mean/state", [learner.env.observation_size])[0]
+    want_sde = learner.cfg.exploration == "sde"
+    if stored_sde == want_sde and stored_obs == learner.env.observation_size:
         return checkpoint.load(path, ts)[0]
-    old, _ = checkpoint.load(path, ppo.gaussian_template(learner, ts))
-    return ppo.gaussian_to_sde(learner, old)
+    if stored_sde and not want_sde:
+        raise UserError(f"checkpoint {path} has a gSDE policy: continue it with ppo.exploration=sde")
+    state, _ = checkpoint.load(path, ppo.stored_template(learner, ts, stored_sde, stored_obs))
+    if stored_obs != learner.env.observation_size:
+        layout = learner.env.layout
+        if not layout.clock_command:
+            raise UserError(f"checkpoint {path} reads {stored_obs} observation entries, this environment "
+                            f"{learner.env.observation_size}: use the observation settings it was trained with")
+        state = ppo.widen_observation(learner, state, layout.columns("clock_command", learner.env.cfg.history))
+    return ppo.gaussian_to_sde(learner, state) if want_sde and not stored_sde else state
 
 
 def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, goal, say, learner):
