@@ -22,7 +22,7 @@ ACT = 16
 
 
 def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer_spread=True, out_gain=1.0,
-                out_bias=None, gyro="yaw", gait_clock=False, gait_reference=False, edit=None):
+                out_bias=None, gyro="yaw", gait_clock=False, gait_reference=False, edit=None, clock_command=0):
     """A policy folder as training writes it (``save_policy``), without training. ``out_bias``:
     added to the output layer's bias (a constant action); ``edit(params)``: sets the parameters by hand."""
     from bruce_rl.env import observation
@@ -35,8 +35,9 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(policy_hidden=hidden, distribution=distribution)
-    env_cfg = dataclasses.replace(paper_stage("stand"), gyro=gyro, gait_clock=gait_clock, gait_reference=gait_reference)
-    n = env_cfg.history * observation.Layout(gyro, gait_clock).size
+    env_cfg = dataclasses.replace(paper_stage("stand"), gyro=gyro, gait_clock=gait_clock, gait_reference=gait_reference,
+                                  clock_command=clock_command)
+    n = env_cfg.history * observation.Layout(gyro, gait_clock, clock_command).size
     net = make_networks(cfg, n, PRIVILEGED_SIZE, ACT)
     tree = fresh_policy_tree(net, n, PRIVILEGED_SIZE)
     params = net.policy_network.init(jax.random.PRNGKey(seed))
@@ -193,6 +194,32 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
     bad = _edit_observation_metadata(tmp_path / "p.onnx", tmp_path / "bad.onnx", lambda d: d.pop("gait_clock_hz"))
     with pytest.raises(UserError, match="gait_clock_hz"):
         OnnxPolicy(bad)
+
+
+def test_a_command_clock_policy_exports_and_the_runtime_observes_the_products(tmp_path):
+    """``env.clock_command=2``: the exported layout has the 12 products after the clock, and the
+    runtime's frame holds vx cos(k w), vx sin(k w) (k = 1, 2) at the clock's phase w, the other
+    commands' products 0, and its ONNX graph reads the longer observation."""
+    from bruce_rl.deploy.export import export
+    from bruce_rl.deploy.policy import OnnxPolicy
+    from bruce_rl.deploy.robot import SensorReading
+    from bruce_rl.deploy.runtime import PolicyRuntime
+    from bruce_rl.model import build
+
+    policy = OnnxPolicy(export(make_policy(tmp_path / "p", gyro="xyz", gait_clock=True, clock_command=2),
+                               tmp_path / "p.onnx")["output"])
+    cfg = policy.config
+    assert ("clock_command", 12) in cfg.layout and cfg.frame_size == 55
+    ctl = PolicyRuntime(policy, cfg, command=(0.15, 0.0, 0.0))
+    reading = SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), build().q_nom)
+    ctl.reset(reading)
+    for k in range(1, 4):
+        obs = ctl.observe(reading)
+        w = 2 * np.pi * 1.9 * 0.02 * k
+        np.testing.assert_allclose(obs[11:15], 0.15 * np.array([np.cos(w), np.sin(w), np.cos(2 * w), np.sin(2 * w)]),
+                                   atol=1e-6)
+        np.testing.assert_array_equal(obs[15:23], 0.0)
+    assert policy(obs).shape == (16,)
 
 
 def test_a_gait_reference_policy_exports_it_and_the_runtime_adds_it_ramped(tmp_path):
