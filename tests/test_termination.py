@@ -103,5 +103,6 @@ def test_mass_and_gain_draws_in_range_on_numpy():
 
 def test_privileged_size_from_its_parts():
     # base lin/ang vel, gravity, height; q, qvel, torque; contact, foot z, phase sin/cos; command,
-    # last action; base mass, kp; base com; delay, backlash, time constant, terrain; push allowance, step order
-    assert PRIVILEGED_SIZE == 3 + 3 + 3 + 1 + 16 * 3 + 2 * 4 + 3 + 16 + 1 + 16 + 3 + 4 + 2
+    # last action; base mass, kp; base com; delay, backlash, time constant, terrain; push allowance, step
+    # order; the tracked (low-passed) velocity
+    assert PRIVILEGED_SIZE == 3 + 3 + 3 + 1 + 16 * 3 + 2 * 4 + 3 + 16 + 1 + 16 + 3 + 4 + 2 + 3

@@ -64,9 +64,9 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
     cfg = from_dict(TrainConfig, json.loads((run / "config.json").read_text()))  # what the run trains with
     assert cfg.ppo.num_envs == 8 and cfg.stages == ("stand",)
     env = stage_env(cfg, "stand")
-    from bruce_rl.training.ppo import Learner
+    from bruce_rl.training.run import _learner
 
-    learner = Learner(env, cfg.ppo)
+    learner = _learner(env, cfg.ppo)   # the one the resumed train() below uses: its iteration compiles once
     state, meta = checkpoint.load(last, learner.init(0))            # a valid checkpoint survived the kill
     steps = int(state.env_steps)
     assert steps > 0 and steps % ITER == 0 and meta["stage"] == "stand" and meta["git"]
@@ -381,6 +381,42 @@ def test_a_policy_without_the_command_clock_products_warm_starts_one_with_them_a
         cfg = tiny("env.gyro=yaw")
         learner = Learner(stage_env(cfg, "stand"), cfg.ppo)
         _warm_state(path, learner.init(1), learner)
+
+
+def test_a_critic_without_the_tracked_velocity_resumes_with_it_valuing_as_before(tmp_path):
+    """A checkpoint from before the critic's ``tracked_velocity`` (its input 3 entries shorter,
+    saved by a learner of that size) resumes (``run._warm_state``) with the new entries' weights
+    0: the value of any critic observation is the old critic's of it without them; the policy is
+    unchanged. And the part holds the low-passed velocity the tracking terms read."""
+    from bruce_rl.env.locomotion import PRIVILEGED, PRIVILEGED_SIZE
+    from bruce_rl.training import ppo
+    from bruce_rl.training.run import _warm_state
+
+    cfg = tiny("env.reward_shape.tracking_filter_s=0.5")
+    env = stage_env(cfg, "stand")
+    learner = ppo.Learner(env, cfg.ppo)
+    old = ppo.stored_template(learner, learner.init(0), False, env.observation_size, PRIVILEGED_SIZE - 3)
+    old = old.replace(params=old.params.replace(value=jax.tree_util.tree_map(lambda x: x + 0.01, old.params.value)))
+    path = checkpoint.save(tmp_path, old, {"stage": "stand"})
+    got = _warm_state(path, learner.init(1), learner)
+    start = sum(n for name, n in PRIVILEGED[:-1])
+    assert PRIVILEGED[-1] == ("tracked_velocity", 3) and start == PRIVILEGED_SIZE - 3
+    crit = jax.random.normal(jax.random.PRNGKey(4), (5, PRIVILEGED_SIZE))
+    obs = {"state": jnp.zeros((5, env.observation_size))}
+    value = lambda ts, c: learner.network.value_network.apply(ts.normalizer_params, ts.params.value,  # noqa: E731
+                                                              {**obs, "privileged_state": c})
+    old_net = ppo.make_networks(cfg.ppo, env.observation_size, PRIVILEGED_SIZE - 3, env.action_size)
+    want = old_net.value_network.apply(old.normalizer_params, old.params.value, {**obs, "privileged_state": crit[:, :start]})
+    np.testing.assert_allclose(np.asarray(value(got, crit)), np.asarray(want), atol=1e-6)
+    for a, b in zip(_leaves(got.params.policy), _leaves(old.params.policy)):
+        np.testing.assert_array_equal(a, b)
+    # the part: the tracking filter's state (vx, vy, yaw rate), 0 at rest and after a step the filter's
+    step = jax.jit(env.step)
+    s = env.reset(jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(s.privileged[start:]), 0.0)
+    s = step(s, jnp.zeros(env.action_size))
+    np.testing.assert_allclose(np.asarray(s.privileged[start:]), np.asarray(s.tracked), atol=1e-7)
+    assert np.abs(np.asarray(s.tracked)).max() > 0
 
 
 def test_settings_are_checked():

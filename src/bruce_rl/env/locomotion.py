@@ -408,7 +408,7 @@ class LocomotionEnv:
         feet = jnp.stack([self.sensor(sensordata, f"foot_pos_{s}") for s in "rl"])
         return com[:2], self.sensor(sensordata, "com_linvel")[:2], com[2] - jnp.mean(feet[:, 2]), jnp.mean(feet[:, :2], axis=0)
 
-    def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action, push_timer, step_order):
+    def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action, push_timer, step_order, tracked):
         """The critic's observation: ground truth the policy cannot see (asymmetric actor-critic),
         its parts in the order and of the sizes of ``PRIVILEGED``."""
         parts = {
@@ -424,6 +424,9 @@ class LocomotionEnv:
             "action_delay": rnd.action_delay[None].astype(jnp.float32), "backlash_deg": rnd.backlash_deg[None],
             "timeconst_scale": rnd.timeconst_scale[None], "terrain_height": rnd.terrain_pos[2:3] * 50.0,
             "gait": jnp.stack([push_timer / max(self.cfg.gait.push_hold_s, 1e-3), step_order.astype(jnp.float32)]),
+            # the velocity the tracking terms compare with the command (low-passed where
+            # reward_shape.tracking_filter_s > 0): without it the critic cannot know that reward
+            "tracked_velocity": tracked,
         }
         built = [(name, v.shape) for name, v in parts.items()]
         if built != [(name, (n,)) for name, n in PRIVILEGED]:     # at trace time: the table is the layout
@@ -470,7 +473,8 @@ class LocomotionEnv:
         false = jnp.zeros((), bool)
         timer = jnp.zeros(())
         return EnvState(physics, history.reshape(-1),
-                        self._privileged(physics.sensordata, rnd, command, phase, contact, zeros, timer, step_order),
+                        self._privileged(physics.sensordata, rnd, command, phase, contact, zeros, timer, step_order,
+                                         jnp.zeros(3)),
                         history, frame,
                         zeros, self.q_nom, latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, timer, step_order,
@@ -554,7 +558,7 @@ class LocomotionEnv:
         step_order = jnp.where(resample, self._sample_order(k_order, new_command), state.step_order)
         new = EnvState(physics, seen.history.reshape(-1),
                        self._privileged(sd, state.randomized, command, seen.phase, feet.contact, action, push_timer,
-                                        step_order), seen.history,
+                                        step_order, tracked), seen.history,
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
                        push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
                        key, reward, end.done, end.truncated, metrics, seen.attitude_error, state.kick_scale, tracked,
@@ -722,7 +726,7 @@ PRIVILEGED = (("base_linvel", 3), ("base_angvel", 3), ("gravity", 3), ("base_hei
               ("qvel", _NU), ("torque", _NU), ("contact", 2), ("foot_z", 2), ("phase_sin", 2), ("phase_cos", 2),
               ("command", 3), ("last_action", _NU), ("base_mass_scale", 1), ("kp_offset", _NU),
               ("base_com_offset", 3), ("action_delay", 1), ("backlash_deg", 1), ("timeconst_scale", 1),
-              ("terrain_height", 1), ("gait", 2))
+              ("terrain_height", 1), ("gait", 2), ("tracked_velocity", 3))
 PRIVILEGED_SIZE = sum(n for _, n in PRIVILEGED)
 
 

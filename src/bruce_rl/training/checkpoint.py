@@ -101,9 +101,14 @@ def _read(path: Path, fmt: str) -> tuple[bytes, dict]:
     return blob, meta
 
 
+def load_meta(path: str | Path) -> dict:
+    """A checkpoint's metadata (its ``.json``), the file checked against it."""
+    return _read(Path(path), FORMAT)[1]
+
+
 def stored_shapes(path: str | Path) -> dict:
     """The parameter shapes a checkpoint holds, by their flattened names."""
-    return _read(Path(path), FORMAT)[1]["shapes"]
+    return load_meta(path)["shapes"]
 
 
 def load(path: str | Path, template) -> tuple[object, dict]:

@@ -162,15 +162,16 @@ def with_noise_std(policy_params: dict, std: float) -> dict:
     return {**policy_params, "params": {**policy_params["params"], "std_logparam": std_logparam}}
 
 
-def stored_template(learner: "Learner", ts: TrainingState, sde_noise: bool, obs_size: int) -> TrainingState:
+def stored_template(learner: "Learner", ts: TrainingState, sde_noise: bool, obs_size: int,
+                    privileged_size: int) -> TrainingState:
     """``ts`` reshaped as a checkpoint of the same networks with another noise (gSDE's or Brax's
-    Gaussian) or another policy observation size stores it: the template that checkpoint is read
-    into before ``gaussian_to_sde`` / ``widen_observation`` bring it to ``learner``'s shapes."""
+    Gaussian) or other input sizes stores it: the template that checkpoint is read into before
+    ``gaussian_to_sde`` / ``widen_inputs`` bring it to ``learner``'s shapes."""
     cfg = dataclasses.replace(learner.cfg, exploration="sde" if sde_noise else "gaussian")
-    env = learner.env
-    net = make_networks(cfg, obs_size, env.privileged_size, env.action_size)
-    params = ts.params.replace(policy=net.policy_network.init(jax.random.PRNGKey(0)))
-    norm = running_statistics.init_state(obs_spec(obs_size, env.privileged_size))
+    net = make_networks(cfg, obs_size, privileged_size, learner.env.action_size)
+    k_policy, k_value = jax.random.split(jax.random.PRNGKey(0))
+    params = ppo_losses.PPONetworkParams(policy=net.policy_network.init(k_policy), value=net.value_network.init(k_value))
+    norm = running_statistics.init_state(obs_spec(obs_size, privileged_size))
     return ts.replace(params=params, optimizer_state=make_optimizer(cfg).init(params), normalizer_params=norm)
 
 
@@ -191,36 +192,43 @@ def gaussian_to_sde(learner: "Learner", ts: TrainingState) -> TrainingState:
         policy=sde.from_gaussian(ts.params.policy, learner.cfg.policy_hidden[-1])))
 
 
-def widen_observation(learner: "Learner", ts: TrainingState, new_columns) -> TrainingState:
-    """A state whose policy read an observation without the entries at ``new_columns`` (their
-    indices in ``learner``'s observation), brought to it: zero input weights for the new entries,
-    so the policy acts exactly as before, and normaliser entries of mean 0 and std 1 with the old
-    sample count (as ``forget_observations`` gives an entry it never saw vary). The critic's input
-    is unchanged; the optimiser's moments start afresh, its learning rate is kept."""
-    n_new = learner.env.observation_size
-    added = np.zeros(n_new, bool)
-    added[np.asarray(new_columns)] = True
-    keep = np.flatnonzero(~added)
-
-    def grow(old, fill):
-        out = jnp.full((n_new,) + old.shape[1:], fill, old.dtype)
-        return out.at[keep].set(old)
-
-    policy = ts.params.policy
-    layer = policy["params"]["MLP_0"]["hidden_0"]
-    if layer["kernel"].shape[0] != len(keep):
-        raise UserError(f"the checkpoint's policy reads {layer['kernel'].shape[0]} observation entries; this "
-                        f"environment's has {n_new}, of which {int(added.sum())} are new: not the same observation "
-                        f"with entries added. Warm-start from a run with this observation, or start afresh.")
-    mlp = {**policy["params"]["MLP_0"], "hidden_0": {**layer, "kernel": grow(layer["kernel"], 0.0)}}
-    policy = {**policy, "params": {**policy["params"], "MLP_0": mlp}}
+def widen_inputs(learner: "Learner", ts: TrainingState, policy_columns=(), critic_columns=()) -> TrainingState:
+    """A state whose policy (critic) read an observation without the entries at ``policy_columns``
+    (``critic_columns``; their indices in ``learner``'s inputs), brought to them: zero input weights
+    for the new entries, so both act exactly as before, and normaliser entries of mean 0 and std 1
+    with the old sample count (as ``forget_observations`` gives an entry it never saw vary). The
+    optimiser's moments start afresh, its learning rate is kept."""
+    sizes = {POLICY_KEY: learner.env.observation_size, CRITIC_KEY: learner.env.privileged_size}
+    columns = {POLICY_KEY: policy_columns, CRITIC_KEY: critic_columns}
+    layers = {POLICY_KEY: ("policy", "MLP_0"), CRITIC_KEY: ("value", None)}
     norm = ts.normalizer_params
     count = float(np.asarray(norm.count.lo if hasattr(norm.count, "lo") else norm.count))
-    norm = norm.replace(mean={**norm.mean, POLICY_KEY: grow(norm.mean[POLICY_KEY], 0.0)},
-                        std={**norm.std, POLICY_KEY: grow(norm.std[POLICY_KEY], 1.0)},
-                        summed_variance={**norm.summed_variance,
-                                         POLICY_KEY: grow(norm.summed_variance[POLICY_KEY], count)})
-    return _fresh_optimizer(learner, ts.replace(normalizer_params=norm), ts.params.replace(policy=policy))
+    params = ts.params
+    for key, n_new in sizes.items():
+        added = np.zeros(n_new, bool)
+        added[np.asarray(columns[key], int)] = True
+        keep = np.flatnonzero(~added)
+
+        def grow(old, fill, keep=keep, n_new=n_new):
+            return jnp.full((n_new,) + old.shape[1:], fill, old.dtype).at[keep].set(old)
+
+        net, mlp = layers[key]
+        tree = getattr(params, net)
+        inner = tree["params"][mlp] if mlp else tree["params"]
+        kernel = inner["hidden_0"]["kernel"]
+        if kernel.shape[0] == n_new:
+            continue
+        if kernel.shape[0] != len(keep):
+            raise UserError(f"the checkpoint's {net} reads {kernel.shape[0]} input entries; this environment gives it "
+                            f"{n_new}, of which {int(added.sum())} are new: not the same inputs with entries added. "
+                            "Warm-start from a run with these inputs, or start afresh.")
+        inner = {**inner, "hidden_0": {**inner["hidden_0"], "kernel": grow(kernel, 0.0)}}
+        tree = {**tree, "params": {**tree["params"], mlp: inner} if mlp else inner}
+        params = params.replace(**{net: tree})
+        norm = norm.replace(mean={**norm.mean, key: grow(norm.mean[key], 0.0)},
+                            std={**norm.std, key: grow(norm.std[key], 1.0)},
+                            summed_variance={**norm.summed_variance, key: grow(norm.summed_variance[key], count)})
+    return _fresh_optimizer(learner, ts.replace(normalizer_params=norm), params)
 
 
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:

@@ -286,26 +286,35 @@ _LEARNERS: dict = {}
 
 
 def _warm_state(path: Path, ts, learner):
-    """A checkpoint read into this stage's state; a Gaussian policy's into a gSDE learner's
-    (``ppo.gaussian_to_sde``), and a policy's whose observation lacked this environment's command x
-    clock products with zero weights for them (``ppo.widen_observation``)."""
+    """A checkpoint read into this stage's state (``ts``'s shapes), converted where it was saved
+    by another version of the same networks: a Gaussian policy into a gSDE learner's
+    (``ppo.gaussian_to_sde``); a policy without this environment's command x clock products, or a
+    critic without its ``tracked_velocity`` (checkpoints before 2026-12-18), with zero weights for
+    the new entries (``ppo.widen_inputs``)."""
+    from bruce_rl.env.locomotion import PRIVILEGED
     from bruce_rl.training import ppo, sde
 
+    env = learner.env
     shapes = checkpoint.stored_shapes(path)
     stored_sde = any(sde.PARAM in k for k in shapes)
-    stored_obs = shapes.get("normalizer_params/mean/state", [learner.env.observation_size])[0]
+    stored_obs = shapes.get("normalizer_params/mean/state", [env.observation_size])[0]
+    stored_priv = shapes.get("normalizer_params/mean/privileged_state", [env.privileged_size])[0]
     want_sde = learner.cfg.exploration == "sde"
-    if stored_sde == want_sde and stored_obs == learner.env.observation_size:
+    if stored_sde == want_sde and (stored_obs, stored_priv) == (env.observation_size, env.privileged_size):
         return checkpoint.load(path, ts)[0]
     if stored_sde and not want_sde:
         raise UserError(f"checkpoint {path} has a gSDE policy: continue it with ppo.exploration=sde")
-    state, _ = checkpoint.load(path, ppo.stored_template(learner, ts, stored_sde, stored_obs))
-    if stored_obs != learner.env.observation_size:
-        layout = learner.env.layout
-        if not layout.clock_command:
+    state, _ = checkpoint.load(path, ppo.stored_template(learner, ts, stored_sde, stored_obs, stored_priv))
+    policy_cols = critic_cols = ()
+    if stored_obs != env.observation_size:
+        if not env.layout.clock_command:
             raise UserError(f"checkpoint {path} reads {stored_obs} observation entries, this environment "
-                            f"{learner.env.observation_size}: use the observation settings it was trained with")
-        state = ppo.widen_observation(learner, state, layout.columns("clock_command", learner.env.cfg.history))
+                            f"{env.observation_size}: use the observation settings it was trained with")
+        policy_cols = env.layout.columns("clock_command", env.cfg.history)
+    if stored_priv != env.privileged_size:
+        start = sum(n for name, n in PRIVILEGED[:[name for name, _ in PRIVILEGED].index("tracked_velocity")])
+        critic_cols = np.arange(start, start + 3)
+    state = ppo.widen_inputs(learner, state, policy_cols, critic_cols)
     return ppo.gaussian_to_sde(learner, state) if want_sde and not stored_sde else state
 
 
@@ -316,7 +325,8 @@ def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, go
     warm start is None: the stage's record keeps what it started from."""
     own = checkpoint.latest(run_dir / stage / "checkpoints")
     if own is not None:
-        ts, meta = checkpoint.load(own, ts)
+        meta = checkpoint.load_meta(own)
+        ts = _warm_state(own, ts, learner)
         say(f"[{stage}] resuming from {own.name} ({int(ts.env_steps):,} steps)")
         return ts, None, float(meta.get("wall_s", 0.0))
     if previous is not None:
