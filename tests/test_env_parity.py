@@ -67,8 +67,10 @@ def _settled_height_plain_mujoco(bm, surface, seconds: float) -> float:
 def test_surfaces_reach_the_contact_on_both_engines(envs):
     """Environment 0 stands on the training floor, environment 1 on foam: the foam lets the feet
     sink (its contact is softer and wider), on MuJoCo C and on MJX alike, by what a plain MuJoCo
-    loop with the surface set on the model gives."""
-    seconds = 1.0
+    loop with the surface set on the model gives. Half a second: the foam's 4.7 mm are reached
+    within 0.3 s (plain MuJoCo: 4.6 / 4.7 / 4.6 mm at 0.3 / 0.5 / 1 s), and MJX's steps on the
+    CPU are this test's cost."""
+    seconds = 0.5
     heights = {}
     for name, env in envs.items():
         _, step = env.batched
