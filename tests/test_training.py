@@ -327,7 +327,7 @@ def test_a_gaussian_checkpoint_warm_starts_a_gsde_run_with_its_mean_and_std(tmp_
     path = checkpoint.save(tmp_path / "g", ts, {"stage": "stand"})
     sde_cfg = tiny("ppo.exploration=sde")
     learner = Learner(env, sde_cfg.ppo)
-    got = _warm_state(path, learner.init(1), learner)
+    got, _ = _warm_state(path, learner.init(1), learner)
     obs = {"state": jax.random.normal(jax.random.PRNGKey(2), (5, env.observation_size))}
     mean0, _ = gauss.network.policy_network.apply(ts.normalizer_params, ts.params.policy, obs)
     mean1, std1 = learner.network.policy_network.apply(got.normalizer_params, got.params.policy, obs)
@@ -336,7 +336,7 @@ def test_a_gaussian_checkpoint_warm_starts_a_gsde_run_with_its_mean_and_std(tmp_
     for a, b in zip(_leaves(got.params.value), _leaves(ts.params.value)):
         np.testing.assert_array_equal(a, b)
     assert float(got.optimizer_state[1].hyperparams["learning_rate"]) == pytest.approx(7e-5)
-    again = _warm_state(checkpoint.save(tmp_path / "s", got, {"stage": "stand"}), learner.init(3), learner)
+    again, _ = _warm_state(checkpoint.save(tmp_path / "s", got, {"stage": "stand"}), learner.init(3), learner)
     for a, b in zip(_leaves(again.params.policy), _leaves(got.params.policy)):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(UserError, match="ppo.distribution=normal"):
@@ -366,7 +366,7 @@ def test_a_policy_without_the_command_clock_products_warm_starts_one_with_them_a
         cfg = tiny("env.clock_command=2", *extra)
         env = stage_env(cfg, "stand")
         learner = Learner(env, cfg.ppo)
-        got = _warm_state(path, learner.init(1), learner)
+        got, _ = _warm_state(path, learner.init(1), learner)
         new_cols = env.layout.columns("clock_command", env.cfg.history)
         assert env.observation_size == old_env.observation_size + len(new_cols) == old_env.observation_size + env.cfg.history * 12
         keep = np.setdiff1d(np.arange(env.observation_size), new_cols)
@@ -398,7 +398,7 @@ def test_a_critic_without_the_tracked_velocity_resumes_with_it_valuing_as_before
     old = ppo.stored_template(learner, learner.init(0), False, env.observation_size, PRIVILEGED_SIZE - 3)
     old = old.replace(params=old.params.replace(value=jax.tree_util.tree_map(lambda x: x + 0.01, old.params.value)))
     path = checkpoint.save(tmp_path, old, {"stage": "stand"})
-    got = _warm_state(path, learner.init(1), learner)
+    got, _ = _warm_state(path, learner.init(1), learner)
     start = sum(n for name, n in PRIVILEGED[:-1])
     assert PRIVILEGED[-1] == ("tracked_velocity", 3) and start == PRIVILEGED_SIZE - 3
     crit = jax.random.normal(jax.random.PRNGKey(4), (5, PRIVILEGED_SIZE))

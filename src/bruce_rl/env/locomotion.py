@@ -730,6 +730,13 @@ PRIVILEGED = (("base_linvel", 3), ("base_angvel", 3), ("gravity", 3), ("base_hei
 PRIVILEGED_SIZE = sum(n for _, n in PRIVILEGED)
 
 
+def privileged_columns(name: str) -> np.ndarray:
+    """The indices of part ``name`` in the critic's observation."""
+    names = [n for n, _ in PRIVILEGED]
+    start = sum(n for _, n in PRIVILEGED[:names.index(name)])
+    return np.arange(start, start + PRIVILEGED[names.index(name)][1])
+
+
 _ROBOTS: dict[str, BruceModel] = {}
 
 

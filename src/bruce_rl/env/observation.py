@@ -53,14 +53,17 @@ class Layout:
         return ((name, len(axes)), ("projected_gravity", 3), ("command", 3), *clock, *products,
                 ("q_minus_q_nom", 16), ("last_action", 16))
 
+    def offset(self, name: str) -> int:
+        """Where entry ``name`` starts in a frame."""
+        names = [n for n, _ in self.entries]
+        if name not in names:
+            raise KeyError(f"observation layout has no entry {name!r}")
+        return sum(n for _, n in self.entries[:names.index(name)])
+
     def columns(self, name: str, history: int) -> np.ndarray:
         """The indices of entry ``name`` in an observation of ``history`` frames."""
-        start = 0
-        for n_, k in self.entries:
-            if n_ == name:
-                return np.concatenate([np.arange(start, start + k) + h * self.size for h in range(history)])
-            start += k
-        raise KeyError(f"observation layout has no entry {name!r}")
+        start, k = self.offset(name), dict(self.entries)[name]
+        return np.concatenate([np.arange(start, start + k) + h * self.size for h in range(history)])
 
     @property
     def size(self) -> int:

@@ -73,12 +73,8 @@ class Mirror:
             start += n
         self._index = np.concatenate(index)
         self._sign = np.concatenate(sign).astype(np.float32)
-        names = [name for name, _ in layout.entries]
-        self._clock = None
-        if "gait_clock" in names:
-            k = names.index("gait_clock")
-            self._clock = sum(n for _, n in layout.entries[:k])
-        self._command = sum(n for _, n in layout.entries[:names.index("command")])
+        self._clock = layout.offset("gait_clock") if layout.clock else None
+        self._command = layout.offset("command")
 
     def observation(self, obs, xp=np):
         """The mirrored observation ``[..., history * size]`` (the layout's frames, newest first)."""

@@ -80,7 +80,7 @@ def latest(directory: str | Path) -> Path | None:
     return Path(directory) / f"{pointer.read_text().strip()}.msgpack"
 
 
-def _read(path: Path, fmt: str) -> tuple[bytes, dict]:
+def _read_meta(path: Path, fmt: str) -> dict:
     path = Path(path)
     meta_path = path.with_suffix(".json")
     if not path.is_file() or not meta_path.is_file():
@@ -94,6 +94,13 @@ def _read(path: Path, fmt: str) -> tuple[bytes, dict]:
     if meta.get("format") != fmt:
         raise UserError(f"{meta_path} has format {meta.get('format')!r}, expected {fmt!r}: not a file this version "
                         f"of bruce-rl wrote")
+    return meta
+
+
+def _read(path: Path, fmt: str) -> tuple[bytes, dict]:
+    path = Path(path)
+    meta = _read_meta(path, fmt)
+    meta_path = path.with_suffix(".json")
     blob = path.read_bytes()
     if hashlib.sha256(blob).hexdigest() != meta.get("sha256"):
         raise UserError(f"checkpoint {path} is corrupt (its SHA-256 does not match {meta_path.name}): it was "
@@ -101,14 +108,10 @@ def _read(path: Path, fmt: str) -> tuple[bytes, dict]:
     return blob, meta
 
 
-def load_meta(path: str | Path) -> dict:
-    """A checkpoint's metadata (its ``.json``), the file checked against it."""
-    return _read(Path(path), FORMAT)[1]
-
-
 def stored_shapes(path: str | Path) -> dict:
-    """The parameter shapes a checkpoint holds, by their flattened names."""
-    return load_meta(path)["shapes"]
+    """The parameter shapes a checkpoint holds, by their flattened names (from its ``.json``
+    alone; ``load`` checks the file)."""
+    return _read_meta(Path(path), FORMAT)["shapes"]
 
 
 def load(path: str | Path, template) -> tuple[object, dict]:

@@ -139,7 +139,7 @@ def forget_observations(norm: running_statistics.RunningStatisticsState, keep: i
     """
     from brax.training.types import UInt64
 
-    count = int(np.asarray(norm.count.to_numpy() if isinstance(norm.count, UInt64) else norm.count))
+    count = _sample_count(norm)
     if keep > 0 and count > keep:
         scale = keep / count
         norm = norm.replace(count=UInt64(hi=0, lo=keep),
@@ -150,6 +150,13 @@ def forget_observations(norm: running_statistics.RunningStatisticsState, keep: i
         summed_variance=jax.tree_util.tree_map(lambda c, v: jnp.where(c, float(count), v), constant,
                                                norm.summed_variance),
         std=jax.tree_util.tree_map(lambda c, std: jnp.where(c, 1.0, std), constant, norm.std))
+
+
+def _sample_count(norm: running_statistics.RunningStatisticsState) -> int:
+    """The samples the normaliser has seen (Brax keeps the count as a ``UInt64``)."""
+    from brax.training.types import UInt64
+
+    return int(np.asarray(norm.count.to_numpy() if isinstance(norm.count, UInt64) else norm.count))
 
 
 def with_noise_std(policy_params: dict, std: float) -> dict:
@@ -202,7 +209,7 @@ def widen_inputs(learner: "Learner", ts: TrainingState, policy_columns=(), criti
     columns = {POLICY_KEY: policy_columns, CRITIC_KEY: critic_columns}
     layers = {POLICY_KEY: ("policy", "MLP_0"), CRITIC_KEY: ("value", None)}
     norm = ts.normalizer_params
-    count = float(np.asarray(norm.count.lo if hasattr(norm.count, "lo") else norm.count))
+    count = float(_sample_count(norm))
     params = ts.params
     for key, n_new in sizes.items():
         added = np.zeros(n_new, bool)

@@ -286,12 +286,12 @@ _LEARNERS: dict = {}
 
 
 def _warm_state(path: Path, ts, learner):
-    """A checkpoint read into this stage's state (``ts``'s shapes), converted where it was saved
+    """``(state, meta)`` of a checkpoint read into this stage's state (``ts``'s shapes), converted where it was saved
     by another version of the same networks: a Gaussian policy into a gSDE learner's
     (``ppo.gaussian_to_sde``); a policy without this environment's command x clock products, or a
     critic without its ``tracked_velocity`` (checkpoints before 2026-12-18), with zero weights for
     the new entries (``ppo.widen_inputs``)."""
-    from bruce_rl.env.locomotion import PRIVILEGED
+    from bruce_rl.env.locomotion import privileged_columns
     from bruce_rl.training import ppo, sde
 
     env = learner.env
@@ -301,10 +301,10 @@ def _warm_state(path: Path, ts, learner):
     stored_priv = shapes.get("normalizer_params/mean/privileged_state", [env.privileged_size])[0]
     want_sde = learner.cfg.exploration == "sde"
     if stored_sde == want_sde and (stored_obs, stored_priv) == (env.observation_size, env.privileged_size):
-        return checkpoint.load(path, ts)[0]
+        return checkpoint.load(path, ts)
     if stored_sde and not want_sde:
         raise UserError(f"checkpoint {path} has a gSDE policy: continue it with ppo.exploration=sde")
-    state, _ = checkpoint.load(path, ppo.stored_template(learner, ts, stored_sde, stored_obs, stored_priv))
+    state, meta = checkpoint.load(path, ppo.stored_template(learner, ts, stored_sde, stored_obs, stored_priv))
     policy_cols = critic_cols = ()
     if stored_obs != env.observation_size:
         if not env.layout.clock_command:
@@ -312,10 +312,9 @@ def _warm_state(path: Path, ts, learner):
                             f"{env.observation_size}: use the observation settings it was trained with")
         policy_cols = env.layout.columns("clock_command", env.cfg.history)
     if stored_priv != env.privileged_size:
-        start = sum(n for name, n in PRIVILEGED[:[name for name, _ in PRIVILEGED].index("tracked_velocity")])
-        critic_cols = np.arange(start, start + 3)
+        critic_cols = privileged_columns("tracked_velocity")
     state = ppo.widen_inputs(learner, state, policy_cols, critic_cols)
-    return ppo.gaussian_to_sde(learner, state) if want_sde and not stored_sde else state
+    return (ppo.gaussian_to_sde(learner, state) if want_sde and not stored_sde else state), meta
 
 
 def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, goal, say, learner):
@@ -325,20 +324,19 @@ def _starting_state(cfg, run_dir: Path, stage: str, previous: str | None, ts, go
     warm start is None: the stage's record keeps what it started from."""
     own = checkpoint.latest(run_dir / stage / "checkpoints")
     if own is not None:
-        meta = checkpoint.load_meta(own)
-        ts = _warm_state(own, ts, learner)
+        ts, meta = _warm_state(own, ts, learner)
         say(f"[{stage}] resuming from {own.name} ({int(ts.env_steps):,} steps)")
         return ts, None, float(meta.get("wall_s", 0.0))
     if previous is not None:
         prev = checkpoint.latest(run_dir / previous / "checkpoints")
         if prev is None:
             raise UserError(f"stage {previous} has no checkpoint to warm-start {stage} from: run it first")
-        ts = _warm_state(prev, ts, learner)
+        ts, _ = _warm_state(prev, ts, learner)
         ts = _warm_started(ts, cfg.ppo, goal)
         say(f"[{stage}] warm start from {previous} ({prev.name}): parameters, value, normaliser, optimiser state")
     elif cfg.init_from:
         src = init_source(cfg.init_from)
-        ts = _warm_state(src, ts, learner)
+        ts, _ = _warm_state(src, ts, learner)
         ts = _warm_started(ts, cfg.ppo, goal)
         previous = str(src)
         say(f"[{stage}] warm start from {src}: parameters, value, normaliser, optimiser state")
