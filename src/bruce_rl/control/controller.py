@@ -3,7 +3,8 @@
     ctrl = Controller().reset(model, data)          # once
     ctrl = controller.control(model, data, (vx, vy, yaw_rate))   # every physics step (500 Hz)
 
-Each call: ``mj_forward`` (kinematics, M, bias, constraint Jacobians of ``data``'s state),
+Each call: MuJoCo's position and velocity stages (kinematics, M, bias, constraint Jacobians of
+``data``'s state; the whole ``mj_forward`` where the touch sensors are read, which need the contact forces),
 reduced dynamics in output coordinates (:mod:`robot`), the footstep QP (:mod:`planner`) in
 single support, the swing reference (:mod:`swing`), the whole-body QP (:mod:`wbc`), and the motor
 torques ``u = J_m^T tau_out`` through the mechanisms (MuJoCo's moment arms by default, checked at
@@ -25,16 +26,17 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import time
 
 import mujoco
 import numpy as np
 
 from bruce_rl.control.planner import FootstepPlanner, PlannerConfig, nominal_step, rot2
-from bruce_rl.control.robot_state import SIDES, RobotIndex, motor_jacobian_mujoco, reduced_state
+from bruce_rl.control.robot_state import SIDES, RobotIndex, Workspace, motor_jacobian_mujoco, reduced_state
 from bruce_rl.control.swing import SwingConfig, quintic_step, swing_reference
 from bruce_rl.control.torque_map import torque_matrix
-from bruce_rl.control.wbc import POINTS, Tasks, WbcConfig, WholeBodyQP
+from bruce_rl.control.wbc import Tasks, WbcConfig, WholeBodyQP
 from bruce_rl.model.builder import LegKinematics
 from bruce_rl.model.params import OG_BRUCE
 
@@ -108,7 +110,7 @@ def _yaw(R: np.ndarray) -> float:
 
 
 def _rotz(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
+    c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
@@ -124,8 +126,10 @@ class Controller:
     # ------------------------------------------------------------------ setup
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> "Controller":
         self.idx = idx = RobotIndex.from_model(model)
+        self.ws = Workspace(model, idx)
+        self._cmd_max = np.asarray(self.cfg.max_command, float)
         mujoco.mj_forward(model, data)
-        rs = reduced_state(model, data, idx)
+        rs = reduced_state(model, data, idx, ws=self.ws)
         T = torque_matrix(self.kin, data.qpos, idx.qposadr)
         D = motor_jacobian_mujoco(model, data, idx, rs.G)
         err = np.abs(T @ D.T - np.eye(len(T))).max()
@@ -138,6 +142,7 @@ class Controller:
             self.kp = model.actuator_gainprm[idx.actuators, 0].copy()
             self.kv = -model.actuator_biasprm[idx.actuators, 2].copy()
         self.u_max = model.actuator_forcerange[idx.actuators, 1].copy()
+        self._omega = self.cfg.planner.omega
         self.planner = FootstepPlanner(self.cfg.planner)
         self.wbc = WholeBodyQP(idx.n_red, idx.act_red, self.u_max, self.cfg.wbc)
         self.dt = model.opt.timestep
@@ -179,9 +184,13 @@ class Controller:
         (N, in place of the touch sensors: the estimator's contact estimate)."""
         t0 = time.perf_counter()
         cfg, idx = self.cfg, self.idx
-        cmd = np.clip(np.asarray(command, float), -np.asarray(cfg.max_command), np.asarray(cfg.max_command))
-        mujoco.mj_forward(model, data)
-        rs = reduced_state(model, data, idx, self.G_prev)
+        cmd = np.minimum(np.maximum(np.asarray(command, float), -self._cmd_max), self._cmd_max)
+        if touch is None:     # the touch sensors need the contact forces: the whole forward pass
+            mujoco.mj_forward(model, data)
+        else:                 # everything else comes from the position and velocity stages
+            mujoco.mj_fwdPosition(model, data)
+            mujoco.mj_fwdVelocity(model, data)
+        rs = reduced_state(model, data, idx, self.G_prev, self.ws)
         t_model = time.perf_counter()
         self.planner.last_compute_s = 0.0
         if touch is not None:
@@ -200,12 +209,12 @@ class Controller:
         tasks = self._tasks(model, data, rs, com_acc, ground_z, stance, swing_acc, cop)
         t_tasks = time.perf_counter()
         if cfg.torque_map == "mujoco":
-            T = np.linalg.inv(motor_jacobian_mujoco(model, data, idx, rs.G)).T
+            T = np.linalg.inv(motor_jacobian_mujoco(model, data, idx, rs.G, self.ws.moment)).T
         else:
             T = torque_matrix(self.kin, data.qpos, idx.qposadr)
         t_map = time.perf_counter()
         sol = self.wbc.solve(rs, tasks, T)
-        ctrl = self._ctrl(data, np.clip(sol.u, -self.u_max, self.u_max))
+        ctrl = self._ctrl(data, np.minimum(np.maximum(sol.u, -self.u_max), self.u_max))
         self.last = dict(solution=sol, tasks=tasks, T=T, rs=rs)
         self.t += self.dt
         self._ticks += 1
@@ -246,7 +255,7 @@ class Controller:
         """One tick of a step: replan the footholds, track the swing foot (``swing_acc``, ``stance``
         updated), land it. Returns the CoM (x, y) acceleration, the CoP and the stance foot's height."""
         cfg = self.cfg
-        w = cfg.planner.omega
+        w = self._omega
         sw = "l" if self.stance == "r" else "r"
         u0 = rs.foot_pos[self.stance][:2]
         xi = rs.com[:2] + rs.com_vel[:2] / w
@@ -266,11 +275,11 @@ class Controller:
                                   self.plan.duration)
         self.swing_ref = quintic_step(*self.swing_ref, self.swing_target, self.plan.duration - self.step_t,
                                       self.dt)
-        p[:2], v[:2], a[:2] = (x.copy() for x in self.swing_ref)
-        lin = a + cfg.kp_swing * (p - rs.foot_pos[sw]) + cfg.kd_swing * (v - rs.J_foot[sw][:3] @ rs.qd)
+        p[:2], v[:2], a[:2] = self.swing_ref
+        lin = a + cfg.kp_swing * (p - rs.foot_pos[sw]) + cfg.kd_swing * (v - rs.foot_vel[sw][:3])
         R_des = _rotz(self.swing_yaw)
-        ang = cfg.kp_swing_rot * _rotvec(R_des @ rs.foot_R[sw].T) - cfg.kd_swing_rot * (rs.J_foot[sw][3:] @ rs.qd)
-        swing_acc[sw] = np.r_[lin, ang]
+        ang = cfg.kp_swing_rot * _rotvec(R_des @ rs.foot_R[sw].T) - cfg.kd_swing_rot * rs.foot_vel[sw][3:]
+        swing_acc[sw] = np.concatenate((lin, ang))
         stance[sw] = False
         com_acc = w**2 * (rs.com[:2] - u0)       # LIPM: the CMP sits on the stance foot
         touched = rs.touch[sw] > cfg.touchdown_force_n and frac > cfg.touchdown_min_fraction
@@ -289,7 +298,7 @@ class Controller:
         com_acc[2] = cfg.kp_height * (ground_z + cfg.planner.com_height_m - rs.com[2]) - cfg.kd_height * rs.com_vel[2]
         base_yaw = self.stance_yaw if self.phase != "walk" else 0.5 * (self.stance_yaw + getattr(self, "swing_yaw", self.stance_yaw))
         base_acc = cfg.kp_base * _rotvec(_rotz(base_yaw) @ rs.R_base.T) - cfg.kd_base * rs.w_base
-        stance_acc = {s: {p: -cfg.kd_stance * (rs.J_point[s][p] @ rs.qd) for p in POINTS} for s in SIDES}
+        stance_acc = -cfg.kd_stance * rs.contact_vel    # toe, heel of each foot (the force order)
         q_act = data.qpos[self._act_qpos]
         posture = cfg.kp_posture * (self.q_nom - q_act) - cfg.kd_posture * rs.qd[idx.act_red]
         return Tasks(com_acc=com_acc, base_ang_acc=base_acc, stance=stance, stance_acc=stance_acc,

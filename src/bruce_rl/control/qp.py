@@ -19,6 +19,7 @@ wbc.py), which also sets OSQP up afresh.
 from __future__ import annotations
 
 import ctypes
+import math
 
 import numpy as np
 
@@ -29,6 +30,7 @@ OSQP_SOLVED = ("solved", "solved inaccurate")
 DAQP_STATUS = {1: "solved", 2: "solved (soft constraints)", -1: "primal infeasible", -2: "cycling",
                -3: "unbounded", -4: "iteration limit", -5: "nonconvex", -6: "overdetermined initial active set"}
 _DAQP_EQUALITY = 5     # sense bits: active (1) + immutable (4)
+_C_INT = np.dtype(ctypes.c_int)   # resolved once: a ctypes type as a dtype is slow to convert each call
 
 
 class QP:
@@ -46,13 +48,14 @@ class QP:
     def solve(self, P: np.ndarray, q: np.ndarray, A: np.ndarray, lo: np.ndarray,
               hi: np.ndarray) -> tuple[np.ndarray | None, str]:
         """``(x, status)``, or ``(None, why)``."""
-        if not (np.all(np.isfinite(P)) and np.all(np.isfinite(A)) and np.all(np.isfinite(q))
-                and not np.any(np.isnan(lo)) and not np.any(np.isnan(hi))):
+        if not _finite(P, A, q):
             return None, "non-finite data"
-        if np.any(lo > hi):
+        if not (lo <= hi).all():       # false for a NaN bound too
+            if np.isnan(lo).any() or np.isnan(hi).any():
+                return None, "non-finite data"
             return None, "invalid bounds (lower > upper)"
         x, status = self._daqp(P, q, A, lo, hi) if self.solver == "daqp" else self._osqp_solve(P, q, A, lo, hi)
-        if x is not None and not np.all(np.isfinite(x)):
+        if x is not None and not np.isfinite(x).all():
             x, status = None, f"non-finite solution ({status})"
         if x is None:
             self._osqp = None          # no warm start from a failed solve's iterate
@@ -61,8 +64,7 @@ class QP:
     def _daqp(self, P, q, A, lo, hi):
         import daqp
 
-        sense = np.zeros(len(lo), dtype=ctypes.c_int)
-        sense[lo == hi] = _DAQP_EQUALITY
+        sense = (lo == hi).astype(_C_INT) * _DAQP_EQUALITY
         x, _, flag, _ = daqp.solve(P, q, A, hi, lo, sense, primal_tol=self.eps, iter_limit=self.max_iter)
         status = DAQP_STATUS.get(int(flag), f"exit flag {flag}")
         return (np.asarray(x) if flag > 0 else None), status
@@ -86,3 +88,14 @@ class QP:
             return None, status
         capped = status == "maximum iterations reached" and res.info.prim_res <= self.feasibility_tol
         return (res.x if status in OSQP_SOLVED or capped else None), status
+
+
+def _finite(*arrays: np.ndarray) -> bool:
+    """Every entry finite. ``x . x`` is finite exactly when every entry is, unless it overflows
+    (entries beyond 1e154): then the entries are tested one by one. One BLAS call per array
+    instead of an isfinite pass and a reduction (the check runs on both QPs every tick)."""
+    for x in arrays:
+        v = x.reshape(-1)
+        if not math.isfinite(v.dot(v)) and not np.isfinite(v).all():
+            return False
+    return True

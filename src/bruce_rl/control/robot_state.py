@@ -105,27 +105,70 @@ class RobotIndex:
             touch_sensor={s: int(model.sensor_adr[_id(model, O.mjOBJ_SENSOR, f"foot_touch_{s}")]) for s in SIDES})
 
 
-def constraint_basis(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex) -> np.ndarray:
-    """``G = dq_full/dq_red`` (nv x n_red) from the equality rows of ``data.efc_J`` (after mj_forward).
+#: Rows of the stacked task Jacobian (``reduced_state``): CoM, base rotation, the contact points
+#: (toe, heel of each foot, in the order of the WBC's force vector), then per foot the sole site's
+#: translation and the foot's rotation. One stack makes ``J G`` and ``J G qd`` one product each.
+ROW_COM, ROW_BASE_ROT, ROW_CONTACT = slice(0, 3), slice(3, 6), slice(6, 18)
+N_TASK_ROWS = 30
+
+
+def _foot_rows(k: int) -> slice:
+    """Rows of foot ``k`` (SIDES order) in the task stack: sole translation (3), then foot rotation (3)."""
+    return slice(18 + 6 * k, 24 + 6 * k)
+
+
+class Workspace:
+    """Scratch buffers of :func:`reduced_state`, made once per model: the hot path then allocates
+    only the arrays it returns (the controller keeps those across ticks, so they are never reused)."""
+
+    def __init__(self, model: mujoco.MjModel, idx: "RobotIndex"):
+        nv, nr = model.nv, idx.n_red
+        self.M_full = np.zeros((nv, nv))
+        self.J = np.zeros((N_TASK_ROWS, nv))
+        # G's fixed part: the identity on the reduced coordinates
+        self.G0 = np.zeros((nv, nr))
+        self.G0[idx.red_dofs, np.arange(nr)] = 1.0
+        self.moment = np.zeros((model.nu, nv))
+        # the sites whose positions the controller reads: the contact points, then the soles
+        self.sites = np.array([idx.toe_site[s] if p == "toe" else idx.heel_site[s] for s in SIDES
+                               for p in ("toe", "heel")] + [idx.foot_site[s] for s in SIDES])
+        self.feet = np.array([idx.foot_body[s] for s in SIDES])
+        self.touch = np.array([idx.touch_sensor[s] for s in SIDES])
+        # views of the stack, one per mj_jac* call
+        J = self.J
+        self.jac_calls = [(mujoco.mj_jacSite, J[6 + 3 * k:9 + 3 * k], None, int(site))
+                          for k, site in enumerate(self.sites[:4])]
+        for k, s in enumerate(SIDES):
+            r = _foot_rows(k).start
+            self.jac_calls += [(mujoco.mj_jacSite, J[r:r + 3], None, idx.foot_site[s]),
+                               (mujoco.mj_jacBody, None, J[r + 3:r + 6], idx.foot_body[s])]
+
+
+def constraint_basis(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex,
+                     G0: np.ndarray | None = None) -> np.ndarray:
+    """``G = dq_full/dq_red`` (nv x n_red) from the equality rows of ``data.efc_J`` (after
+    mj_fwdPosition); ``G0``: its fixed identity part (``Workspace.G0``), else made here.
 
     Dependent velocities solve ``J_eq[:, dep] qd_dep = -J_eq[:, red] qd_red``. A planar point
     constraint contributes a zero out-of-plane row, so the system is solved in the least-squares
     sense; it is consistent (rank = number of dependent dofs), which the check below enforces.
     """
-    rows = np.flatnonzero(data.efc_type[:data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-    G = np.zeros((idx.nv, idx.n_red))
-    G[idx.red_dofs, np.arange(idx.n_red)] = 1.0
+    if G0 is None:
+        G0 = np.zeros((idx.nv, idx.n_red))
+        G0[idx.red_dofs, np.arange(idx.n_red)] = 1.0
+    G = G0.copy()
     if len(idx.dep_dofs) == 0:
         return G
-    if len(rows) == 0:
+    if data.ne == 0:
         raise RuntimeError("no equality constraint rows in data.efc_J: call mujoco.mj_forward first, and "
                            "do not disable equality constraints (opt.disableflags)")
-    J = efc_dense(model, data)[rows]
+    J = equality_jacobian(model, data)
     Jd, Jr = J[:, idx.dep_dofs], J[:, idx.red_dofs]
     # least squares by the normal equations (a 12 x 12 solve: a third of lstsq's SVD at 500 Hz);
     # a chain that fixes fewer dofs than it should makes them singular (or the ratios unbounded)
+    JdT = Jd.T
     try:
-        sol = np.linalg.solve(Jd.T @ Jd, -Jd.T @ Jr)
+        sol = np.linalg.solve(JdT @ Jd, -JdT @ Jr)
     except np.linalg.LinAlgError:
         sol = None
     if sol is None or not np.abs(sol).max() < 1e6:
@@ -134,6 +177,13 @@ def constraint_basis(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex
                            f"the chain is singular here or a mechanism is open; use the all-closed model")
     G[idx.dep_dofs] = sol
     return G
+
+
+def equality_jacobian(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """The equality constraints' rows of ``data.efc_J`` (``data.ne`` x nv): MuJoCo puts them first."""
+    if mujoco.mj_isSparse(model):
+        return efc_dense(model, data)[:data.ne]
+    return data.efc_J[:data.ne * model.nv].reshape(data.ne, model.nv)
 
 
 def efc_dense(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
@@ -145,15 +195,18 @@ def efc_dense(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return data.efc_J[:data.nefc * model.nv].reshape(data.nefc, model.nv)
 
 
-def motor_jacobian_mujoco(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex, G: np.ndarray) -> np.ndarray:
-    """``D = dq_motor/dq_out`` (16 x 16, actuators x actuated outputs) from the actuator moment arms.
+def motor_jacobian_mujoco(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex, G: np.ndarray,
+                          moment: np.ndarray | None = None) -> np.ndarray:
+    """``D = dq_motor/dq_out`` (16 x 16, actuators x actuated outputs) from the actuator moment arms;
+    ``moment``: an (nu x nv) buffer for them (``Workspace.moment``), else made here.
 
     The generalized force of the actuators on the reduced coordinates is ``G^T moment^T u``; its
     actuated part is ``D^T u``, hence ``u = D^{-T} tau_out = J_m^T tau_out`` with ``J_m = D^{-1}``.
     """
-    moment = np.zeros((model.nu, model.nv))
+    if moment is None:
+        moment = np.zeros((model.nu, model.nv))
     mujoco.mju_sparse2dense(moment, data.actuator_moment, data.moment_rownnz, data.moment_rowadr, data.moment_colind)
-    return (moment[idx.actuators] @ G)[:, idx.act_red]
+    return moment[idx.actuators] @ G[:, idx.act_red]
 
 
 @dataclasses.dataclass
@@ -176,41 +229,50 @@ class ReducedState:
     J_point: dict          # side -> {"toe": 3 x n_red, "heel": 3 x n_red}
     point_pos: dict
     touch: dict            # side -> touch sensor value (N)
+    J_tasks: np.ndarray    # (N_TASK_ROWS x n_red) all of the above stacked, rows ROW_* / _foot_rows
+    J_contact: np.ndarray  # (12 x n_red) the J_point rows stacked in the WBC's force order (wbc.force_slice)
+    contact_pos: np.ndarray  # (4 x 3) the contact points' positions, same order
+    contact_vel: np.ndarray  # (12,) J_contact qd
+    foot_vel: dict         # side -> (6,) J_foot qd
 
 
 def reduced_state(model: mujoco.MjModel, data: mujoco.MjData, idx: RobotIndex,
-                  G_prev: np.ndarray | None = None) -> ReducedState:
-    """Reduced dynamics and task Jacobians at ``data`` (which must have been through mj_forward)."""
-    nv = model.nv
-    G = constraint_basis(model, data, idx)
-    qd = data.qvel[idx.red_dofs].copy()
-    M_full = np.zeros((nv, nv))
+                  G_prev: np.ndarray | None = None, ws: Workspace | None = None) -> ReducedState:
+    """Reduced dynamics and task Jacobians at ``data``: it needs MuJoCo's position and velocity
+    stages (``mj_fwdPosition`` + ``mj_fwdVelocity``, or ``mj_forward``), and the acceleration stage
+    for the touch sensors. ``ws``: the model's buffers (``Workspace``), else made here."""
+    if ws is None:
+        ws = Workspace(model, idx)
+    G = constraint_basis(model, data, idx, ws.G0)
+    qd = data.qvel[idx.red_dofs]
+    M_full = ws.M_full
     mujoco.mj_fullM(model, data, M_full)
     bias = data.qfrc_bias - data.qfrc_passive
     if G_prev is not None:  # G changes with the configuration: Gdot qd by a backward difference
-        bias = bias + M_full @ ((G - G_prev) / model.opt.timestep @ qd)
+        bias += M_full @ ((G - G_prev) / model.opt.timestep @ qd)
     M = G.T @ M_full @ G
     h = G.T @ bias
-    jp, jr = np.zeros((3, nv)), np.zeros((3, nv))
-    mujoco.mj_jacSubtreeCom(model, data, jp, idx.base_body)
-    J_com = jp @ G
-    com = data.subtree_com[idx.base_body].copy()
-    mujoco.mj_jacBody(model, data, jp, jr, idx.base_body)
-    J_base_rot = jr @ G
-    R_base = data.xmat[idx.base_body].reshape(3, 3).copy()
-    foot_pos, foot_R, J_foot, J_point, point_pos, touch = {}, {}, {}, {}, {}, {}
-    for s in SIDES:
-        mujoco.mj_jacSite(model, data, jp, None, idx.foot_site[s])
-        mujoco.mj_jacBody(model, data, None, jr, idx.foot_body[s])
-        J_foot[s] = np.vstack([jp, jr]) @ G
-        foot_pos[s] = data.site_xpos[idx.foot_site[s]].copy()
-        foot_R[s] = data.xmat[idx.foot_body[s]].reshape(3, 3).copy()
-        J_point[s], point_pos[s] = {}, {}
-        for name, site in (("toe", idx.toe_site[s]), ("heel", idx.heel_site[s])):
-            mujoco.mj_jacSite(model, data, jp, None, site)
-            J_point[s][name] = jp @ G
-            point_pos[s][name] = data.site_xpos[site].copy()
-        touch[s] = float(data.sensordata[idx.touch_sensor[s]])
-    return ReducedState(G=G, M=M, h=h, qd=qd, com=com, com_vel=J_com @ qd, J_com=J_com, R_base=R_base,
-                        w_base=J_base_rot @ qd, J_base_rot=J_base_rot, foot_pos=foot_pos, foot_R=foot_R,
-                        J_foot=J_foot, J_point=J_point, point_pos=point_pos, touch=touch)
+    # every task Jacobian into one stack, then through G and qd at once
+    J = ws.J
+    mujoco.mj_jacSubtreeCom(model, data, J[ROW_COM], idx.base_body)
+    mujoco.mj_jacBody(model, data, None, J[ROW_BASE_ROT], idx.base_body)
+    for fn, jp, jr, obj in ws.jac_calls:
+        fn(model, data, jp, jr, obj)
+    JG = J @ G
+    v = JG @ qd
+    pos = data.site_xpos[ws.sites]
+    feet_R = data.xmat[ws.feet].reshape(len(SIDES), 3, 3)
+    touch = data.sensordata[ws.touch]
+    J_point, point_pos, J_foot, foot_vel = {}, {}, {}, {}
+    for k, s in enumerate(SIDES):
+        r = 6 + 6 * k
+        J_point[s] = {"toe": JG[r:r + 3], "heel": JG[r + 3:r + 6]}
+        point_pos[s] = {"toe": pos[2 * k], "heel": pos[2 * k + 1]}
+        J_foot[s], foot_vel[s] = JG[_foot_rows(k)], v[_foot_rows(k)]
+    return ReducedState(G=G, M=M, h=h, qd=qd, com=data.subtree_com[idx.base_body].copy(), com_vel=v[ROW_COM],
+                        J_com=JG[ROW_COM], R_base=data.xmat[idx.base_body].reshape(3, 3).copy(),
+                        w_base=v[ROW_BASE_ROT], J_base_rot=JG[ROW_BASE_ROT],
+                        foot_pos={s: pos[4 + k] for k, s in enumerate(SIDES)},
+                        foot_R={s: feet_R[k] for k, s in enumerate(SIDES)}, J_foot=J_foot, J_point=J_point,
+                        point_pos=point_pos, touch={s: float(touch[k]) for k, s in enumerate(SIDES)},
+                        J_tasks=JG, J_contact=JG[ROW_CONTACT], contact_pos=pos[:4], contact_vel=v[ROW_CONTACT], foot_vel=foot_vel)

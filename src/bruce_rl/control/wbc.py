@@ -29,7 +29,7 @@ import dataclasses
 import numpy as np
 
 from bruce_rl.control import qp
-from bruce_rl.control.robot_state import SIDES, ReducedState
+from bruce_rl.control.robot_state import ROW_CONTACT, SIDES, ReducedState
 
 POINTS = ("toe", "heel")
 
@@ -59,7 +59,7 @@ class Tasks:
     com_acc: np.ndarray                 # 3
     base_ang_acc: np.ndarray            # 3 (world)
     stance: dict                        # side -> bool
-    stance_acc: dict                    # side -> {"toe": 3, "heel": 3} (usually -Kd v)
+    stance_acc: np.ndarray              # 12: toe, heel of each foot in the force order (usually -Kd v)
     swing_acc: dict                     # side -> 6 (linear of the sole site, angular of the foot)
     posture_acc: np.ndarray             # 16, actuated outputs
     cop: np.ndarray | None = None       # desired centre of pressure (xy) in single support
@@ -80,6 +80,14 @@ def force_slice(side: str, point: str) -> slice:
 
 
 class WholeBodyQP:
+    """The QP of the module docstring. Its matrices live in buffers made once and updated in place
+    each tick: the friction and force-bound rows never change, and what depends only on which feet
+    stand (task weights, force bounds) is made once per stance pattern and configuration."""
+
+    # rows of the constraint matrix: base dynamics (6), friction pyramids (16), force bounds (12), motor torques (16)
+    DYN, FRIC, FB, TAU = slice(0, 6), slice(6, 22), slice(22, 34), slice(34, 50)
+    N_TASK = 18   # cost rows: CoM 3, base rotation 3, per foot 6 (stance: toe, heel; swing: pose)
+
     def __init__(self, n_red: int, act_red: np.ndarray, u_max: np.ndarray, cfg: WbcConfig = WbcConfig()):
         self.cfg = cfg
         self.nr = n_red
@@ -94,6 +102,17 @@ class WholeBodyQP:
                 F[4 * k + j, 3 * k + axis] = sign
                 F[4 * k + j, 3 * k + 2] = -mu
         self._F = F
+        nr, n = self.nr, self.n
+        self._P, self._q = np.zeros((n, n)), np.zeros(n)
+        self._P_diag = self._P.reshape(-1)[::n + 1]        # a view: the regularisation is added in place
+        self._A = np.zeros((50, n))
+        self._A[self.FRIC, nr:] = F
+        self._A[self.FB, nr:] = np.eye(self.nf)
+        self._lo, self._hi = np.zeros(50), np.zeros(50)
+        self._lo[self.FRIC] = -np.inf                     # F f <= 0
+        self._A_task, self._b_task = np.zeros((self.N_TASK, nr)), np.zeros(self.N_TASK)
+        self._by_stance: dict = {}
+        self._by_stance_cfg: WbcConfig | None = None
         self._qp: qp.QP | None = None
         self._last: WbcSolution | None = None
         self.fallbacks: dict[str, int] = {}     # solver status -> ticks that fell back
@@ -112,86 +131,104 @@ class WholeBodyQP:
                                    status=f"fallback: {status}")
             return dataclasses.replace(last, status=f"fallback: {status}")
         qdd, f = x[:nr], x[nr:]
-        Ma, ha, Jca = rs.M[self.act], rs.h[self.act], self._contact_jacobian(rs)[:, self.act]
+        Ma, ha, Jca = self._Ma, rs.h[self.act], self._Jca
         tau_out = Ma @ qdd + ha - Jca.T @ f
         self._last = WbcSolution(qdd=qdd, forces=f, tau_out=tau_out, u=T @ tau_out, status=status)
         return self._last
 
+    def _stance_terms(self, stance: dict) -> dict:
+        """What depends only on which feet stand (and the configuration): the cost rows' weights,
+        the force bounds, the constant diagonal of the cost."""
+        cfg = self.cfg
+        if self._by_stance_cfg is not cfg:     # a changed configuration (the tests swap it) starts afresh
+            self._by_stance, self._by_stance_cfg = {}, cfg
+        key = (stance[SIDES[0]], stance[SIDES[1]])
+        terms = self._by_stance.get(key)
+        if terms is None:
+            W = np.zeros(self.N_TASK)
+            W[0:3], W[3:6] = np.broadcast_to(np.asarray(cfg.w_com, float), (3,)), cfg.w_base
+            fmax, flo = np.zeros(self.nf), np.zeros(self.nf)
+            for k, s in enumerate(SIDES):
+                r = 6 + 6 * k
+                if stance[s]:
+                    W[r:r + 6] = cfg.w_stance
+                    for p in POINTS:
+                        fmax[force_slice(s, p)] = [np.inf, np.inf, cfg.normal_force_max_n]
+                        flo[force_slice(s, p)] = [-np.inf, -np.inf, 0.0]
+                else:
+                    # orientation in the foot frame: pitch and yaw only. The sole is a capsule along
+                    # the foot's x axis, so its roll does not change how it lands, and a 5-dof leg cannot
+                    # set roll independently of the hip (asking for it fights the CoM and torso tasks).
+                    W[r:r + 3] = cfg.w_swing_pos
+                    W[r + 3:r + 6] = np.array([0.0, 1.0, 1.0]) * cfg.w_swing_rot
+            # the diagonals added to the cost: posture weights of the actuated outputs (legs, then
+            # arms), the regularisation of accelerations and forces
+            posture = np.zeros(self.n)
+            posture[self.act[:10]] = cfg.w_posture_leg
+            posture[self.act[10:]] = cfg.w_posture_arm
+            reg = np.zeros(self.n)
+            reg[:self.nr], reg[self.nr:] = cfg.w_qdd, cfg.w_force
+            # the z columns of the standing points (the CoP task's only non-zero entries)
+            z_cols = np.array([force_slice(s, p).start + 2 for s in SIDES if stance[s] for p in POINTS], int)
+            stood = np.array([2 * k + j for k, s in enumerate(SIDES) if stance[s] for j in range(2)], int)
+            terms = self._by_stance[key] = dict(W=W, flo=flo, fmax=fmax, posture=posture, reg=reg,
+                                                z_cols=z_cols, stood=stood)
+        return terms
+
     def _cost(self, rs: ReducedState, tasks: Tasks) -> tuple[np.ndarray, np.ndarray]:
         """The QP's cost ``(P, q)``: the weighted tasks ``sum_k w_k |A_k qdd - a_k|^2`` (stacked into
         one product), the posture of the actuated outputs, the CoP at the stance foothold, regularisation."""
-        cfg, nr, n = self.cfg, self.nr, self.n
-        rows, targets, weights = [rs.J_com, rs.J_base_rot], [tasks.com_acc, tasks.base_ang_acc], \
-            [np.broadcast_to(np.asarray(cfg.w_com, float), (3,)), np.full(3, cfg.w_base)]
-        for s in SIDES:
-            if tasks.stance[s]:
-                for p in POINTS:
-                    rows.append(rs.J_point[s][p])
-                    targets.append(tasks.stance_acc[s][p])
-                    weights.append(np.full(3, cfg.w_stance))
-            else:
-                rows.append(rs.J_foot[s][:3])
-                targets.append(tasks.swing_acc[s][:3])
-                weights.append(np.full(3, cfg.w_swing_pos))
-                # orientation in the foot frame: pitch and yaw only. The sole is a capsule along
-                # the foot's x axis, so its roll does not change how it lands, and a 5-dof leg cannot
-                # set roll independently of the hip (asking for it fights the CoM and torso tasks).
+        cfg, nr = self.cfg, self.nr
+        terms = self._stance_terms(tasks.stance)
+        # rows: CoM, base rotation, then per foot its toe and heel (standing) or its pose (swinging)
+        A, b = self._A_task, self._b_task
+        A[:] = rs.J_tasks[:ROW_CONTACT.stop]           # CoM, base rotation, contact points: one copy
+        b[0:3], b[3:6], b[6:18] = tasks.com_acc, tasks.base_ang_acc, tasks.stance_acc
+        for k, s in enumerate(SIDES):
+            if not tasks.stance[s]:
+                r = 6 + 6 * k
                 Rf = rs.foot_R[s]
-                rows.append(Rf.T @ rs.J_foot[s][3:])
-                targets.append(Rf.T @ tasks.swing_acc[s][3:])
-                weights.append(np.array([0.0, 1.0, 1.0]) * cfg.w_swing_rot)
-        A, b, W = np.vstack(rows), np.concatenate(targets), np.concatenate(weights)
-        P = np.zeros((n, n))
-        q = np.zeros(n)
+                A[r:r + 3] = rs.J_foot[s][:3]
+                A[r + 3:r + 6] = Rf.T @ rs.J_foot[s][3:]
+                b[r:r + 3] = tasks.swing_acc[s][:3]
+                b[r + 3:r + 6] = Rf.T @ tasks.swing_acc[s][3:]
+        W = terms["W"]
+        P, q = self._P, self._q
         P[:nr, :nr] = A.T @ (W[:, None] * A)
         q[:nr] = -A.T @ (W * b)
-        # posture: the actuated outputs' accelerations, legs then arms
-        w_post = np.full(len(self.act), cfg.w_posture_leg)
-        w_post[10:] = cfg.w_posture_arm
-        P[self.act, self.act] += w_post
-        q[self.act] -= w_post * tasks.posture_acc
+        q[self.act] -= terms["posture"][self.act] * tasks.posture_acc
         if tasks.cop is not None:
             # The LIPM/DCM plan assumes the CoP at the stance foothold; left free, the QP would slide
             # it to the heel or toe to buy angular momentum, and the CoM would run off the plan.
             # sum_i f_z,i (p_i - cop) = 0 (both axes; toe and heel lie on the ground), linear in f.
             row = np.zeros((2, self.nf))
-            for s in SIDES:
-                if tasks.stance[s]:
-                    for p in POINTS:
-                        row[:, force_slice(s, p).start + 2] = rs.point_pos[s][p][:2] - tasks.cop[:2]
-            P[nr:, nr:] += cfg.w_cop * row.T @ row
-        P[np.arange(nr), np.arange(nr)] += cfg.w_qdd
-        P[np.arange(nr, n), np.arange(nr, n)] += cfg.w_force
+            row[:, terms["z_cols"]] = (rs.contact_pos[terms["stood"], :2] - tasks.cop[:2]).T
+            P[nr:, nr:] = cfg.w_cop * row.T @ row
+        else:
+            P[nr:, nr:] = 0.0
+        # posture, then regularisation (two adds: the QP's force null space, weighted by w_force
+        # alone, turns a changed rounding into 1e-9 N m of motor torque)
+        self._P_diag += terms["posture"]
+        self._P_diag += terms["reg"]
         return P, q
-
-    @staticmethod
-    def _contact_jacobian(rs: ReducedState) -> np.ndarray:
-        """The contact Jacobian (12 x nr) in the order of the force vector."""
-        return np.vstack([rs.J_point[s][p] for s in SIDES for p in POINTS])
 
     def _constraints(self, rs: ReducedState, tasks: Tasks, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``lo <= A x <= hi``: the base's equations of motion, friction cones, normal forces of the
         stance points only, and the motor torque limits through ``T``."""
-        cfg, nr = self.cfg, self.nr
-        Jc = self._contact_jacobian(rs)
-        base = np.arange(6)
-        Ma, ha, Jca = rs.M[self.act], rs.h[self.act], Jc[:, self.act]
-        A_dyn = np.hstack([rs.M[base], -Jc[:, base].T])
-        A_fric = np.hstack([np.zeros((16, nr)), self._F])
-        A_fb = np.hstack([np.zeros((self.nf, nr)), np.eye(self.nf)])
-        A_tau = np.hstack([T @ Ma, -T @ Jca.T])
-        A = np.vstack([A_dyn, A_fric, A_fb, A_tau])
-        fmax = np.zeros(self.nf)
-        flo = np.zeros(self.nf)
-        for s in SIDES:
-            for p in POINTS:
-                sl = force_slice(s, p)
-                if tasks.stance[s]:
-                    fmax[sl] = [np.inf, np.inf, cfg.normal_force_max_n]
-                    flo[sl] = [-np.inf, -np.inf, 0.0]
-        Th = T @ ha
-        lo = np.r_[-rs.h[base], np.full(16, -np.inf), flo, -self.u_max - Th]
-        hi = np.r_[-rs.h[base], np.zeros(16), fmax, self.u_max - Th]
+        nr = self.nr
+        terms = self._stance_terms(tasks.stance)
+        Jc = rs.J_contact
+        A, lo, hi = self._A, self._lo, self._hi
+        self._Ma, self._Jca = Ma, Jca = rs.M[self.act], Jc[:, self.act]
+        A[self.DYN, :nr] = rs.M[:6]
+        A[self.DYN, nr:] = -Jc[:, :6].T
+        A[self.TAU, :nr] = T @ Ma
+        A[self.TAU, nr:] = -T @ Jca.T
+        Th = T @ rs.h[self.act]
+        lo[self.DYN] = hi[self.DYN] = -rs.h[:6]
+        lo[self.FB], hi[self.FB] = terms["flo"], terms["fmax"]
+        lo[self.TAU] = -self.u_max - Th
+        hi[self.TAU] = self.u_max - Th
         return A, lo, hi
 
     def _solve(self, P, q, A, lo, hi):
