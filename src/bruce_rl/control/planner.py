@@ -27,6 +27,7 @@ Periodic gait (constant command, heading frame, ``E = e^{omega T_nom}``): a left
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -104,6 +105,19 @@ class FootstepPlanner:
         self._tau_col = 4 * N
         self._qp: qp.QP | None = None
         self._P, self._A0 = self._quadratic(), self._template()
+        # the reach box's rotations R(prev)^T (rows 2i, 2i+1) at u_i's columns and, negated, at u_{i-1}'s:
+        # their A entries, one fancy-index assignment per plan (values: _linear_terms)
+        rows, cols = [], []
+        for i in range(N):
+            for k in ((0, 0), (0, 1), (1, 0), (1, 1)):
+                rows.append(2 * i + k[0])
+                cols.append(4 * i + k[1])
+        for i in range(1, N):
+            for k in ((0, 0), (0, 1), (1, 0), (1, 1)):
+                rows.append(2 * i + k[0])
+                cols.append(4 * (i - 1) + k[1])
+        self._rot_entries = (np.array(rows), np.array(cols))
+
         self._last: tuple[np.ndarray, Plan] | None = None   # (stance foothold, its last plan)
         self.fallbacks: dict[str, int] = {}     # solver status -> plans that fell back
         self.last_compute_s = 0.0
@@ -135,9 +149,9 @@ class FootstepPlanner:
         x, status = self._solve(self._P, q, A, lo, hi)
         if x is None:
             return self._fallback(u0, stance_is_left, command, yaws, t_in_step, status)
-        steps = np.array([x[self._u(i)] for i in range(N)])
-        offsets = np.array([x[self._b(i)] for i in range(N)])
-        duration = float(np.log(max(x[self._tau_col], 1.0)) / w)
+        ub = x[:4 * N].reshape(N, 4)       # rows (u_i, b_i)
+        steps, offsets = ub[:, :2].copy(), ub[:, 2:].copy()
+        duration = math.log(max(float(x[self._tau_col]), 1.0)) / w
         plan = Plan(steps, offsets, yaws, duration, status)
         self._last = (u0, plan)
         return plan
@@ -196,36 +210,50 @@ class FootstepPlanner:
         ``lo <= A x <= hi``: the reach box of every step in the previous foothold's heading frame,
         ``R(prev)^T (u_i - u_{i-1})`` in box; the DCM dynamics; the step duration, in
         ``[T_min, T_max]`` and not in the past (a late step is at least "now + dt"; the controller
-        puts a late foot down, controller.py)."""
+        puts a late foot down, controller.py).
+
+        In Python floats, then one array each: the vectors are 2-D and the horizon 3 steps, where
+        each numpy call (~1 us) costs more than its arithmetic."""
         cfg, N, n, w = self.cfg, self.cfg.horizon, self.n, self.cfg.omega
-        A = self._A0.copy()
-        q = np.zeros(n)
-        lo, hi = np.zeros(4 * N + 1), np.zeros(4 * N + 1)
+        T, W = cfg.step_time_s, cfg.step_width_m
+        E = math.exp(w * T)
+        vx, vy = float(command[0]), float(command[1])
+        u0x, u0y = float(u0[0]), float(u0[1])
+        q, lo, hi = [0.0] * n, [0.0] * (4 * N + 1), [0.0] * (4 * N + 1)
+        rot, rhs = [], []
         left, prev_yaw = not stance_is_left, heading
-        rhs = []
-        for i in range(N):
-            d_nom, b_nom = nominal_step(cfg, command, yaws[i], left)
-            rhs.append(d_nom + (u0 if i == 0 else 0.0))        # u_i - u_{i-1} towards d_nom
-            q[self._b(i)] = -cfg.w_offset * b_nom
-            Rt = rot2(prev_yaw).T
-            A[2 * i:2 * i + 2, self._u(i)] = Rt
-            if i > 0:
-                A[2 * i:2 * i + 2, self._u(i - 1)] = -Rt
-            base = Rt @ u0 if i == 0 else np.zeros(2)
+        for i, yaw in enumerate(yaws.tolist()):
+            # nominal_step: the step and offset in the heading frame, rotated into the world
             s = 1.0 if left else -1.0
-            wy = sorted((s * cfg.step_width_min_m, s * cfg.step_width_max_m))
-            lo[2 * i:2 * i + 2] = (-cfg.step_length_max_m + base[0], wy[0] + base[1])
-            hi[2 * i:2 * i + 2] = (cfg.step_length_max_m + base[0], wy[1] + base[1])
-            left, prev_yaw = not left, yaws[i]
+            c, sn = math.cos(yaw), math.sin(yaw)
+            dx, dy = vx * T, s * W + vy * T
+            bx, by = vx * T / (E - 1.0), vy * T / (E - 1.0) - s * W / (E + 1.0)
+            base = (u0x, u0y) if i == 0 else (0.0, 0.0)
+            rhs.append((c * dx - sn * dy + base[0], sn * dx + c * dy + base[1]))   # u_i - u_{i-1} towards it
+            q[4 * i + 2] = -cfg.w_offset * (c * bx - sn * by)
+            q[4 * i + 3] = -cfg.w_offset * (sn * bx + c * by)
+            # the reach box in the previous foothold's frame, R(prev)^T = [[pc, ps], [-ps, pc]]
+            pc, ps = math.cos(prev_yaw), math.sin(prev_yaw)
+            rot.append((pc, ps, -ps, pc))
+            box0 = (pc * u0x + ps * u0y, -ps * u0x + pc * u0y) if i == 0 else (0.0, 0.0)
+            wy = (s * cfg.step_width_min_m, s * cfg.step_width_max_m) if left else \
+                (s * cfg.step_width_max_m, s * cfg.step_width_min_m)
+            lo[2 * i], lo[2 * i + 1] = -cfg.step_length_max_m + box0[0], wy[0] + box0[1]
+            hi[2 * i], hi[2 * i + 1] = cfg.step_length_max_m + box0[0], wy[1] + box0[1]
+            left, prev_yaw = not left, yaw
         for i in range(N):     # the gradient of w_step sum |u_i - u_{i-1} - rhs_i|^2 at 0
-            q[self._u(i)] = -cfg.w_step * (rhs[i] - (rhs[i + 1] if i + 1 < N else 0.0))
-        q[self._tau_col] = -cfg.w_tau * np.exp(w * cfg.step_time_s)
+            nxt = rhs[i + 1] if i + 1 < N else (0.0, 0.0)
+            q[4 * i] = -cfg.w_step * (rhs[i][0] - nxt[0])
+            q[4 * i + 1] = -cfg.w_step * (rhs[i][1] - nxt[1])
+        q[self._tau_col] = -cfg.w_tau * E
         d = 2 * N
-        A[d:d + 2, self._tau_col] = -(xi - u0) * np.exp(-w * t_in_step)
-        lo[d:d + 2] = hi[d:d + 2] = u0
-        lo[4 * N] = np.exp(w * max(cfg.step_time_min_s, t_in_step + 0.002))
-        hi[4 * N] = max(np.exp(w * cfg.step_time_max_s), lo[4 * N])
-        return q, A, lo, hi
+        lo[d:d + 2] = hi[d:d + 2] = (u0x, u0y)
+        lo[4 * N] = math.exp(w * max(cfg.step_time_min_s, t_in_step + 0.002))
+        hi[4 * N] = max(math.exp(w * cfg.step_time_max_s), lo[4 * N])
+        A = self._A0.copy()
+        A[self._rot_entries] = [v for r in rot for v in r] + [-v for r in rot[1:] for v in r]
+        A[d:d + 2, self._tau_col] = -(xi - u0) * math.exp(-w * t_in_step)
+        return np.array(q), A, np.array(lo), np.array(hi)
 
     def _solve(self, P, q, A, l, u):
         if self._qp is None or (self._qp.solver, self._qp.max_iter) != (self.cfg.solver, self.cfg.max_iter):
