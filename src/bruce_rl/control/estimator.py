@@ -31,7 +31,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
-from bruce_rl.control.robot_state import SIDES, RobotIndex, efc_dense
+from bruce_rl.control.robot_state import SIDES, RobotIndex, equality_jacobian
 from bruce_rl.env.madgwick import Madgwick, quat_from_accelerometer
 from bruce_rl.model import ACTUATORS
 
@@ -129,6 +129,16 @@ class StateEstimator:
             raise ValueError("the estimator solves only hinge and slide joints from the loop closures")
         self._free_qpos = model.jnt_qposadr[model.dof_jntid[self._free_dofs]]
         self._site = {s: self.idx.foot_site[s] for s in SIDES}
+        # the Kalman filter's constant matrices: transition F, process noise Q, and per number of
+        # stance feet down the measurement H (each foot: p and v) and its noise
+        dt = self.dt
+        self._F = np.eye(6)
+        self._F[:3, 3:] = dt * np.eye(3)
+        B = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
+        self._Q = B @ B.T * cfg.accel_std ** 2
+        noise = [cfg.foot_position_std ** 2] * 3 + [cfg.foot_velocity_std ** 2] * 3
+        self._H = {k: np.vstack([np.eye(6)] * k) for k in (1, 2)}
+        self._R = {k: np.diag(noise * k) for k in (1, 2)}
         self.anchor: dict[str, np.ndarray | None] = {s: None for s in SIDES}
         self.contact = {s: True for s in SIDES}
 
@@ -183,14 +193,12 @@ class StateEstimator:
         self.contact = {s: bool(r[s][2] - low < cfg.contact_height_m) for s in SIDES}
         # Kalman filter over x = (p, v): predict with the accelerometer ...
         a = R @ readings.acc + GRAVITY
-        F = np.eye(6)
-        F[:3, 3:] = dt * np.eye(3)
+        F = self._F
         self.p = self.p + self.v * dt + 0.5 * a * dt * dt
         self.v = self.v + a * dt
-        B = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
-        self.P = F @ self.P @ F.T + B @ B.T * cfg.accel_std ** 2
+        self.P = F @ self.P @ F.T + self._Q
         # ... and correct with every stance foot that is down: p = anchor - r, v = -dr
-        H, z, noise = [], [], []
+        z = []
         for s in SIDES:
             down = stance[s] and self.contact[s]
             if not down:
@@ -198,13 +206,11 @@ class StateEstimator:
                 continue
             if self.anchor[s] is None:       # it has just landed: it stays where it is now
                 self.anchor[s] = self.p + r[s]
-            H += [np.hstack([np.eye(3), np.zeros((3, 3))]), np.hstack([np.zeros((3, 3)), np.eye(3)])]
             z += [self.anchor[s] - r[s], -dr[s]]
-            noise += [cfg.foot_position_std ** 2] * 3 + [cfg.foot_velocity_std ** 2] * 3
-        if H:
-            H, z = np.vstack(H), np.concatenate(z)
+        if z:
+            H, noise, z = self._H[len(z) // 2], self._R[len(z) // 2], np.concatenate(z)
             x = np.concatenate([self.p, self.v])
-            S = H @ self.P @ H.T + np.diag(noise)
+            S = H @ self.P @ H.T + noise
             K = np.linalg.solve(S, H @ self.P).T
             x = x + K @ (z - H @ x)
             self.P = (np.eye(6) - K @ H) @ self.P
@@ -224,12 +230,11 @@ class StateEstimator:
         e.qpos[self._motor_qpos] = readings.motor_pos
         tol = self.cfg.closure_tol if tol is None else tol
         for _ in range(iterations or self.cfg.newton_iterations):
-            mujoco.mj_fwdPosition(m, e)
-            rows = np.flatnonzero(e.efc_type[:e.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-            r = e.efc_pos[rows]
+            _closures(m, e)
+            r = e.efc_pos[:e.ne]           # MuJoCo's equality rows come first
             if np.max(np.abs(r), initial=0.0) < tol:
                 break
-            J = efc_dense(m, e)[rows][:, self._free_dofs]
+            J = equality_jacobian(m, e)[:, self._free_dofs]
             e.qpos[self._free_qpos] -= np.linalg.solve(J.T @ J, J.T @ r)
 
     def _joint_velocities(self, readings: Readings) -> None:
@@ -238,10 +243,20 @@ class StateEstimator:
         m, e = self.m, self.est
         e.qvel[self._motor_dof] = readings.motor_vel
         e.qvel[self._free_dofs] = 0.0
-        rows = np.flatnonzero(e.efc_type[:e.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-        J = efc_dense(m, e)[rows]
+        J = equality_jacobian(m, e)
         Jf = J[:, self._free_dofs]     # least squares by the normal equations (robot_state.constraint_basis)
         e.qvel[self._free_dofs] = -np.linalg.solve(Jf.T @ Jf, Jf.T @ (J @ e.qvel))
+
+
+def _closures(m: mujoco.MjModel, e: mujoco.MjData) -> None:
+    """The loop closures' residuals and Jacobian (the equality rows of ``efc_pos``/``efc_J``) at
+    ``e.qpos``: the part of ``mj_fwdPosition`` they depend on (kinematics, the frames mj_jac uses,
+    tendons, the constraint rows), two thirds of its time. The contact rows that mj_makeConstraint
+    also makes are the last collision's (unused here; the controller's forward pass redoes them)."""
+    mujoco.mj_kinematics(m, e)
+    mujoco.mj_comPos(m, e)
+    mujoco.mj_tendon(m, e)
+    mujoco.mj_makeConstraint(m, e)
 
 
 class SensedState:
