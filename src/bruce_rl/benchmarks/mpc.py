@@ -6,6 +6,11 @@ update) must fit in 2 ms. This runs the controller in closed loop against MuJoCo
 place by default), pinned to one CPU core where the OS allows it, and reports the tick's median,
 99th percentile and maximum, and each part's median and p99 (``Controller.last_timing``). The
 simulator's own step is not counted: on the robot it is the world.
+
+Ticks are wall-clock times (``time.perf_counter``). Beside them, each tick's CPU time
+(``time.thread_time``: the time this thread actually ran): on a core shared with another process
+the wall time's tail is the scheduler's (a tick preempted for the other process's time slice), the
+CPU time is what the tick costs when it has the core to itself.
 """
 
 from __future__ import annotations
@@ -83,12 +88,12 @@ def _run(cfg: MpcBenchConfig, pinned: str, progress) -> dict:
     c = cfg.controller()
     ctl = Controller(c).reset(model, sensed.seen if sensed else data)
     n = int(round(cfg.seconds / model.opt.timestep))
-    ticks, parts, fell = [], {p: [] for p in PARTS}, None
+    ticks, cpu, parts, fell = [], [], {p: [] for p in PARTS}, None
     progress(f"bench mpc: {cfg.seconds:g} s of control at 500 Hz, {cfg.state} state, command {list(cfg.command)}, "
              f"{pinned}; footstep QP ({c.planner.solver}, cap {c.planner.max_iter}) every {c.planner.replan_ticks} "
              f"tick(s), whole-body QP ({c.wbc.solver}, cap {c.wbc.max_iter})")
     for k in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if sensed:
             seen = sensed.update(data, ctl.stance_feet)
             t_est = time.perf_counter() - t0
@@ -96,9 +101,10 @@ def _run(cfg: MpcBenchConfig, pinned: str, progress) -> dict:
         else:
             t_est = 0.0
             data.ctrl[:] = ctl.control(model, data, cfg.command)
-        tick = time.perf_counter() - t0
+        tick, tick_cpu = time.perf_counter() - t0, time.thread_time() - c0
         if k >= cfg.warmup_ticks:
             ticks.append(tick)
+            cpu.append(tick_cpu)
             parts["estimator"].append(t_est)
             for p, v in ctl.last_timing.items():
                 parts[p].append(v)
@@ -113,17 +119,20 @@ def _run(cfg: MpcBenchConfig, pinned: str, progress) -> dict:
                       "max": float(np.max(x))}
     return {"config": dataclasses.asdict(cfg), "pinned": pinned, "ticks": len(ticks), "fell_at": fell,
             "steps_taken": ctl.steps_taken, "tick_ms": stat(ms), "mean_ms": float(ms.mean()),
+            "tick_cpu_ms": stat(1e3 * np.asarray(cpu)),
             "real_time_share": float(np.mean(ms <= 2.0)),
             "parts_ms": {p: stat(1e3 * np.asarray(v)) for p, v in parts.items() if v and np.max(v) > 0},
             "fallbacks": ctl.fallbacks}
 
 
 def markdown(result: dict) -> str:
-    t = result["tick_ms"]
+    t, c = result["tick_ms"], result["tick_cpu_ms"]
     lines = [f"MPC tick, {result['config']['state']} state, {result['ticks']} ticks ({result['pinned']}): "
              f"median {t['median']:.2f} ms, p99 {t['p99']:.2f} ms, max {t['max']:.2f} ms, mean "
              f"{result['mean_ms']:.2f} ms; {100 * result['real_time_share']:.1f} % of ticks within 2 ms"
-             + ("" if result["fell_at"] is None else f"; FELL at {result['fell_at']:.2f} s"), "",
+             + ("" if result["fell_at"] is None else f"; FELL at {result['fell_at']:.2f} s"),
+             f"CPU time of the tick (this thread's, without the time the OS gave the core to others): "
+             f"median {c['median']:.2f} ms, p99 {c['p99']:.2f} ms, max {c['max']:.2f} ms", "",
              "| part | median (ms) | p99 (ms) | max (ms) |", "|---|---|---|---|"]
     for p, s in result["parts_ms"].items():
         lines.append(f"| {p} | {s['median']:.3f} | {s['p99']:.3f} | {s['max']:.3f} |")
