@@ -15,7 +15,7 @@ import pytest
 
 from bruce_rl.control.controller import Controller, ControllerConfig, torque_actuated
 from bruce_rl.control.planner import FootstepPlanner, PlannerConfig
-from bruce_rl.control.robot_state import SIDES, RobotIndex, reduced_state
+from bruce_rl.control.robot_state import SIDES, RobotIndex, Workspace, motor_jacobian_mujoco, reduced_state
 from bruce_rl.control.torque_map import leg_torque_matrix, torque_matrix
 from bruce_rl.control.wbc import POINTS, WbcConfig, WholeBodyQP, force_slice
 from bruce_rl.model import BuildOptions, build
@@ -145,6 +145,26 @@ def test_planner_reacts_to_a_push_with_a_longer_step():
     assert abs(plan.steps[0, 0]) <= PlannerConfig().step_length_max_m + 1e-6
 
 
+def test_plan_turns_with_the_heading():
+    """Turning the whole problem (stance foot, DCM, heading) by an angle turns the plan by it, with
+    and without a yaw rate: the reach boxes and nominal steps live in each step's heading frame."""
+    def rot(a):
+        return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+    u0 = np.array([0.3, -_W / 2])
+    xi = u0 + np.array([_BX + 0.01, _BY])
+    for yaw_rate in (0.0, 0.4):
+        cmd = np.array([0.15, 0.05, yaw_rate])
+        ref = FootstepPlanner().plan(u0, False, xi, 0.05, cmd, 0.0)
+        for angle in (0.7, -2.2):
+            R = rot(angle)
+            turned = FootstepPlanner().plan(R @ u0, False, R @ xi, 0.05, cmd, angle)
+            np.testing.assert_allclose(turned.steps, ref.steps @ R.T, atol=1e-7)
+            np.testing.assert_allclose(turned.offsets, ref.offsets @ R.T, atol=1e-7)
+            np.testing.assert_allclose(turned.yaws, ref.yaws + angle, atol=1e-12)
+            assert turned.duration == pytest.approx(ref.duration, abs=1e-7)
+
+
 # ------------------------------------------------------------------ whole-body QP
 @pytest.fixture(scope="module")
 def recorded(bruce):
@@ -199,6 +219,151 @@ def test_wbc_solution_satisfies_friction_cones_and_torque_limits(recorded, u_sca
     assert sum(qp.fallbacks.values()) <= len(states) // 10, qp.fallbacks
     if u_scale < 1.0:
         assert binding > 0   # the tightened limits were actually active somewhere
+
+
+def _reference_wbc_torques(m, qpos, qvel, tasks, idx, u_max, cfg: WbcConfig) -> np.ndarray:
+    """The whole-body QP's motor torques computed plainly from its definition (wbc.py's docstring):
+    mj_forward; G by an SVD least squares on the equality rows; each Jacobian from its own mj_jac*
+    call; the torque map ``u = D^{-T} tau_out`` from the actuators' moment arms (robot_state.py's
+    docstring); the QP's matrices stacked afresh; DAQP called directly."""
+    import daqp
+
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    mujoco.mj_forward(m, d)
+    nv, nr, act = m.nv, idx.n_red, idx.act_red
+    assert not mujoco.mj_isSparse(m)
+    efc_J = d.efc_J[:d.nefc * nv].reshape(d.nefc, nv)
+    J_eq = efc_J[d.efc_type[:d.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY]
+    G = np.zeros((nv, nr))
+    G[idx.red_dofs, np.arange(nr)] = 1.0
+    G[idx.dep_dofs] = np.linalg.lstsq(J_eq[:, idx.dep_dofs], -J_eq[:, idx.red_dofs], rcond=None)[0]
+    M_full = np.zeros((nv, nv))
+    mujoco.mj_fullM(m, d, M_full)
+    M, h = G.T @ M_full @ G, G.T @ (d.qfrc_bias - d.qfrc_passive)
+
+    def site(sid):
+        jp = np.zeros((3, nv))
+        mujoco.mj_jacSite(m, d, jp, None, sid)
+        return jp @ G
+
+    def body_rot(bid):
+        jr = np.zeros((3, nv))
+        mujoco.mj_jacBody(m, d, None, jr, bid)
+        return jr @ G
+
+    jc = np.zeros((3, nv))
+    mujoco.mj_jacSubtreeCom(m, d, jc, idx.base_body)
+    point_site = {"toe": idx.toe_site, "heel": idx.heel_site}
+    # cost rows: CoM, base rotation, stance points, swing foot (sole position; foot pitch and yaw in its frame)
+    rows, targets, weights = [jc @ G, body_rot(idx.base_body)], [tasks.com_acc, tasks.base_ang_acc], \
+        [np.asarray(cfg.w_com, float), np.full(3, cfg.w_base)]
+    for s in SIDES:
+        if tasks.stance[s]:
+            for p in POINTS:
+                rows.append(site(point_site[p][s]))
+                targets.append(tasks.stance_acc[force_slice(s, p)])
+                weights.append(np.full(3, cfg.w_stance))
+        else:
+            Rf = d.xmat[idx.foot_body[s]].reshape(3, 3)
+            rows += [site(idx.foot_site[s]), Rf.T @ body_rot(idx.foot_body[s])]
+            targets += [tasks.swing_acc[s][:3], Rf.T @ tasks.swing_acc[s][3:]]
+            weights += [np.full(3, cfg.w_swing_pos), np.array([0.0, 1.0, 1.0]) * cfg.w_swing_rot]
+    A, b, w = np.vstack(rows), np.concatenate(targets), np.concatenate(weights)
+    n = nr + 12
+    P, q = np.zeros((n, n)), np.zeros(n)
+    P[:nr, :nr] = A.T @ np.diag(w) @ A
+    q[:nr] = -A.T @ (w * b)
+    w_post = np.array([cfg.w_posture_leg] * 10 + [cfg.w_posture_arm] * 6)
+    P[act, act] += w_post
+    q[act] -= w_post * tasks.posture_acc
+    Jc = np.vstack([site(point_site[p][s]) for s in SIDES for p in POINTS])     # toe_r, heel_r, toe_l, heel_l
+    if tasks.cop is not None:       # sum_i f_z,i (p_i - cop) = 0 over the standing points
+        row = np.zeros((2, 12))
+        for k, (s, p) in enumerate((s, p) for s in SIDES for p in POINTS):
+            if tasks.stance[s]:
+                row[:, 3 * k + 2] = d.site_xpos[point_site[p][s]][:2] - tasks.cop[:2]
+        P[nr:, nr:] += cfg.w_cop * row.T @ row
+    P += np.diag([cfg.w_qdd] * nr + [cfg.w_force] * 12)
+    # constraints: base dynamics, friction pyramids, normal-force bounds (zero force on a swing foot),
+    # motor torques through D = d q_motor / d q_out = (moment G)[:, actuated]. (Not the library's
+    # closed forms: off the constraint manifold, as the soft closures of a walking state are, the two
+    # maps differ by up to 2e-4, measured; at reset they agree to 1e-14.)
+    moment = np.zeros((m.nu, nv))
+    mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+    T = np.linalg.inv((moment[idx.actuators] @ G)[:, act]).T
+    mu = cfg.friction / np.sqrt(2.0)
+    fric = np.zeros((16, 12))
+    for k in range(4):
+        for j, (axis, sign) in enumerate(((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0))):   # +-f_x, +-f_y <= mu f_z
+            fric[4 * k + j, 3 * k + axis], fric[4 * k + j, 3 * k + 2] = sign, -mu
+    A_c = np.vstack([np.hstack([M[:6], -Jc[:, :6].T]), np.hstack([np.zeros((16, nr)), fric]),
+                     np.hstack([np.zeros((12, nr)), np.eye(12)]), np.hstack([T @ M[act], -T @ Jc[:, act].T])])
+    f_lo, f_hi = np.zeros(12), np.zeros(12)
+    for k, s in enumerate(s for s in SIDES for _ in POINTS):
+        if tasks.stance[s]:
+            f_lo[3 * k:3 * k + 3], f_hi[3 * k:3 * k + 3] = (-np.inf, -np.inf, 0.0), (np.inf, np.inf, cfg.normal_force_max_n)
+    Th = T @ h[act]
+    lo = np.concatenate([-h[:6], np.full(16, -np.inf), f_lo, -u_max - Th])
+    hi = np.concatenate([-h[:6], np.zeros(16), f_hi, u_max - Th])
+    sense = np.where(lo == hi, 5, 0).astype(np.intc)
+    x, _, flag, _ = daqp.solve(P, q, A_c, hi, lo, sense, primal_tol=cfg.eps, iter_limit=cfg.max_iter)
+    assert flag > 0
+    x = np.asarray(x)
+    qdd, f = x[:nr], x[nr:]
+    return T @ (M[act] @ qdd + h[act] - Jc[:, act].T @ f)
+
+
+def test_the_fast_path_gives_the_torques_of_a_plain_reference(recorded):
+    """The real-time path (MuJoCo's position and velocity stages only, the task Jacobians stacked
+    through G in one product, the WBC's matrices updated in place in buffers that one QP instance
+    carries across stance patterns, MuJoCo's moment arms for the torque map) against the plain
+    computation of ``_reference_wbc_torques`` on the recorded states: the same motor torques."""
+    m, ctl, states = recorded
+    idx = RobotIndex.from_model(m)
+    cfg = WbcConfig()
+    u_max = m.actuator_forcerange[idx.actuators, 1]
+    fast, ws, d = WholeBodyQP(idx.n_red, idx.act_red, u_max, cfg), Workspace(m, idx), mujoco.MjData(m)
+    patterns, worst = set(), 0.0
+    # in a shuffled order: the buffers go from each stance pattern to every other (and back)
+    for k in np.random.default_rng(0).permutation(len(states)):
+        qpos, qvel, tasks = states[k]
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        mujoco.mj_fwdPosition(m, d)
+        mujoco.mj_fwdVelocity(m, d)
+        rs = reduced_state(m, d, idx, ws=ws)
+        T = np.linalg.inv(motor_jacobian_mujoco(m, d, idx, rs.G, ws.moment)).T
+        sol = fast.solve(rs, tasks, T)
+        assert not sol.status.startswith("fallback")
+        ref = _reference_wbc_torques(m, qpos, qvel, tasks, idx, u_max, cfg)
+        worst = max(worst, float(np.abs(sol.u - ref).max()))
+        patterns.add(tuple(tasks.stance[s] for s in SIDES))
+    assert patterns == {(True, True), (True, False), (False, True)}    # every buffer layout, in turn
+    # N m (measured 1.4e-9: the force null space, weighted 1e-4 alone, amplifies the rounding)
+    assert worst < 1e-6, worst
+
+
+def test_the_controller_needs_only_the_position_and_velocity_stages(bruce):
+    """Given the feet's contact (the estimator's way), the controller runs MuJoCo's position and
+    velocity stages only; with the touch sensors it runs the whole mj_forward. From the same states,
+    with the touch values of a plain mj_forward, both give the same motor torques, tick by tick,
+    through standing, the weight shift and the first steps."""
+    m = torque_actuated(bruce.model)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    full, fast = Controller().reset(m, d), Controller().reset(m, d)
+    d_full, d_fast = mujoco.MjData(m), mujoco.MjData(m)
+    touch_adr = [full.idx.touch_sensor[s] for s in SIDES]
+    for _ in range(int(1.3 / m.opt.timestep)):
+        for x in (d_full, d_fast):
+            x.qpos[:], x.qvel[:], x.qacc_warmstart[:] = d.qpos, d.qvel, d.qacc_warmstart
+        u_full = full.control(m, d_full, (0.1, 0.0, 0.0))      # mj_forward, the touch sensors
+        touch = dict(zip(SIDES, d_full.sensordata[touch_adr].tolist()))
+        u_fast = fast.control(m, d_fast, (0.1, 0.0, 0.0), touch=touch)
+        np.testing.assert_array_equal(u_fast, u_full)
+        d.ctrl[:] = u_full
+        mujoco.mj_step(m, d)
+    assert fast.steps_taken >= 1 and fast.steps_taken == full.steps_taken
 
 
 @pytest.mark.parametrize("solver,cap,capped", [("daqp", 0, "iteration limit"), ("osqp", 1, "maximum iterations reached")])
