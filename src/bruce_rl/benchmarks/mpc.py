@@ -11,11 +11,16 @@ Ticks are wall-clock times (``time.perf_counter``). Beside them, each tick's CPU
 (``time.thread_time``: the time this thread actually ran): on a core shared with another process
 the wall time's tail is the scheduler's (a tick preempted for the other process's time slice), the
 CPU time is what the tick costs when it has the core to itself.
+
+The objects made before the loop (the CLI's imports, the model, the controller) are frozen out of
+Python's garbage collector (``gc.freeze``), as a real-time loop does: a full collection that scans
+them pauses one tick by ~14 ms (measured through the CLI), which is Python's, not the controller's.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import time
 
@@ -92,26 +97,31 @@ def _run(cfg: MpcBenchConfig, pinned: str, progress) -> dict:
     progress(f"bench mpc: {cfg.seconds:g} s of control at 500 Hz, {cfg.state} state, command {list(cfg.command)}, "
              f"{pinned}; footstep QP ({c.planner.solver}, cap {c.planner.max_iter}) every {c.planner.replan_ticks} "
              f"tick(s), whole-body QP ({c.wbc.solver}, cap {c.wbc.max_iter})")
-    for k in range(n):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        if sensed:
-            seen = sensed.update(data, ctl.stance_feet)
-            t_est = time.perf_counter() - t0
-            data.ctrl[:] = ctl.control(model, seen, cfg.command, touch=sensed.touch())
-        else:
-            t_est = 0.0
-            data.ctrl[:] = ctl.control(model, data, cfg.command)
-        tick, tick_cpu = time.perf_counter() - t0, time.thread_time() - c0
-        if k >= cfg.warmup_ticks:
-            ticks.append(tick)
-            cpu.append(tick_cpu)
-            parts["estimator"].append(t_est)
-            for p, v in ctl.last_timing.items():
-                parts[p].append(v)
-        mujoco.mj_step(model, data)
-        if termination.sim_fallen(data, termination.DEFAULT):
-            fell = float(data.time)
-            break
+    gc.collect()
+    gc.freeze()
+    try:
+        for k in range(n):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            if sensed:
+                seen = sensed.update(data, ctl.stance_feet)
+                t_est = time.perf_counter() - t0
+                data.ctrl[:] = ctl.control(model, seen, cfg.command, touch=sensed.touch())
+            else:
+                t_est = 0.0
+                data.ctrl[:] = ctl.control(model, data, cfg.command)
+            tick, tick_cpu = time.perf_counter() - t0, time.thread_time() - c0
+            if k >= cfg.warmup_ticks:
+                ticks.append(tick)
+                cpu.append(tick_cpu)
+                parts["estimator"].append(t_est)
+                for p, v in ctl.last_timing.items():
+                    parts[p].append(v)
+            mujoco.mj_step(model, data)
+            if termination.sim_fallen(data, termination.DEFAULT):
+                fell = float(data.time)
+                break
+    finally:
+        gc.unfreeze()
     if not ticks:
         raise RuntimeError(f"the robot fell at {fell} s, before the {cfg.warmup_ticks} warm-up ticks were over")
     ms = 1e3 * np.asarray(ticks)
