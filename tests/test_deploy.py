@@ -625,8 +625,10 @@ def test_fixed_command_makes_every_draw_the_command():
 
     walk = dataclasses.replace(stage("walk"), terrain="flat")
     env = LocomotionEnv(build(), dataclasses.replace(walk, commands=fixed_command(walk.commands, (0.2, -0.05, 0.3))))
-    draws = jax.vmap(env._sample_command)(jax.random.split(jax.random.PRNGKey(0), 64))
-    np.testing.assert_allclose(draws, np.broadcast_to([0.2, -0.05, 0.3], (64, 3)), atol=1e-7)
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    for scale in (1.0, 0.0):    # the stage's ranges, and the command curriculum's start box
+        draws = jax.vmap(lambda k: env._sample_command(k, scale))(keys)   # noqa: B023 (used at once)
+        np.testing.assert_allclose(draws, np.broadcast_to([0.2, -0.05, 0.3], (64, 3)), atol=1e-7)
     with pytest.raises(UserError, match="three numbers"):
         fixed_command(walk.commands, (0.2, 0.0))
 

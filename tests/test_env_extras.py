@@ -420,13 +420,32 @@ def test_a_kick_adds_the_same_velocity_to_every_body():
     np.testing.assert_array_equal(planar[2], 0.0)
 
 
-def test_a_new_episode_keeps_the_curriculums_kick_and_assist_scales():
-    env = LocomotionEnv(build(), stage("kicks"))
-    s = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), kick_scale=jnp.asarray(0.3), assist_scale=jnp.asarray(0.6))
+def test_a_new_episode_keeps_the_curriculums_scales_and_draws_its_command_at_the_command_scale():
+    moving = dataclasses.replace(stage("kicks").commands, zero_probability=0.0)
+    env = LocomotionEnv(build(), dataclasses.replace(stage("kicks"), commands=moving))
+    s = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), kick_scale=jnp.asarray(0.3), assist_scale=jnp.asarray(0.6),
+                            command_scale=jnp.asarray(0.0))
     last = dataclasses.replace(s, step=jnp.asarray(env.cfg.episode_steps - 1, jnp.int32))
     after = jax.jit(env.step)(last, jnp.zeros(env.action_size))
     assert bool(after.truncated) and int(after.step) == 0        # the time limit started a new episode
     assert float(after.kick_scale) == pytest.approx(0.3) and float(after.assist_scale) == pytest.approx(0.6)
+    assert float(after.command_scale) == 0.0
+    # scale 0: the start box (forward only, commands.start_*), not the stage's ranges
+    vx, vy, yaw = np.asarray(after.command)
+    assert 0.15 <= vx <= 0.25 and vy == 0.0 and yaw == 0.0
+
+
+def test_command_ranges_move_linearly_from_the_start_box_to_the_stage_ranges():
+    from bruce_rl.env.config import Commands
+
+    c = Commands(vx_mps=(-0.1, 0.2), vy_mps=(-0.1, 0.1), yaw_rate=(-0.5, 0.5), start_vx_mps=(0.15, 0.25))
+    assert c.ranges(1.0) == ([-0.1, -0.1, -0.5], [0.2, 0.1, 0.5])
+    assert c.ranges(0.0) == ([0.15, 0.0, 0.0], [0.25, 0.0, 0.0])
+    lo, hi = c.ranges(0.5)
+    np.testing.assert_allclose(lo, [0.025, -0.05, -0.25])       # halfway, by hand
+    np.testing.assert_allclose(hi, [0.225, 0.05, 0.25])
+    with pytest.raises(ValueError, match="start_vx_mps"):
+        Commands(start_vx_mps=(0.3, 0.2))
 
 
 def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():

@@ -51,12 +51,13 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
     ckpts = run / "stand" / "checkpoints"
-    deadline = time.time() + 240
+    deadline = time.time() + 480    # a loaded machine is slow to compile; an idle one breaks early
     while time.time() < deadline and proc.poll() is None:
         if len(list(ckpts.glob("step_*.json"))) >= 2:
             break
         time.sleep(0.5)
     assert proc.poll() is None, proc.stderr.read()
+    assert len(list(ckpts.glob("step_*.json"))) >= 2, "the run wrote no two checkpoints within 480 s"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
 
@@ -94,11 +95,12 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
 
 def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_path):
     run = tmp_path / "run"
-    # the kicks stage's push curriculum grows at every iteration here (a window of 1, any survival)
-    # and the propelling assistant falls by half at every iteration (kicks first, then the assist)
+    # the kicks stage's push curriculum grows at every iteration here (a window of 1, any survival),
+    # then the command curriculum, then the propelling assistant falls by half at every iteration
     cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={4 * ITER}",
                "stand.min_steps=0", "kicks.min_steps=0", "eval_episodes=2", "video_seconds=0.1",
-               "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5",
+               "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5", "kicks.kick_scale_start=0.5",
+               "kicks.command_scale_start=0.5", "kicks.command_scale_step=0.5", "kicks.command_scale_tracking=0",
                "kicks.assist_survival=0", "kicks.assist_step=0.5", "env.assist_gain=0.05",
                "ppo.symmetry_weight=0.5")
     logs = []
@@ -124,11 +126,12 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
         assert (d / "policy" / "policy.json").is_file()
         ev = result["stages"][stage]["eval"]
         assert ev["policy"]["episodes"] == 2 and ev["zero_action"]["episodes"] == 2
-    # the push curriculum: the stand stage (no curriculum) at full speed; kicks from 0, then 50 %
-    scales = {st: [(float(r["kick_scale"]), float(r["assist_scale"])) for r in curves.read_rows(run / st / "metrics.csv")]
-              for st in ("stand", "kicks")}
-    # (a stage's first window is full after its first iteration: the kicks grow, then the assist falls)
-    assert scales == {"stand": [(1.0, 1.0)], "kicks": [(0.0, 1.0), (0.5, 1.0), (1.0, 1.0), (1.0, 0.5)]}
+    # the curriculums: the stand stage (none) at full scale; in kicks (a stage's first window is full
+    # after its first iteration) the kicks grow, then the commands widen, then the assist falls
+    scales = {st: [tuple(float(r[k]) for k in ("kick_scale", "command_scale", "assist_scale"))
+                   for r in curves.read_rows(run / st / "metrics.csv")] for st in ("stand", "kicks")}
+    assert scales == {"stand": [(1.0, 1.0, 1.0)],
+                      "kicks": [(0.5, 0.5, 1.0), (1.0, 0.5, 1.0), (1.0, 1.0, 1.0), (1.0, 1.0, 0.5)]}
     assert "kicks at" not in result["stages"]["kicks"]["reason"] and "assistant at 50%" in result["stages"]["kicks"]["reason"]
     assert "kicks at" not in result["stages"]["stand"]["reason"]
     # servos holding the nominal pose stand through a 0.8 s episode without kicks

@@ -73,12 +73,12 @@ def sim_survival(onnx_path: str | Path, episodes: int, seconds: float, seed: int
 
 def fixed_command(commands, command):
     """The environment's ``Commands`` with every draw equal to ``command`` (vx, vy, yaw rate): a
-    uniform draw on [c, c] is c, at every reset and resample."""
+    uniform draw on [c, c] is c, at every reset and resample, whatever the command curriculum's scale."""
     c = [float(v) for v in command]
     if len(c) != 3:
         raise UserError(f"a velocity command is three numbers (vx m/s, vy m/s, yaw rate rad/s), got {list(command)}")
-    return dataclasses.replace(commands, vx_mps=(c[0], c[0]), vy_mps=(c[1], c[1]), yaw_rate=(c[2], c[2]),
-                               zero_probability=0.0)
+    box = {"vx_mps": (c[0], c[0]), "vy_mps": (c[1], c[1]), "yaw_rate": (c[2], c[2])}
+    return dataclasses.replace(commands, **box, **{f"start_{k}": v for k, v in box.items()}, zero_probability=0.0)
 
 
 def env_survival(policy_folder: str | Path, episodes: int, seconds: float, seed: int = 1234, command=None,

@@ -163,10 +163,30 @@ class Commands:
     # not in the paper: the share of the zero commands that order stepping in place (the gait clock
     # runs at zero velocity: gait.py); 0 = the paper's commands
     step_probability: float = 0.0
+    # not in the paper: the box a command curriculum starts from (``EnvState.command_scale`` 0; each
+    # bound moves linearly to the ranges above at 1, where the paper's stages stay). Forward only:
+    # with every command mixed in from the start the policy learnt to fall at 0.2 m/s, with these
+    # it walked (measured: docs/training.md, G5 and G7)
+    start_vx_mps: tuple[float, float] = (0.15, 0.25)
+    start_vy_mps: tuple[float, float] = (0.0, 0.0)
+    start_yaw_rate: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.step_probability <= 1.0:
             raise ValueError(f"commands.step_probability must be in [0, 1], got {self.step_probability}")
+        for name in ("vx_mps", "vy_mps", "yaw_rate", "start_vx_mps", "start_vy_mps", "start_yaw_rate"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi:
+                raise ValueError(f"commands.{name} must be [low, high] with low <= high, got [{lo}, {hi}]")
+
+    def ranges(self, scale):
+        """``(lo, hi)`` [vx, vy, yaw rate] of the commands at curriculum scale ``scale`` (1: the
+        ranges, 0: the start box), as arrays of ``scale``'s library (numpy or jax.numpy)."""
+        full = (self.vx_mps, self.vy_mps, self.yaw_rate)
+        start = (self.start_vx_mps, self.start_vy_mps, self.start_yaw_rate)
+        lo = [(1.0 - scale) * s[0] + scale * f[0] for s, f in zip(start, full)]
+        hi = [(1.0 - scale) * s[1] + scale * f[1] for s, f in zip(start, full)]
+        return lo, hi
 
 
 @dataclasses.dataclass(frozen=True)
@@ -331,10 +351,12 @@ def _stage_configs() -> dict[str, EnvConfig]:
                                        reward_shape=shape, randomization=floors),
         # ASSUMED sigma: the default 0.25 pays standing still at a walking command nearly the whole
         # tracking reward (docs/training.md, "Settings"); the balancing stages keep 0.25
+        # ours: the command x clock products (2 harmonics): without them the policy kept its
+        # episodes a quarter as often while learning to walk (measured: docs/training.md, G7/G8)
         "walk": dataclasses.replace(base, terrain="rough", reward_scales=walking, randomization=floors,
                                     commands=dataclasses.replace(base.commands, zero_probability=0.3,
                                                                  step_probability=0.5),
-                                    reward_shape=dataclasses.replace(shape, tracking_sigma=0.1)),
+                                    reward_shape=dataclasses.replace(shape, tracking_sigma=0.1), clock_command=2),
     }
 
 
@@ -348,14 +370,16 @@ STAGES = tuple(_STAGES)
 
 def paper_stage(name: str) -> EnvConfig:
     """The stage ``name`` as the paper has it: every addition of ``_stage_configs`` undone (the
-    paper's observation, no orders to step in place, no push allowance, no swing load, the
-    feet-phase defaults, the paper's kicks per stage); the balancing stages' capture point stays."""
+    paper's observation (no clock, no command x clock), no orders to step in place, no push
+    allowance, no swing load, the feet-phase defaults, the paper's kicks per stage); the balancing
+    stages' capture point stays. The goals' curriculums (push, command) are
+    ``training/curriculum.py``'s: ``--set walk.command_scale_start=1`` etc."""
     cfg, base = stage(name), EnvConfig()
     d = dataclasses.replace(cfg.disturbances, kicks=name in ("terrain", "walk"),
                             kick_interval_steps=base.disturbances.kick_interval_steps,
                             kick_speed_mps=base.disturbances.kick_speed_mps)
     return dataclasses.replace(
-        cfg, gyro=base.gyro, gait_clock=base.gait_clock, gait=base.gait, disturbances=d,
+        cfg, gyro=base.gyro, gait_clock=base.gait_clock, clock_command=base.clock_command, gait=base.gait, disturbances=d,
         randomization=dataclasses.replace(cfg.randomization, floor_probability=0.0),
         commands=dataclasses.replace(cfg.commands, step_probability=0.0),
         reward_scales=dataclasses.replace(cfg.reward_scales, swing_load=0.0, feet_phase=base.reward_scales.feet_phase),

@@ -112,6 +112,9 @@ class EnvState:
     # [] the propelling assistant's share of ``assist_gain`` (1 = as configured): an assist
     # curriculum lowers it between training iterations; a new episode keeps it
     assist_scale: jax.Array
+    # [] where the command ranges stand between ``commands.start_*`` (0) and the configured ranges
+    # (1, the paper's): a command curriculum sets it between training iterations; a new episode keeps it
+    command_scale: jax.Array
 
 
 class LocomotionEnv:
@@ -312,11 +315,10 @@ class LocomotionEnv:
         return dataclasses.replace(rnd, floor_friction=jnp.asarray(friction, f32), floor_solref=jnp.asarray(solref, f32),
                                    floor_solimp=jnp.asarray(solimp, f32), floor_custom=jnp.ones((), bool))
 
-    def _sample_command(self, key):
+    def _sample_command(self, key, scale=1.0):
         c = self.cfg.commands
         k1, k2 = jax.random.split(key)
-        lo = jnp.array([c.vx_mps[0], c.vy_mps[0], c.yaw_rate[0]])
-        hi = jnp.array([c.vx_mps[1], c.vy_mps[1], c.yaw_rate[1]])
+        lo, hi = (jnp.stack([jnp.asarray(b, jnp.float32) for b in bounds]) for bounds in c.ranges(scale))
         cmd = jax.random.uniform(k1, (3,), minval=lo, maxval=hi)
         return jnp.where(jax.random.uniform(k2) < c.zero_probability, 0.0, cmd)
 
@@ -434,11 +436,13 @@ class LocomotionEnv:
         return jnp.concatenate(list(parts.values()))
 
     # ------------------------------------------------------------------ reset
-    def reset(self, key) -> EnvState:
-        """A new episode: the randomisation and the command drawn from ``key``."""
+    def reset(self, key, command_scale=1.0) -> EnvState:
+        """A new episode: the randomisation and the command drawn from ``key`` (from the ranges at
+        ``command_scale``, which the episode keeps)."""
         k_rnd, k_cmd, k_order, k_start = jax.random.split(key, 4)
-        command = self._sample_command(k_cmd)
-        return self.start(k_start, self.randomize(k_rnd), command, self._sample_order(k_order, command))
+        command = self._sample_command(k_cmd, command_scale)
+        state = self.start(k_start, self.randomize(k_rnd), command, self._sample_order(k_order, command))
+        return dataclasses.replace(state, command_scale=jnp.asarray(command_scale, jnp.float32))
 
     def start(self, key, rnd: Randomized, command, step_order=False) -> EnvState:
         """A new episode of the robot ``rnd`` (``nominal_randomization``, ``with_floor``, or
@@ -480,7 +484,7 @@ class LocomotionEnv:
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, timer, step_order,
                         jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
-                        attitude_error, jnp.ones(()), jnp.zeros(3), jnp.ones(()))
+                        attitude_error, jnp.ones(()), jnp.zeros(3), jnp.ones(()), jnp.ones(()))
 
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):
@@ -553,7 +557,7 @@ class LocomotionEnv:
         metrics["gait/pushed"] = (push_timer > 0).astype(jnp.float32)
 
         resample = jnp.mod(step_count, cfg.commands.resample_steps) == 0
-        new_command = self._sample_command(k_cmd)
+        new_command = self._sample_command(k_cmd, state.command_scale)
         command = jnp.where(resample, new_command, state.command)
         step_order = jnp.where(resample, self._sample_order(k_order, new_command), state.step_order)
         new = EnvState(physics, seen.history.reshape(-1),
@@ -562,7 +566,7 @@ class LocomotionEnv:
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
                        push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
                        key, reward, end.done, end.truncated, metrics, seen.attitude_error, state.kick_scale, tracked,
-                       state.assist_scale)
+                       state.assist_scale, state.command_scale)
         return self._reset_done(new, k_reset)
 
     def _act(self, state: EnvState, action) -> "_Act":
@@ -655,8 +659,9 @@ class LocomotionEnv:
     def _reset_done(self, new: EnvState, key) -> EnvState:
         """Environments that ended, fell or diverged start a new episode (new randomisation). The
         step's reward, flags and metrics describe the episode that just ended."""
-        fresh = dataclasses.replace(self.reset(key), reward=new.reward, done=new.done, truncated=new.truncated,
-                                    metrics=new.metrics, kick_scale=new.kick_scale, assist_scale=new.assist_scale)
+        fresh = dataclasses.replace(self.reset(key, new.command_scale), reward=new.reward, done=new.done,
+                                    truncated=new.truncated, metrics=new.metrics, kick_scale=new.kick_scale,
+                                    assist_scale=new.assist_scale)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(new.done, a, b), fresh, new)
 
     @property

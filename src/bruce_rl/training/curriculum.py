@@ -50,8 +50,23 @@ class StageGoal:
     # current share shows ``assist_survival``; the criterion above counts only once it is 0
     assist_step: float = 0.1
     assist_survival: float = 0.5
+    # Command curriculum (ours; paper: the stage's command ranges from its start = 1.0): the
+    # commands are drawn from ``env.commands.start_*`` at 0, moving linearly to the stage's ranges
+    # at 1; the scale starts at ``command_scale_start`` and grows by ``command_scale_step`` each time
+    # a full window at the current scale shows the mean tracking (as ``tracking`` above)
+    # ``command_scale_tracking`` and the survival ``kick_scale_survival``; the criterion above counts
+    # only at 1
+    command_scale_start: float = 1.0
+    command_scale_step: float = 0.25
+    command_scale_tracking: float = 0.65
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.command_scale_start <= 1.0:
+            raise UserError(f"command_scale_start must be in [0, 1] (1: the stage's command ranges, 0: "
+                            f"env.commands.start_*), got {self.command_scale_start}")
+        if self.command_scale_start < 1.0 and self.command_scale_step <= 0:
+            raise UserError(f"command_scale_step must be > 0 for the commands to widen from "
+                            f"{self.command_scale_start}, got {self.command_scale_step}")
         if not 0.0 <= self.kick_scale_start <= 1.0:
             raise UserError(f"kick_scale_start must be in [0, 1] (1: the stage's kicks at full speed), "
                             f"got {self.kick_scale_start}")
@@ -84,8 +99,9 @@ CURRICULUM: dict[str, Stage] = {s.name: s for s in (
     # ASSUMED start: the paper's kicks (0.2-0.45 m/s every 50 steps) are 3 x as frequent as the
     # kicks stage's large ones, so these stages start them at half speed
     Stage("terrain", StageGoal(max_steps=8_000_000, kick_scale_start=0.5)),
+    # ours: forward commands first, widened as the tracking shows (measured: docs/training.md, G7)
     Stage("walk", StageGoal(min_steps=5_000_000, max_steps=40_000_000, survival=0.9, tracking=0.6,
-                            kick_scale_start=0.5)),
+                            kick_scale_start=0.5, command_scale_start=0.0)),
 )}
 if tuple(CURRICULUM) != STAGES:
     raise RuntimeError(f"the curriculum's goals ({', '.join(CURRICULUM)}) and env/config.py's stage environments "

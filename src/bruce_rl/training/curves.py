@@ -40,8 +40,8 @@ def draw(rows: list[dict], stage: str, target, **savefig) -> None:
                 a.plot(steps, [r[k] for r in rows], label=k[cut:])
 
     plot(ax[0, 0], ["survival"])
-    # the push curriculum's kick speed, the assist curriculum's share of the assistant
-    shown = [k for k in ("kick_scale", "assist_scale") if any(r.get(k, 1.0) < 1.0 for r in rows)]
+    # the push curriculum's kick speed, the assist curriculum's share of the assistant, the command curriculum's scale
+    shown = [k for k in ("kick_scale", "assist_scale", "command_scale") if any(r.get(k, 1.0) < 1.0 for r in rows)]
     if shown:
         plot(ax[0, 0], shown)
         ax[0, 0].legend(fontsize=7)

@@ -361,10 +361,13 @@ class _StageLoop:
             else self.goal.kick_scale_start
         # the assist curriculum's share of env.assist_gain (without an assistant it stays 1 and acts on nothing)
         self.assist_scale = float(rows[-1].get("assist_scale", 1.0)) if rows else 1.0
+        # the command curriculum's scale (1: the stage's command ranges)
+        self.command_scale = float(rows[-1].get("command_scale", self.goal.command_scale_start)) if rows \
+            else self.goal.command_scale_start
         for r in rows[-self.goal.window:]:
-            if float(r.get("kick_scale", self.kick_scale)) == self.kick_scale and \
-                    float(r.get("assist_scale", self.assist_scale)) == self.assist_scale:
-                self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"]})
+            if all(float(r.get(k, now)) == now for k, now in self._scales().items()):
+                self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"],
+                                    "tracking": self._tracking(r)})
         key = jax.random.PRNGKey(cfg.ppo.seed + int(ts.env_steps))
         self.rts = learner.replicate(ts)
         self.env_state = learner.reset_envs(key)
@@ -382,12 +385,19 @@ class _StageLoop:
         """Whether the propelling assistant still acts (``env.assist_gain`` > 0 and its share > 0)."""
         return self.env.cfg.assist_gain > 0.0 and self.assist_scale > 0.0
 
+    def _scales(self) -> dict[str, float]:
+        """The curriculums' current scales, as ``EnvState`` and ``metrics.csv`` name them."""
+        return {"kick_scale": self.kick_scale, "assist_scale": self.assist_scale, "command_scale": self.command_scale}
+
+    def _tracking(self, stats: dict) -> float:
+        """The mean velocity-tracking reward per step relative to its weight (``StageGoal.tracking``)."""
+        return float(stats.get("reward/tracking_lin_vel", 0.0)) / max(cfg_scale(self.env, "tracking_lin_vel"), 1e-9)
+
     def _apply_scales(self) -> None:
         ps = self.env_state.pipeline_state
         shape = np.shape(ps.kick_scale)
         self.env_state = self.env_state.replace(pipeline_state=dataclasses.replace(
-            ps, kick_scale=np.full(shape, self.kick_scale, np.float32),
-            assist_scale=np.full(shape, self.assist_scale, np.float32)))
+            ps, **{k: np.full(shape, v, np.float32) for k, v in self._scales().items()}))
 
     def _lower_assist(self, surv: float) -> None:
         """The assist curriculum (``StageGoal.assist_*``): a full window of iterations at the
@@ -417,6 +427,24 @@ class _StageLoop:
         tqdm.write(f"[{self.stage}] survival {surv:.2f} >= {goal.kick_scale_survival}: kicks at "
                    f"{self.kick_scale:.0%} of their speed from {self.steps:,} steps")
 
+    def _widen_commands(self, surv: float) -> None:
+        """The command curriculum (``StageGoal.command_scale_*``): a full window of iterations at the
+        current scale with the tracking and survival asked for widens the command ranges by one step.
+        Commands already drawn stand until their resampling (``commands.resample_steps``)."""
+        goal = self.goal
+        if self.command_scale >= 1.0 or len(self.window) < self.window.maxlen or surv < goal.kick_scale_survival:
+            return
+        tracking = float(np.mean([w["tracking"] for w in self.window]))
+        if tracking < goal.command_scale_tracking:
+            return
+        self.command_scale = min(1.0, round(self.command_scale + goal.command_scale_step, 6))
+        self.window.clear()
+        self._apply_scales()
+        from tqdm import tqdm
+
+        tqdm.write(f"[{self.stage}] tracking {tracking:.2f} >= {goal.command_scale_tracking}: commands at "
+                   f"{self.command_scale:.0%} of the way to the stage's ranges from {self.steps:,} steps")
+
     def save(self) -> None:
         cfg = self.cfg
         meta = {"config": to_dict(cfg), "stage": self.stage, "git": checkpoint.git_revision(), "hardware": hardware(),
@@ -439,6 +467,7 @@ class _StageLoop:
                                 sps=f"{row['steps_per_s']:.0f}", refresh=False)
                 reason = self.advanced(stats, surv, n_ep)
                 self._grow_kicks(surv)
+                self._widen_commands(surv)
                 self._lower_assist(surv)
                 if reason is not None:
                     return reason
@@ -461,12 +490,11 @@ class _StageLoop:
         stats = {k: float(np.asarray(v)[0]) for k, v in stats.items()}
         dt = time.time() - t0
         self.steps += n
-        self.window.append({"steps": n, "falls": stats["falls"]})
+        self.window.append({"steps": n, "falls": stats["falls"], "tracking": self._tracking(stats)})
         surv, n_ep = _window_stats(self.window, self.env.cfg.episode_steps)
         self.wall_s = self.current_wall_s()
         row = {"env_steps": self.steps, "wall_s": self.wall_s, "steps_per_s": n / dt, "survival": surv,
-               "window_episodes": n_ep, "kick_scale": self.kick_scale,
-               "assist_scale": self.assist_scale,
+               "window_episodes": n_ep, **self._scales(),
                "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
         self.logger.log(row, self.steps)
         self._iterations += 1
@@ -517,14 +545,15 @@ class _StageLoop:
     def advanced(self, stats: dict, surv: float, n_ep: float) -> str | None:
         """Why the stage ends after this iteration (its criterion or its step budget), or None."""
         goal, steps = self.goal, self.steps
-        tracking = stats.get("reward/tracking_lin_vel", 0.0) / max(cfg_scale(self.env, "tracking_lin_vel"), 1e-9)
-        if self.kick_scale >= 1.0 and not self.assisted and steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
+        tracking = self._tracking(stats)
+        if self.kick_scale >= 1.0 and self.command_scale >= 1.0 and not self.assisted and steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
                 (goal.tracking <= 0 or tracking >= goal.tracking):
             return (f"criterion: survival {surv:.3f} >= {goal.survival} over {n_ep:.0f} episodes' steps"
                     + (f", tracking {tracking:.2f} >= {goal.tracking}" if goal.tracking > 0 else ""))
         if steps >= goal.max_steps:
             kicks = f", kicks at {self.kick_scale:.0%} of their speed" if self.kick_scale < 1.0 else ""
             kicks += f", the assistant at {self.assist_scale:.0%}" if self.assisted else ""
+            kicks += f", commands at {self.command_scale:.0%}" if self.command_scale < 1.0 else ""
             return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f}{kicks})"
         return None
 
