@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.control.controller import Controller, ControllerConfig, torque_actuated
-from bruce_rl.control.estimator import EstimatorConfig, SensedState, SensorNoise, rotation
+from bruce_rl.control.estimator import EstimateError, EstimatorConfig, SensedState, SensorNoise
 from bruce_rl.env import termination
 from bruce_rl.model import BuildOptions, build
 
@@ -59,7 +59,7 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
     mujoco.mj_forward(model, data)
     if estimator is not None:
         sensed = SensedState(model, data, estimator, noise)
-        err_tilt, err_vel = [], []
+        errors = EstimateError(model)
     ctl = Controller(config).reset(model, sensed.seen if estimator is not None else data)
     dt = model.opt.timestep
     n = int(round(seconds / dt))
@@ -70,15 +70,13 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
     x_walk0 = 0.0
     k = 0
     base = data.joint("floating_base").qpos   # a view: position x y z, quaternion
-    qa, da = int(model.joint("floating_base").qposadr[0]), int(model.joint("floating_base").dofadr[0])
     for k in range(n):
         if estimator is None:
             data.ctrl[:] = ctl.control(model, data, cmd_fn(data.time))
         else:
             seen = sensed.update(data, ctl.stance_feet)
             data.ctrl[:] = ctl.control(model, seen, cmd_fn(data.time), touch=sensed.touch())
-            err_tilt.append(_tilt_error_deg(seen.qpos[qa + 3:qa + 7], data.qpos[qa + 3:qa + 7]))
-            err_vel.append(float(np.linalg.norm(seen.qvel[da:da + 3] - data.qvel[da:da + 3])))
+            errors.add(seen, data)
         times[k] = ctl.last_compute_s
         com_x[k] = ctl.last["rs"].com[0]
         if walk_start is None and ctl.phase == "walk":
@@ -108,17 +106,5 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
                      compute_ms_max=float(ts.max()),
                      planner_fallbacks=sum(ctl.fallbacks["planner"].values()),
                      wbc_fallbacks=sum(ctl.fallbacks["wbc"].values()),
-                     **(_estimate_errors(err_tilt, err_vel) if estimator is not None else {}))
-
-
-def _tilt_error_deg(q_est: np.ndarray, q_true: np.ndarray) -> float:
-    """The angle between the estimated and the true base z axes (the tilt; yaw is unobserved)."""
-    z = [rotation(q)[:, 2] for q in (q_est, q_true)]
-    return float(np.degrees(np.arccos(np.clip(z[0] @ z[1], -1.0, 1.0))))
-
-
-def _estimate_errors(tilt: list[float], vel: list[float]) -> dict:
-    rms = lambda x: float(np.sqrt(np.mean(np.square(x))))   # noqa: E731
-    return {"state": "estimated", "estimate_tilt_deg_rms": rms(tilt), "estimate_tilt_deg_max": float(np.max(tilt)),
-            "estimate_velocity_rms": rms(vel), "estimate_velocity_max": float(np.max(vel))}
+                     **({"state": "estimated", **errors.summary()} if estimator is not None else {}))
 

@@ -20,8 +20,10 @@ this module fills from what BRUCE measures, never from the simulator's state:
 
 ``SimSensors`` reads them from the simulator's sensors with the evaluation's sensor model
 (``SensorNoise``): uniform noise of the environment's ``obs_noise`` on the IMU and
-the encoders, a fixed IMU tilt (the environment's ``imu_tilt_rad``). ``closed_loop.run(...,
-estimator=...)`` wires it in; the true-state mode stays the default.
+the encoders, a fixed IMU tilt (the environment's ``imu_tilt_rad``), optionally the IMU's
+displacement (``imu_displacement_m``) and the observation delay (``Latency.obs_delay_std_s``).
+``closed_loop.run(..., estimator=...)`` and the evaluation (``rollout.run_mpc(..., state=
+"estimated")``) wire it in; the true-state mode stays the default.
 """
 
 from __future__ import annotations
@@ -45,6 +47,16 @@ class SensorNoise:
     uniform: float = 0.03          # [P] +-0.03 on IMU and joint readings (rad, rad/s; x 9.81 m/s^2 on acc)
     imu_tilt_rad: float = 0.06     # [P] a fixed tilt of the IMU, drawn per run (uniform per axis)
     seed: int = 0
+    # the IMU's mounting as given (rotation vector, rad), in place of the draw: the evaluation's
+    # runs give the one the policy's run of the same job meets (none on the nominal robot)
+    tilt: tuple[float, float, float] | None = None
+    # the accelerometer's offset from the IMU site (site frame, m): a rigid body's alpha x r + w x (w x r)
+    imu_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # the policy's observation delay (env/latency.py): |N(0, std^2)| clipped to one period, drawn
+    # once per ``delay_period_s`` (the policy's control step), every reading interpolated between
+    # the two ticks around it; 0 = none
+    delay_std_s: float = 0.0
+    delay_period_s: float = 0.02
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +87,7 @@ class SimSensors:
     def __init__(self, model: mujoco.MjModel, noise: SensorNoise = SensorNoise()):
         self.noise = noise
         self.rng = np.random.default_rng(noise.seed)
-        self.tilt = imu_tilt(noise, self.rng)
+        self.tilt = imu_tilt(noise, self.rng) if noise.tilt is None else rotation_from_vector(noise.tilt)
 
         def adr(name, n=1):
             sensor = model.sensor(name)
@@ -84,20 +96,60 @@ class SimSensors:
         self._gyro, self._acc = adr("imu_gyro", 3), adr("imu_acc", 3)
         self._pos = np.concatenate([adr(f"{a}_pos") for a in ACTUATORS])
         self._vel = np.concatenate([adr(f"{a}_vel") for a in ACTUATORS])
+        self._offset = np.asarray(noise.imu_offset_m, float)
+        if np.any(self._offset):
+            self._quat, self._angacc = adr("imu_quat", 4), adr("imu_angacc", 3)
+        self.dt = model.opt.timestep
+        self._period = max(1, int(round(noise.delay_period_s / self.dt)))
+        self._past: list[np.ndarray] = []       # noisy readings, newest first, as one vector each
+        self._ticks = 0
+        self.delay_s = 0.0
 
     def read(self, data: mujoco.MjData) -> Readings:
+        """This tick's readings (after the observation delay, if any: ``delay_s`` in the past)."""
         sd, u, scale = data.sensordata, self.noise.uniform, self.tilt.T
+        acc = sd[self._acc]
+        if np.any(self._offset):      # the environment's rigid-body displacement (LocomotionEnv.imu)
+            omega, r = sd[self._gyro], self._offset
+            alpha = rotation(sd[self._quat]).T @ sd[self._angacc]          # world -> site
+            acc = acc + np.cross(alpha, r) + np.cross(omega, np.cross(omega, r))
 
         def noisy(x, k=1.0):
             return x + self.rng.uniform(-u * k, u * k, x.shape) if u > 0 else x
 
-        return Readings(gyro=noisy(scale @ sd[self._gyro]), acc=noisy(scale @ sd[self._acc], 9.81),
-                        motor_pos=noisy(sd[self._pos].copy()), motor_vel=noisy(sd[self._vel].copy()))
+        now = Readings(gyro=noisy(scale @ sd[self._gyro]), acc=noisy(scale @ acc, 9.81),
+                       motor_pos=noisy(sd[self._pos].copy()), motor_vel=noisy(sd[self._vel].copy()))
+        if self.noise.delay_std_s <= 0:
+            return now
+        return self._delayed(now)
+
+    def _delayed(self, now: Readings) -> Readings:
+        """``now`` seen ``delay_s`` late, linear between the two ticks around it (as
+        ``latency.delayed_observation`` between two control steps); before the run has that much
+        past, its first reading."""
+        n = self.noise
+        self._past.insert(0, np.concatenate([now.gyro, now.acc, now.motor_pos, now.motor_vel]))
+        del self._past[self._period + 2:]
+        if self._ticks % self._period == 0:
+            self.delay_s = min(abs(n.delay_std_s * self.rng.standard_normal()), n.delay_period_s)
+        self._ticks += 1
+        x = self.delay_s / self.dt
+        i = int(np.floor(x))
+        w = x - i
+        last = len(self._past) - 1
+        v = (1.0 - w) * self._past[min(i, last)] + w * self._past[min(i + 1, last)]
+        k = len(ACTUATORS)
+        return Readings(gyro=v[:3], acc=v[3:6], motor_pos=v[6:6 + k], motor_vel=v[6 + k:])
 
 
 def imu_tilt(noise: SensorNoise, rng: np.random.Generator) -> np.ndarray:
     """The IMU's fixed mounting rotation of one run (roll, pitch, yaw each uniform in +-imu_tilt_rad)."""
-    r = rng.uniform(-noise.imu_tilt_rad, noise.imu_tilt_rad, 3)
+    return rotation_from_vector(rng.uniform(-noise.imu_tilt_rad, noise.imu_tilt_rad, 3))
+
+
+def rotation_from_vector(r) -> np.ndarray:
+    """The 3 x 3 rotation of a rotation vector (axis x angle, rad)."""
+    r = np.asarray(r, float)
     quat = np.zeros(4)
     mujoco.mju_axisAngle2Quat(quat, r / max(np.linalg.norm(r), 1e-12), float(np.linalg.norm(r)))
     mat = np.zeros(9)
@@ -274,6 +326,35 @@ class SensedState:
 
     def touch(self) -> dict[str, float]:
         return self.estimator.touch()
+
+
+class EstimateError:
+    """The estimate's error against the simulator's truth, tick by tick: the tilt (the angle
+    between the estimated and the true base z axes; yaw is unobserved) and the base's linear
+    velocity (world frame)."""
+
+    def __init__(self, model: mujoco.MjModel):
+        free = model.joint("floating_base")
+        self._qa, self._da = int(free.qposadr[0]), int(free.dofadr[0])
+        self.tilt_deg: list[float] = []
+        self.velocity: list[float] = []
+
+    def add(self, seen: mujoco.MjData, truth: mujoco.MjData) -> None:
+        qa, da = self._qa, self._da
+        z = [rotation(q)[:, 2] for q in (seen.qpos[qa + 3:qa + 7], truth.qpos[qa + 3:qa + 7])]
+        self.tilt_deg.append(float(np.degrees(np.arccos(np.clip(z[0] @ z[1], -1.0, 1.0)))))
+        self.velocity.append(float(np.linalg.norm(seen.qvel[da:da + 3] - truth.qvel[da:da + 3])))
+
+    def summary(self) -> dict:
+        """RMS and max over the ticks so far (``closed_loop.RunResult``'s ``estimate_*`` fields)."""
+        def rms(x):
+            return float(np.sqrt(np.mean(np.square(x))))
+
+        if not self.tilt_deg:
+            return {"estimate_tilt_deg_rms": None, "estimate_tilt_deg_max": None,
+                    "estimate_velocity_rms": None, "estimate_velocity_max": None}
+        return {"estimate_tilt_deg_rms": rms(self.tilt_deg), "estimate_tilt_deg_max": float(np.max(self.tilt_deg)),
+                "estimate_velocity_rms": rms(self.velocity), "estimate_velocity_max": float(np.max(self.velocity))}
 
 
 def rotation(quat) -> np.ndarray:
