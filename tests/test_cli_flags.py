@@ -21,6 +21,7 @@ WALK = Path(__file__).resolve().parents[1] / "policies" / "walk"
     (["eval", "--controller", "mpc", "--policy", "policies/walk"], ["--policy"]),
     (["eval", "--controller", "mpc", "--engine-gap", "mjx"], ["--engine-gap"]),
     (["eval", "--controller", "mpc", "--engine", "mjx"], ["--engine"]),
+    (["eval", "--state", "estimated"], ["--state"]),
 ])
 def test_flags_that_do_not_apply_are_refused_by_name(tmp_path, monkeypatch, capsys, argv, needles):
     monkeypatch.chdir(tmp_path)

@@ -569,3 +569,99 @@ def test_the_real_time_benchmark_times_every_tick_and_its_parts(state):
     assert 0.0 <= result["real_time_share"] <= 1.0
     table = mpc.markdown(result)
     assert "p99" in table and "| wbc |" in table and "QP fallbacks" in table
+
+
+# ------------------------------------------------------------------ the evaluation on the estimated state
+def test_the_sensors_carry_the_given_tilt_and_the_policys_observation_delay(bruce):
+    """A given mounting rotation turns the gyro as a hand-made rotation about x does; a delay
+    clipped to one period (the policy's 20 ms step, env/latency.py) shows each tick the exact
+    reading of 10 ticks (20 ms at 500 Hz) earlier, the first reading before that."""
+    from bruce_rl.control.estimator import SensorNoise, SimSensors
+    from bruce_rl.model import ACTUATORS
+
+    m = torque_actuated(bruce.model)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    a = 0.05
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    tilted = SimSensors(m, SensorNoise(uniform=0.0, tilt=(a, 0.0, 0.0)))
+    late = SimSensors(m, SensorNoise(uniform=0.0, tilt=(0.0, 0.0, 0.0), delay_std_s=1e3, delay_period_s=0.02))
+    pos = [int(m.sensor(f"{name}_pos").adr[0]) for name in ACTUATORS]
+    exact, seen = [], []
+    for _ in range(30):                 # unpowered: the robot sags, every reading moves
+        mujoco.mj_step(m, d)
+        gyro = d.sensor("imu_gyro").data.copy()
+        np.testing.assert_allclose(tilted.read(d).gyro, rx.T @ gyro, atol=1e-12)
+        exact.append((gyro, d.sensordata[pos].copy()))
+        r = late.read(d)
+        seen.append((r.gyro, r.motor_pos))
+    assert np.ptp([e[1] for e in exact], axis=0).max() > 1e-3
+    for k in range(30):
+        want = exact[max(0, k - 10)]
+        np.testing.assert_allclose(seen[k][0], want[0], atol=1e-12)
+        np.testing.assert_allclose(seen[k][1], want[1], atol=1e-12)
+
+
+def test_the_estimate_error_is_the_tilt_and_velocity_difference(bruce):
+    """A base tilted by 2 deg about x and 0.1 m/s off in y against the truth: 2 deg and 0.1 m/s."""
+    from bruce_rl.control.estimator import EstimateError
+
+    m = bruce.model
+    truth, seen = mujoco.MjData(m), mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, truth, m.key("home").id)
+    mujoco.mj_resetDataKeyframe(m, seen, m.key("home").id)
+    free = m.joint("floating_base")
+    qa, da = int(free.qposadr[0]), int(free.dofadr[0])
+    h = np.radians(2.0) / 2
+    seen.qpos[qa + 3:qa + 7] = [np.cos(h), np.sin(h), 0.0, 0.0]
+    truth.qpos[qa + 3:qa + 7] = [1.0, 0.0, 0.0, 0.0]
+    seen.qvel[da + 1] = truth.qvel[da + 1] + 0.1
+    err = EstimateError(m)
+    err.add(seen, truth)
+    err.add(truth, truth)
+    s = err.summary()
+    assert s["estimate_tilt_deg_max"] == pytest.approx(2.0, abs=1e-9)
+    assert s["estimate_tilt_deg_rms"] == pytest.approx(np.sqrt(2.0), abs=1e-6)     # sqrt((4 + 0) / 2)
+    assert s["estimate_velocity_max"] == pytest.approx(0.1, abs=1e-12)
+
+
+def test_the_evaluations_mpc_runs_on_the_estimated_state_and_says_so(tmp_path):
+    """``run_suite(controller="mpc", mpc_state=...)`` on one pushed second: the estimated run
+    follows another path than the true-state run (which repeats itself exactly), so the controller
+    read something other than the truth; the estimator's error is there, non-zero (the sensors are
+    noisy) and small while standing, and its velocity error right after the push is most of the
+    push (an instantaneous push, which the accelerometer never sees); runs.csv, results.json and
+    results.md name the state."""
+    import csv
+    import json
+
+    from bruce_rl.env.config import stage
+    from bruce_rl.evaluation import rollout, scenarios
+    from bruce_rl.evaluation.suite import run_suite
+
+    push = scenarios.Push("forward", (0.3, 0.0), 0.5, 1.0)
+    s = dataclasses.replace(scenarios.suite("quick"), pushes=(push,), mpc_max_s=1.0, videos=False)
+    trajs, results = {}, {}
+    for state in ("true", "estimated"):
+        trajs[state] = []
+        results[state] = run_suite(controller="mpc", suite_name=s, out=tmp_path / state, only=("push",),
+                                   mpc_state=state, progress=lambda _m: None, trajectories=trajs[state])
+    (tr_true,), (tr_est,) = trajs["true"], trajs["estimated"]
+    (again,) = rollout.run_mpc([tr_true.job], 1.0, stage("stand"), progress=lambda _m: None)
+    np.testing.assert_array_equal(again.qpos, tr_true.qpos)
+    n = min(len(tr_true.qpos), len(tr_est.qpos))
+    assert np.abs(tr_est.qpos[:n] - tr_true.qpos[:n]).max() > 1e-4
+    rows = {state: next(csv.DictReader(open(tmp_path / state / "runs.csv"))) for state in trajs}
+    assert rows["true"]["state"] == "true" and rows["true"]["estimate_tilt_deg_rms"] == ""
+    assert rows["estimated"]["state"] == "estimated"
+    est = rows["estimated"]
+    assert 0.01 < float(est["estimate_tilt_deg_rms"]) < 3.0
+    assert 0.001 < float(est["estimate_velocity_mps_rms"]) < 0.1
+    assert float(est["estimate_velocity_mps_max"]) > 0.5 * push.velocity_mps[0]
+    for state in trajs:
+        saved = json.loads((tmp_path / state / "results.json").read_text())
+        assert saved["mpc_state"] == state and (saved["estimator"] is None) == (state == "true")
+        md = (tmp_path / state / "results.md").read_text()
+        assert f"(mpc, {state} state" in md.splitlines()[0]
+    assert "push/forward" in results["estimated"]["estimator"]
+    assert "State estimator error" in (tmp_path / "estimated" / "results.md").read_text()

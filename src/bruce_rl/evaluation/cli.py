@@ -27,9 +27,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
                       "--engine": args.engine if args.engine != "mujoco" else None},
                      "--controller mpc runs the model-based baseline in its own MuJoCo C loop",
                      "or use --controller rl")
+    else:
+        refuse_flags({"--state": args.state}, "--state is what the model-based baseline reads (the policy always "
+                     "reads its sensors)", "or use --controller mpc")
     run_suite(policy=args.policy or "zero", engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
               controller=args.controller, engine_gap_engine=args.engine_gap, only=only or SCENARIOS,
-              videos=not args.no_video)
+              videos=not args.no_video, mpc_state=args.state or "true")
     return 0
 
 
@@ -68,6 +71,11 @@ def add_cli(subparsers) -> None:
     p.add_argument("--controller", default="rl", choices=["rl", "mpc"],
                    help="rl: the policy; mpc: the model-based baseline through the same scenarios")
     p.add_argument("--engine", default="mujoco", choices=list(EVAL_ENGINES), help="physics engine (default MuJoCo C)")
+    # default None, so that --controller rl can refuse it
+    p.add_argument("--state", default=None, choices=["true", "estimated"],
+                   help="--controller mpc: what it reads, the simulator's state (true, the default) or the state "
+                        "estimated from the IMU and motor encoders with the policy's sensor noise, IMU tilt and "
+                        "observation delay (control/estimator.py)")
     p.add_argument("--engine-gap", default=None, choices=list(EVAL_ENGINES),
                    help="also run the training-floor scenarios on this engine and tabulate the differences "
                         "(MJX compiles for minutes on a CPU)")

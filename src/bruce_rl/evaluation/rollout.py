@@ -17,7 +17,9 @@ The env is built with its kicks off (the randomised robustness jobs get the stag
 explicit pushes, ``scenarios.training_kicks``) and an episode longer than any job (no timeout).
 
 The model-based baseline (``--controller mpc``) runs in a plain MuJoCo C loop at 500 Hz, sampled
-every 10 physics steps, with the same pushes, surfaces and fall test.
+every 10 physics steps, with the same pushes, surfaces and fall test, on the simulator's state
+(``state="true"``) or on the state estimated from the IMU and encoders with the policy's sensor
+model (``state="estimated"``, ``mpc_sensor_model``).
 """
 
 from __future__ import annotations
@@ -74,6 +76,8 @@ class Trajectory:
     base_qadr: int               # qpos address of the free joint (model.joint("floating_base").qposadr)
     engine: str = "mujoco"
     solver_fallbacks: int = 0    # the MPC's control ticks whose QP had no solution and fell back (control/wbc.py)
+    state: str | None = None     # the MPC's: "true" (the simulator's state) or "estimated" (IMU + encoders)
+    estimate: dict | None = None  # state "estimated": its error against the truth (estimator.EstimateError.summary)
 
     @property
     def t(self) -> np.ndarray:
@@ -273,21 +277,56 @@ def mpc_model(job: Job, cfg: EnvConfig, nominal: mujoco.MjModel) -> mujoco.MjMod
     gains, which torque sources do not have."""
     model = copy.deepcopy(nominal)
     if job.randomized:
-        env = LocomotionEnv.from_config(eval_config(cfg, 0))   # the process keeps it: built once
-        k_rnd, _ = jax.random.split(jax.random.PRNGKey(job.seed))
-        write_fields(model, env.model_fields(env.randomize(k_rnd)))
+        env, rnd = _policy_draw(job, cfg)
+        write_fields(model, env.model_fields(rnd))
     surf.apply(model, job.surface)
     return model
 
 
-def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[str], None] | None = None) -> list[Trajectory]:
+def _policy_draw(job: Job, cfg: EnvConfig):
+    """``(env, Randomized)``: the robot the policy's run of the randomised ``job`` meets."""
+    env = LocomotionEnv.from_config(eval_config(cfg, 0))   # the process keeps it: built once
+    k_rnd, _ = jax.random.split(jax.random.PRNGKey(job.seed))
+    return env, env.randomize(k_rnd)
+
+
+MPC_STATES = ("true", "estimated")
+
+
+def mpc_sensor_model(job: Job, cfg: EnvConfig):
+    """The sensors the policy's run of ``job`` reads, for the MPC's estimator: the uniform noise
+    ``obs_noise`` (``x 9.81`` on the accelerometer), the IMU's tilt and displacement of the job's
+    robot (none on the nominal robot, ``LocomotionEnv.nominal_randomization``; a randomised job's
+    seed's draw) and the observation delay ``latency.obs_delay_std_s`` drawn once per policy step,
+    seeded by the job."""
+    from bruce_rl.control.estimator import SensorNoise
+
+    tilt = offset = (0.0, 0.0, 0.0)
+    if job.randomized:
+        _, rnd = _policy_draw(job, cfg)
+        tilt = tuple(float(x) for x in np.asarray(rnd.imu_tilt))
+        offset = tuple(float(x) for x in np.asarray(rnd.imu_offset))
+    return SensorNoise(uniform=cfg.disturbances.obs_noise, imu_tilt_rad=cfg.disturbances.imu_tilt_rad,
+                       seed=job.seed, tilt=tilt, imu_offset_m=offset, delay_std_s=cfg.latency.obs_delay_std_s,
+                       delay_period_s=cfg.control_dt_s)
+
+
+def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[str], None] | None = None,
+            state: str = "true") -> list[Trajectory]:
     """The model-based baseline (``bruce_rl.control``) through the same jobs, one at a time, each
     capped at ``max_s``. A randomised job's robot is the one the policy's run of it meets (masses,
     CoM, foot contacts, constraint stiffness and backlash of its seed's draw, written into the MPC's
-    torque-actuated model); the servo gains do not apply to torque sources."""
+    torque-actuated model); the servo gains do not apply to torque sources. ``state``: what the
+    controller reads, the simulator's state ("true") or the estimator's ("estimated",
+    ``control/estimator.py``, from the sensors of ``mpc_sensor_model``; the fall test, the pushes
+    and the recorded trajectory stay the simulator's)."""
     from bruce_rl.control.controller import Controller, ControllerConfig
     from bruce_rl.control.closed_loop import make_sim
+    from bruce_rl.control.estimator import EstimateError, EstimatorConfig, SensedState
+    from bruce_rl.files import UserError
 
+    if state not in MPC_STATES:
+        raise UserError(f"the MPC's state must be one of {', '.join(MPC_STATES)}, got {state!r}")
     progress = progress or say
     nominal, _ = make_sim()
     out = []
@@ -295,7 +334,12 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
         model = mpc_model(j, cfg, nominal)
         data = mujoco.MjData(model)
         mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
-        ctl = Controller(ControllerConfig()).reset(model, data)
+        sensed = errors = None
+        if state == "estimated":
+            mujoco.mj_forward(model, data)      # the sensors at the keyframe, for the estimator's start
+            sensed = SensedState(model, data, EstimatorConfig(), mpc_sensor_model(j, cfg))
+            errors = EstimateError(model)
+        ctl = Controller(ControllerConfig()).reset(model, data if sensed is None else sensed.seen)
         sub = int(round(cfg.control_dt_s / model.opt.timestep))
         steps = min(j.steps(cfg.control_dt_s), int(round(max_s / cfg.control_dt_s)))
         pushes = j.push_steps(cfg.control_dt_s)
@@ -312,7 +356,12 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
         fell, k, t0 = None, 0, time.time()
         for k in range(1, steps + 1):
             for _ in range(sub):
-                data.ctrl[:] = ctl.control(model, data, j.command)
+                if sensed is None:
+                    data.ctrl[:] = ctl.control(model, data, j.command)
+                else:
+                    seen = sensed.update(data, ctl.stance_feet)
+                    data.ctrl[:] = ctl.control(model, seen, j.command, touch=sensed.touch())
+                    errors.add(seen, data)
                 mujoco.mj_step(model, data)
             svel[k] = data.sensor("base_linvel").data
             if k in pushes:
@@ -326,9 +375,13 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
         n = k + 1 if fell is None else k
         fallbacks = ctl.fallbacks
         n_fallbacks = sum(sum(f.values()) for f in fallbacks.values())
+        estimate = errors.summary() if errors is not None else None
         out.append(Trajectory(dataclasses.replace(j, duration_s=steps * cfg.control_dt_s), cfg.control_dt_s,
-                              qpos[:n], vel[:n], contact[:n], svel[:n], fell, qa, "mpc", n_fallbacks))
+                              qpos[:n], vel[:n], contact[:n], svel[:n], fell, qa, "mpc", n_fallbacks, state, estimate))
         end = "no fall" if fell is None else f"fell at {fell:.2f} s"
         solver = f", QP fallbacks {fallbacks}" if n_fallbacks else ""
-        progress(f"  [eval mpc] {j.label} #{j.episode}: {end}{solver} ({time.time() - t0:.0f} s wall)")
+        seen = "" if estimate is None else (f", estimate error tilt {estimate['estimate_tilt_deg_rms']:.2f} deg RMS, "
+                                            f"velocity {estimate['estimate_velocity_rms']:.3f} m/s RMS")
+        progress(f"  [eval mpc, {state} state] {j.label} #{j.episode}: {end}{solver}{seen} "
+                 f"({time.time() - t0:.0f} s wall)")
     return out

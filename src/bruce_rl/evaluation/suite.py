@@ -68,7 +68,36 @@ def _run_row(tr) -> dict:
     return {"label": j.label, "episode": j.episode, "engine": tr.engine, "seconds": round(float(tr.t[-1]), 3),
             "fell_at_s": None if tr.fell_at is None else round(tr.fell_at, 3), "success": metrics.survived(tr.fell_at),
             "steps_taken": metrics.steps_taken(tr.contact, tr.dt, t_push),
-            "gait_frequency_hz": metrics.gait_frequency_both(tr.contact, tr.dt), "solver_fallbacks": tr.solver_fallbacks}
+            "gait_frequency_hz": metrics.gait_frequency_both(tr.contact, tr.dt), "solver_fallbacks": tr.solver_fallbacks,
+            **(_mpc_columns(tr) if tr.state is not None else {})}
+
+
+def _mpc_columns(tr) -> dict:
+    """The MPC's state (true / estimated) and, estimated, the estimator's error over the run."""
+    e = tr.estimate or {}
+
+    def r(key, digits):
+        return None if e.get(key) is None else round(e[key], digits)
+
+    return {"state": tr.state, "estimate_tilt_deg_rms": r("estimate_tilt_deg_rms", 3),
+            "estimate_tilt_deg_max": r("estimate_tilt_deg_max", 3),
+            "estimate_velocity_mps_rms": r("estimate_velocity_rms", 4),
+            "estimate_velocity_mps_max": r("estimate_velocity_max", 4)}
+
+
+def estimator_errors(trajs) -> dict:
+    """Per run label, the estimator's error against the simulator's truth, the mean over its
+    episodes of each run's RMS and the largest max (the MPC with ``state="estimated"``)."""
+    out = {}
+    for label, tr in _by_label(trajs).items():
+        est = [t.estimate for t in tr if t.estimate and t.estimate.get("estimate_tilt_deg_rms") is not None]
+        if est:
+            out[label] = {"episodes": len(est),
+                          "tilt_deg_rms": _mean([e["estimate_tilt_deg_rms"] for e in est]),
+                          "tilt_deg_max": float(max(e["estimate_tilt_deg_max"] for e in est)),
+                          "velocity_mps_rms": _mean([e["estimate_velocity_rms"] for e in est]),
+                          "velocity_mps_max": float(max(e["estimate_velocity_max"] for e in est))}
+    return out
 
 
 def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
@@ -236,14 +265,19 @@ def _f(x, fmt="{:.2f}"):
 def markdown(results: dict) -> str:
     r, sc = results, results["scenarios"]
     who = "mpc" if r["controller"] == "mpc" else "rl"
-    lines = [f"# Evaluation: {r['policy']} ({r['controller']}, stage {r['stage']}), suite {r['suite']}, "
+    state = f", {r['mpc_state']} state" if r.get("mpc_state") else ""
+    lines = [f"# Evaluation: {r['policy']} ({r['controller']}{state}, stage {r['stage']}), suite {r['suite']}, "
              f"engine {r['engine']}", "",
              f"{r['episodes']} episode(s) per scenario; wall time {r['wall_s']:.0f} s; {r['host']}.", ""]
+    if r.get("mpc_state"):
+        lines += [f"The MPC reads the {MPC_STATE_LABEL[r['mpc_state']]}.", ""]
     sections = (("surfaces", lambda v: _md_surfaces(v, who)), ("standing", _md_standing), ("push", _md_pushes), ("one_leg", _md_one_leg),
                 ("walking", _md_walking), ("sweep", _md_sweep), ("robustness", _md_robustness))
     for key, section in sections:
         if key in sc:
             lines += section(sc[key]) + [""]
+    if r.get("estimator"):
+        lines += _md_estimator(r["estimator"]) + [""]
     if r.get("engine_gap"):
         lines += _md_engine_gap(r["engine_gap"]) + [""]
     for note in r.get("notes", []):
@@ -323,6 +357,24 @@ def _md_robustness(robustness: dict) -> list[str]:
     return lines
 
 
+#: The markdown's words for the MPC's ``state``.
+MPC_STATE_LABEL = {"true": "true state: the simulator's qpos, qvel and touch sensors",
+                   "estimated": "estimated state: IMU and motor encoders with the policy's sensor noise, IMU tilt "
+                                "and observation delay (control/estimator.py)"}
+
+
+def _md_estimator(errors: dict) -> list[str]:
+    lines = ["## State estimator error against the simulator's truth (MPC, estimated state)", "",
+             "Every 2-ms control tick: tilt = angle between the estimated and the true base z axes; velocity = "
+             "the base's linear velocity (world). RMS: the mean over the episodes of each run's RMS.", "",
+             "| run | episodes | tilt RMS (deg) | tilt max (deg) | velocity RMS (m/s) | velocity max (m/s) |",
+             "|---|---|---|---|---|---|"]
+    for label, v in errors.items():
+        lines.append(f"| {label} | {v['episodes']} | {v['tilt_deg_rms']:.2f} | {v['tilt_deg_max']:.2f} | "
+                     f"{v['velocity_mps_rms']:.3f} | {v['velocity_mps_max']:.3f} |")
+    return lines
+
+
 def _md_engine_gap(gap: dict) -> list[str]:
     first = next(iter(gap.values()))
     e0, e1 = [k for k in first if isinstance(first[k], dict)]
@@ -387,10 +439,12 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
              episodes: int | None = None,
              out: str | Path = "eval", controller: str = "rl", engine_gap_engine: str | None = None,
              only: tuple[str, ...] = scenarios.SCENARIOS, videos: bool = True,
-             progress: Callable[[str], None] | None = None, trajectories: list | None = None) -> dict:
+             progress: Callable[[str], None] | None = None, trajectories: list | None = None,
+             mpc_state: str = "true") -> dict:
     """Run suite ``suite_name`` (a name, or a ``scenarios.Suite`` as it stands: ``episodes`` is then
     ignored) and write everything into ``out``; return the results dict (``trajectories``: a list
-    that receives every run's ``rollout.Trajectory``)."""
+    that receives every run's ``rollout.Trajectory``). ``mpc_state``: what the MPC reads, the
+    simulator's state ("true") or the estimator's ("estimated"; ``rollout.run_mpc``)."""
     import platform
 
     from bruce_rl.evaluation import rollout
@@ -404,6 +458,8 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
         s = dataclasses.replace(s, videos=False)
     if controller not in ("rl", "mpc"):
         raise UserError(f"--controller must be rl or mpc, got {controller!r}")
+    if mpc_state not in rollout.MPC_STATES:
+        raise UserError(f"--state must be one of {', '.join(rollout.MPC_STATES)}, got {mpc_state!r}")
     act, cfg, meta = load(policy) if controller == "rl" else (None, None, {"stage": "-"})
     if cfg is None:
         from bruce_rl.env.config import stage
@@ -413,12 +469,13 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
     if not job_list:
         raise UserError(f"nothing to run: --only {','.join(only)} leaves no runs in suite {s.name}")
     progress(f"[eval] {controller} {policy} (stage {meta.get('stage')}), suite {s.name}, {s.episodes} episode(s), "
-             f"engine {engine if controller == 'rl' else 'mujoco (500 Hz loop)'}")
+             f"engine {engine if controller == 'rl' else 'mujoco (500 Hz loop)'}"
+             + (f", {mpc_state} state" if controller == "mpc" else ""))
     gap, notes = None, []
     if controller == "rl":
         trajs, model, gap = _run_rl(act, cfg, job_list, engine, engine_gap_engine, progress)
     else:
-        trajs, model, notes = _run_mpc(cfg, s, job_list, progress)
+        trajs, model, notes = _run_mpc(cfg, s, job_list, progress, mpc_state)
     if trajectories is not None:
         trajectories.extend(trajs)
     if act is None and controller == "rl":
@@ -431,7 +488,9 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
                "scenarios": summarize(trajs, s, cfg.reward_shape.gait_frequency_hz if controller == "rl" else None), "paper": PAPER,
                "config": {"suite": dataclasses.asdict(s), "surfaces": {k: surf.as_dict(v) for k, v in surf.SURFACES.items()},
                           "nominal_action_delay_steps": min(1, cfg.latency.max_action_delay_steps)},
-               "engine_gap": gap, "notes": notes, "policy_meta": {k: v for k, v in meta.items() if k in ("stage", "provenance")}}
+               "engine_gap": gap, "notes": notes, "policy_meta": {k: v for k, v in meta.items() if k in ("stage", "provenance")},
+               "mpc_state": mpc_state if controller == "mpc" else None,
+               "estimator": estimator_errors(trajs) if controller == "mpc" and mpc_state == "estimated" else None}
     _write_results(results, trajs, s, model, out, progress, t0)
     return results
 
@@ -455,16 +514,26 @@ def _run_rl(act, cfg, job_list, engine: str, engine_gap_engine: str | None, prog
     return trajs, env.model, gap
 
 
-def _run_mpc(cfg, s: scenarios.Suite, job_list, progress):
+def _run_mpc(cfg, s: scenarios.Suite, job_list, progress, state: str = "true"):
     """The model-based baseline's trajectories, the model they ran on and the notes they need."""
     from bruce_rl.env.locomotion import robot
     from bruce_rl.evaluation import rollout
 
-    trajs = rollout.run_mpc(job_list, s.mpc_max_s, cfg, progress)
+    trajs = rollout.run_mpc(job_list, s.mpc_max_s, cfg, progress, state)
     notes = [f"MPC {tr.job.label} #{tr.job.episode}: {tr.solver_fallbacks} control ticks fell back on a QP "
              f"without a solution (the last plan / torques held; control/wbc.py)" for tr in trajs if tr.solver_fallbacks]
     notes.append(f"MPC runs are capped at {s.mpc_max_s:g} s each; randomised runs meet the policy's robot of the "
                  f"same seed (masses, CoM, feet, backlash; servo gains do not apply to its torque motors)")
+    if state == "true":
+        notes.append("MPC on the true state: it reads the simulator's qpos/qvel and touch sensors (no sensor "
+                     "noise or delay; --state estimated for the robot's own sensors)")
+    else:
+        d, lat = cfg.disturbances, cfg.latency
+        notes.append(f"MPC on the estimated state (control/estimator.py): IMU and motor encoders with uniform noise "
+                     f"+-{d.obs_noise:g} (x 9.81 m/s^2 on the accelerometer), the job's IMU tilt and displacement "
+                     f"(none on the nominal robot), observation delay |N(0, {lat.obs_delay_std_s * 1e3:g} ms)| "
+                     f"clipped to {cfg.control_dt_s * 1e3:g} ms, drawn every {cfg.control_dt_s * 1e3:g} ms; "
+                     f"contact from kinematics")
     return trajs, robot(rollout.eval_config(cfg, 0)).model, notes       # the flat-floor model, for the videos
 
 
