@@ -430,6 +430,9 @@ def test_a_new_episode_keeps_the_curriculums_scales_and_draws_its_command_at_the
     assert bool(after.truncated) and int(after.step) == 0        # the time limit started a new episode
     assert float(after.kick_scale) == pytest.approx(0.3) and float(after.assist_scale) == pytest.approx(0.6)
     assert float(after.command_scale) == 0.0
+    # the step's at-rest tracking: exp(-|v_cmd|^2 / (2 sigma^2)) of the command it ran under, by hand
+    cmd, sigma = np.asarray(last.command)[:2], env.cfg.reward_shape.tracking_sigma
+    assert float(after.metrics["command/at_rest_tracking"]) == pytest.approx(np.exp(-(cmd @ cmd) / (2 * sigma**2)), rel=1e-5)
     # scale 0: the start box (forward only, commands.start_*), not the stage's ranges
     vx, vy, yaw = np.asarray(after.command)
     assert 0.15 <= vx <= 0.25 and vy == 0.0 and yaw == 0.0

@@ -100,7 +100,7 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={4 * ITER}",
                "stand.min_steps=0", "kicks.min_steps=0", "eval_episodes=2", "video_seconds=0.1",
                "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5", "kicks.kick_scale_start=0.5",
-               "kicks.command_scale_start=0.5", "kicks.command_scale_step=0.5", "kicks.command_scale_tracking=0",
+               "kicks.command_scale_start=0.5", "kicks.command_scale_step=0.5", "kicks.command_scale_gain=-1",
                "kicks.assist_survival=0", "kicks.assist_step=0.5", "env.assist_gain=0.05",
                "ppo.symmetry_weight=0.5")
     logs = []
@@ -215,6 +215,14 @@ def test_mjx_trains_two_iterations_and_its_first_update_is_mujoco_cs(tmp_path):
     assert float(mjx @ c) / (np.linalg.norm(mjx) * np.linalg.norm(c)) >= 0.99
     assert np.linalg.norm(mjx - c) <= 0.15 * np.linalg.norm(c)
     assert out["mjx"]["reward_per_step"] == pytest.approx(out["mujoco"]["reward_per_step"], rel=0.02)
+
+
+def test_the_tracking_gain_is_what_standing_still_would_not_earn():
+    from bruce_rl.training.run import tracking_gain
+
+    assert tracking_gain(0.6, 0.2) == pytest.approx(0.5)        # (0.6 - 0.2) / (1 - 0.2), by hand
+    assert tracking_gain(0.2, 0.2) == 0.0 and tracking_gain(1.0, 0.2) == pytest.approx(1.0)
+    assert tracking_gain(1.0, 1.0) == 0.0                      # zero commands only: nothing to follow
 
 
 def _template(cfg):

@@ -473,7 +473,7 @@ class LocomotionEnv:
         history = jnp.broadcast_to(frame, (cfg.history, self.layout.size))
         metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
         metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()),
-                       **{f"gait/{k}": jnp.zeros(()) for k in GAIT_METRICS})
+                       **{f"gait/{k}": jnp.zeros(()) for k in GAIT_METRICS}, **{"command/at_rest_tracking": jnp.ones(())})
         false = jnp.zeros((), bool)
         timer = jnp.zeros(())
         return EnvState(physics, history.reshape(-1),
@@ -555,6 +555,10 @@ class LocomotionEnv:
         metrics["fell"] = (end.done & end.failed).astype(jnp.float32)
         metrics["gait/ordered"] = self._ordered(state).astype(jnp.float32)
         metrics["gait/pushed"] = (push_timer > 0).astype(jnp.float32)
+        # what the linear tracking term would pay a robot at rest under this command: the baseline
+        # against which a command curriculum reads how much of the command the policy follows
+        metrics["command/at_rest_tracking"] = rewards.tracking_lin_vel(state.command[:2], jnp.zeros(2),
+                                                                       cfg.reward_shape.tracking_sigma)
 
         resample = jnp.mod(step_count, cfg.commands.resample_steps) == 0
         new_command = self._sample_command(k_cmd, state.command_scale)

@@ -53,12 +53,14 @@ class StageGoal:
     # Command curriculum (ours; paper: the stage's command ranges from its start = 1.0): the
     # commands are drawn from ``env.commands.start_*`` at 0, moving linearly to the stage's ranges
     # at 1; the scale starts at ``command_scale_start`` and grows by ``command_scale_step`` each time
-    # a full window at the current scale shows the mean tracking (as ``tracking`` above)
-    # ``command_scale_tracking`` and the survival ``kick_scale_survival``; the criterion above counts
-    # only at 1
+    # a full window at the current scale shows the survival ``kick_scale_survival`` and a tracking
+    # gain of ``command_scale_gain``: the share of the linear tracking reward that standing still
+    # would not earn, (tracking - at rest) / (1 - at rest), 0 for a robot at rest, 1 for perfect
+    # tracking. (The mean tracking itself rises as the box widens towards small commands, which
+    # standing tracks: measured, docs/training.md.) The criterion above counts only at 1
     command_scale_start: float = 1.0
     command_scale_step: float = 0.25
-    command_scale_tracking: float = 0.65
+    command_scale_gain: float = 0.35
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.command_scale_start <= 1.0:

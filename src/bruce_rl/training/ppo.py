@@ -395,7 +395,7 @@ class Learner:
             "episode_length_sum": jax.lax.psum(jnp.sum(m["episode_length"]), AXIS),
             "diverged_total": jax.lax.psum(jnp.sum(env_state.pipeline_state.metrics["diverged"]), AXIS),
             "reward_per_step": jax.lax.pmean(jnp.mean(data.reward), AXIS),
-            **{k: jax.lax.pmean(jnp.mean(v), AXIS) for k, v in m.items() if k.startswith(("reward/", "gait/"))},
+            **{k: jax.lax.pmean(jnp.mean(v), AXIS) for k, v in m.items() if k.startswith(("reward/", "gait/", "command/"))},
             **{f"loss/{k}": jax.lax.pmean(jnp.mean(v), AXIS) for k, v in loss.items()},
         }
         new = TrainingState(params, optimizer_state, normalizer, key_next, ts.env_steps + cfg.steps_per_iteration)

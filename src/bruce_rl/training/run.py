@@ -367,7 +367,7 @@ class _StageLoop:
         for r in rows[-self.goal.window:]:
             if all(float(r.get(k, now)) == now for k, now in self._scales().items()):
                 self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"],
-                                    "tracking": self._tracking(r)})
+                                    "gain": self._tracking_gain(r)})
         key = jax.random.PRNGKey(cfg.ppo.seed + int(ts.env_steps))
         self.rts = learner.replicate(ts)
         self.env_state = learner.reset_envs(key)
@@ -392,6 +392,9 @@ class _StageLoop:
     def _tracking(self, stats: dict) -> float:
         """The mean velocity-tracking reward per step relative to its weight (``StageGoal.tracking``)."""
         return float(stats.get("reward/tracking_lin_vel", 0.0)) / max(cfg_scale(self.env, "tracking_lin_vel"), 1e-9)
+
+    def _tracking_gain(self, stats: dict) -> float:
+        return tracking_gain(self._tracking(stats), float(stats.get("command/at_rest_tracking", 1.0)))
 
     def _apply_scales(self) -> None:
         ps = self.env_state.pipeline_state
@@ -434,15 +437,15 @@ class _StageLoop:
         goal = self.goal
         if self.command_scale >= 1.0 or len(self.window) < self.window.maxlen or surv < goal.kick_scale_survival:
             return
-        tracking = float(np.mean([w["tracking"] for w in self.window]))
-        if tracking < goal.command_scale_tracking:
+        gain = float(np.mean([w["gain"] for w in self.window]))
+        if gain < goal.command_scale_gain:
             return
         self.command_scale = min(1.0, round(self.command_scale + goal.command_scale_step, 6))
         self.window.clear()
         self._apply_scales()
         from tqdm import tqdm
 
-        tqdm.write(f"[{self.stage}] tracking {tracking:.2f} >= {goal.command_scale_tracking}: commands at "
+        tqdm.write(f"[{self.stage}] tracking gain {gain:.2f} >= {goal.command_scale_gain}: commands at "
                    f"{self.command_scale:.0%} of the way to the stage's ranges from {self.steps:,} steps")
 
     def save(self) -> None:
@@ -490,11 +493,11 @@ class _StageLoop:
         stats = {k: float(np.asarray(v)[0]) for k, v in stats.items()}
         dt = time.time() - t0
         self.steps += n
-        self.window.append({"steps": n, "falls": stats["falls"], "tracking": self._tracking(stats)})
+        self.window.append({"steps": n, "falls": stats["falls"], "gain": self._tracking_gain(stats)})
         surv, n_ep = _window_stats(self.window, self.env.cfg.episode_steps)
         self.wall_s = self.current_wall_s()
         row = {"env_steps": self.steps, "wall_s": self.wall_s, "steps_per_s": n / dt, "survival": surv,
-               "window_episodes": n_ep, **self._scales(),
+               "window_episodes": n_ep, **self._scales(), "tracking_gain": self._tracking_gain(stats),
                "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
         self.logger.log(row, self.steps)
         self._iterations += 1
@@ -556,6 +559,13 @@ class _StageLoop:
             kicks += f", commands at {self.command_scale:.0%}" if self.command_scale < 1.0 else ""
             return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f}{kicks})"
         return None
+
+
+def tracking_gain(tracking: float, at_rest: float) -> float:
+    """The share of the tracking reward that standing still would not earn, ``(tracking - at_rest) /
+    (1 - at_rest)`` (``StageGoal.command_scale_gain``): 0 at rest, 1 tracking perfectly; 0 where
+    every command is zero (nothing to follow) or ``at_rest`` is missing (rows before the metric)."""
+    return 0.0 if at_rest > 1.0 - 1e-6 else (tracking - at_rest) / (1.0 - at_rest)
 
 
 def probe_label(command) -> str:
