@@ -402,51 +402,51 @@ class _StageLoop:
         self.env_state = self.env_state.replace(pipeline_state=dataclasses.replace(
             ps, **{k: np.full(shape, v, np.float32) for k, v in self._scales().items()}))
 
+    @property
+    def _window_full(self) -> bool:
+        return len(self.window) == self.window.maxlen
+
+    def _moved(self, message: str) -> None:
+        """A curriculum moved one step: the window restarts at the new scales, which the
+        environments take now; ``message`` says so on the screen."""
+        from tqdm import tqdm
+
+        self.window.clear()
+        self._apply_scales()
+        tqdm.write(f"[{self.stage}] {message} from {self.steps:,} steps")
+
     def _lower_assist(self, surv: float) -> None:
         """The assist curriculum (``StageGoal.assist_*``): a full window of iterations at the
         current share of the assistant with the survival asked for lowers it by one step."""
         goal = self.goal
-        if not self.assisted or len(self.window) < self.window.maxlen or surv < goal.assist_survival:
+        if not self.assisted or not self._window_full or surv < goal.assist_survival:
             return
         self.assist_scale = max(0.0, round(self.assist_scale - goal.assist_step, 6))
-        self.window.clear()
-        self._apply_scales()
-        from tqdm import tqdm
-
-        tqdm.write(f"[{self.stage}] survival {surv:.2f} >= {goal.assist_survival}: the assistant at "
-                   f"{self.assist_scale:.0%} of env.assist_gain from {self.steps:,} steps")
+        self._moved(f"survival {surv:.2f} >= {goal.assist_survival}: the assistant at "
+                    f"{self.assist_scale:.0%} of env.assist_gain")
 
     def _grow_kicks(self, surv: float) -> None:
         """The push curriculum (``StageGoal.kick_scale_*``): a full window of iterations at the
         current scale with the survival asked for raises the kicks' speed by one step."""
         goal = self.goal
-        if self.kick_scale >= 1.0 or len(self.window) < self.window.maxlen or surv < goal.kick_scale_survival:
+        if self.kick_scale >= 1.0 or not self._window_full or surv < goal.kick_scale_survival:
             return
         self.kick_scale = min(1.0, round(self.kick_scale + goal.kick_scale_step, 6))
-        self.window.clear()
-        self._apply_scales()
-        from tqdm import tqdm
-
-        tqdm.write(f"[{self.stage}] survival {surv:.2f} >= {goal.kick_scale_survival}: kicks at "
-                   f"{self.kick_scale:.0%} of their speed from {self.steps:,} steps")
+        self._moved(f"survival {surv:.2f} >= {goal.kick_scale_survival}: kicks at {self.kick_scale:.0%} of their speed")
 
     def _widen_commands(self, surv: float) -> None:
         """The command curriculum (``StageGoal.command_scale_*``): a full window of iterations at the
         current scale with the tracking and survival asked for widens the command ranges by one step.
         Commands already drawn stand until their resampling (``commands.resample_steps``)."""
         goal = self.goal
-        if self.command_scale >= 1.0 or len(self.window) < self.window.maxlen or surv < goal.kick_scale_survival:
+        if self.command_scale >= 1.0 or not self._window_full or surv < goal.kick_scale_survival:
             return
         gain = float(np.mean([w["gain"] for w in self.window]))
         if gain < goal.command_scale_gain:
             return
         self.command_scale = min(1.0, round(self.command_scale + goal.command_scale_step, 6))
-        self.window.clear()
-        self._apply_scales()
-        from tqdm import tqdm
-
-        tqdm.write(f"[{self.stage}] tracking gain {gain:.2f} >= {goal.command_scale_gain}: commands at "
-                   f"{self.command_scale:.0%} of the way to the stage's ranges from {self.steps:,} steps")
+        self._moved(f"tracking gain {gain:.2f} >= {goal.command_scale_gain}: commands at "
+                    f"{self.command_scale:.0%} of the way to the stage's ranges")
 
     def save(self) -> None:
         cfg = self.cfg
