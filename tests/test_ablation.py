@@ -55,3 +55,19 @@ def test_two_variants_train_on_their_models_and_meet_the_test_robot(tmp_path, mo
                  minutes=None, episodes=2, seconds=0.1, say=lambda _m: None)
     kept = json.loads((tmp_path / "evaluations.json").read_text())
     assert {r["variant"] for r in kept} == {"serial", "backlash"} and len(kept) == len(rows)
+
+
+def test_the_evaluations_kicks_follow_kick_scale():
+    """``survival(kick_scale=...)``: kicks of 2 m/s every 5 steps topple the standing robot within
+    0.6 s at scale 1 and do nothing at scale 0 (the zero action stands 0.6 s without them)."""
+    import dataclasses
+
+    from bruce_rl.env.config import stage
+    from bruce_rl.env.locomotion import LocomotionEnv
+    from bruce_rl.training.survival import survival
+
+    cfg = stage("kicks")
+    hard = dataclasses.replace(cfg.disturbances, kick_interval_steps=5, kick_speed_mps=(2.0, 2.0), small_kicks=False)
+    env = LocomotionEnv.from_config(dataclasses.replace(cfg, disturbances=hard, episode_steps=30))
+    assert survival(env, None, episodes=2, kick_scale=1.0)["survival"] == 0.0
+    assert survival(env, None, episodes=2, kick_scale=0.0)["survival"] == 1.0

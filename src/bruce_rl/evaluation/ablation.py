@@ -122,21 +122,24 @@ def _evaluations(out: Path) -> list[dict]:
 def _evaluation_key(r: dict) -> tuple:
     """What makes an evaluation row one of its own: the run, its policy, the protocol, the robot."""
     return (r["variant"], r["seed"], r["stage"], r["train_steps"], r["episodes"], r["seconds"], r["where"],
-            r["test_backlash_deg"])
+            r["test_backlash_deg"], r.get("kick_scale", 1.0))
 
 
-def _reusable(previous: list[dict], v: str, seed: int, stage: str, steps, episodes: int, seconds: float) -> list[dict]:
+def _reusable(previous: list[dict], v: str, seed: int, stage: str, steps, episodes: int, seconds: float,
+              kick_scale: float = 1.0) -> list[dict]:
     """The rows of an earlier evaluation of this very run (same stage and steps, same protocol), if complete."""
     rows = [r for r in previous if r["variant"] == v and r["seed"] == seed and r["stage"] == stage
-            and r["train_steps"] == steps and r["episodes"] == episodes and r["seconds"] == seconds]
+            and r["train_steps"] == steps and r["episodes"] == episodes and r["seconds"] == seconds
+            and r.get("kick_scale", 1.0) == kick_scale]
     wanted = {("test", b) for b in TEST_BACKLASH_DEG} | {("own", None)}
     return rows if {(r["where"], r["test_backlash_deg"]) for r in rows} == wanted and len(rows) == len(wanted) else []
 
 
 def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str], None] = print,
-                  previous: list[dict] = ()) -> list[dict]:
-    """Every run's last finished (or exported) stage policy on the test robots and on its own model;
-    a run whose evaluation is in ``previous`` (the rows of :func:`_evaluations`) is not evaluated again."""
+                  previous: list[dict] = (), kick_scale: float = 1.0) -> list[dict]:
+    """Every run's last finished (or exported) stage policy on the test robots and on its own model,
+    the stage's kicks at ``kick_scale`` x their speed; a run whose evaluation is in ``previous`` (the
+    rows of :func:`_evaluations`) is not evaluated again."""
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.policy import load
     from bruce_rl.training.survival import survival
@@ -146,7 +149,8 @@ def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str]
         progress = json.loads((run_dir / "progress.json").read_text())["stages"]
         stage = [s for s, r in progress.items() if (run_dir / s / "policy" / "policy.json").is_file()][-1]
         rec = progress[stage]
-        earlier = _reusable(previous, v, seed, stage, rec.get("steps", rec.get("eval_steps")), episodes, seconds)
+        earlier = _reusable(previous, v, seed, stage, rec.get("steps", rec.get("eval_steps")), episodes, seconds,
+                            kick_scale)
         if earlier:
             say(f"[ablation] {v} seed {seed}: evaluated before ({len(earlier)} rows), not again")
             rows.extend(earlier)
@@ -155,14 +159,15 @@ def evaluate_runs(runs: dict, episodes: int, seconds: float, say: Callable[[str]
         for where, backlash in [*(("test", b) for b in TEST_BACKLASH_DEG), ("own", None)]:
             # the same test robot for every variant: from_config keeps it, one compile of its step
             env = LocomotionEnv.from_config(test_config(trained.env_config, backlash, seconds))
-            r = survival(env, trained.act, episodes)
+            r = survival(env, trained.act, episodes, kick_scale=kick_scale)
             ok = episodes - r["falls"]
             lo, hi = wilson(ok, episodes)
             o = env.bm.options
             rows.append({"variant": v, "seed": seed, "stage": stage, "where": where,
                          "test_backlash_deg": backlash, "model": o.variant, "four_bar": o.four_bar, "five_bar": o.five_bar,
                          "backlash_range_deg": list(env.cfg.randomization.backlash_deg),
-                         "episodes": episodes, "seconds": seconds, "survival": r["survival"], "ci95": [lo, hi],
+                         "episodes": episodes, "seconds": seconds, "kick_scale": kick_scale,
+                         "survival": r["survival"], "ci95": [lo, hi],
                          "mean_time_to_fall_s": r["mean_time_to_fall_s"],
                          "train_steps": rec.get("steps", rec.get("eval_steps")), "train_wall_s": rec.get("wall_s")})
             say(f"[ablation] {v} seed {seed} on {where}"
@@ -192,12 +197,13 @@ def pooled(rows: list[dict]) -> list[dict]:
     return out
 
 
-def markdown(summary: list[dict], stages, budget: str, settings=()) -> str:
+def markdown(summary: list[dict], stages, budget: str, settings=(), kick_scale: float = 1.0) -> str:
+    kicks = "the stage's kicks" if kick_scale == 1.0 else f"the stage's kicks at {kick_scale:g} x their speed"
     lines = [f"# Ablation: the training model ({','.join(stages)}, {budget} per run)", "",
              *([f"Settings of every run: `{' '.join(settings)}`.", ""] if settings else []),
              "Survival over 20-s episodes in MuJoCo C, the seeds' episodes pooled (95 % Wilson interval); "
              "test robot = all chains closed, every mechanism's backlash fixed, the rest of the training "
-             "randomisation and the stage's kicks; own = the policy's training model.", "",
+             f"randomisation and {kicks}; own = the policy's training model.", "",
              "| training model | evaluated on | seeds x episodes | survival [95 % CI] | seeds | mean fall (s) | "
              "steps | wall (min) |", "|---|---|---|---|---|---|---|---|"]
     for s in summary:
@@ -238,23 +244,25 @@ def plot(summary: list[dict], path: Path) -> None:
 
 def run(out: str | Path, variants=tuple(VARIANTS), seeds=(0, 1, 2), stages=("stand", "kicks"), settings=(),
         minutes: float | None = 15.0, steps: int | None = None, episodes: int = 100, seconds: float = 20.0,
-        say: Callable[[str], None] = print) -> dict:
+        kick_scale: float = 1.0, say: Callable[[str], None] = print) -> dict:
     if minutes is not None and steps is not None:
         raise UserError("give --minutes or --steps per run, not both")
+    if not 0.0 <= kick_scale <= 1.0:
+        raise UserError(f"--kick-scale must be in [0, 1] (a fraction of the stage's kick speeds), got {kick_scale}")
     if episodes < 1 or seconds <= 0:
         raise UserError(f"--episodes must be >= 1 and --seconds > 0, got {episodes}, {seconds}")
     out = Path(out)
     t0 = time.time()
     runs = train_runs(out, variants, seeds, stages, settings, minutes, steps, say)
     previous = _evaluations(out)
-    rows = evaluate_runs(runs, episodes, seconds, say, previous)
+    rows = evaluate_runs(runs, episodes, seconds, say, previous, kick_scale)
     # every evaluation made in OUT, this invocation's and earlier ones' (of runs it did not ask for too)
     kept = {_evaluation_key(r): r for r in [*previous, *rows]}
     atomic_write(out / "evaluations.json", json.dumps(list(kept.values()), indent=1))
     summary = pooled(rows)
     budget = f"{minutes:g} min" if minutes is not None else (f"{steps:,} steps" if steps else "the stages' budgets")
     result = {"variants": list(variants), "seeds": list(seeds), "stages": list(stages), "settings": list(settings),
-              "budget": budget, "test_backlash_deg": list(TEST_BACKLASH_DEG), "runs": rows, "summary": summary,
+              "budget": budget, "kick_scale": kick_scale, "test_backlash_deg": list(TEST_BACKLASH_DEG), "runs": rows, "summary": summary,
               "wall_s": time.time() - t0}
     atomic_write(out / "ablation.json", json.dumps(result, indent=1))
     buf = io.StringIO()
@@ -262,7 +270,7 @@ def run(out: str | Path, variants=tuple(VARIANTS), seeds=(0, 1, 2), stages=("sta
     w.writeheader()
     w.writerows(rows)
     atomic_write(out / "ablation.csv", buf.getvalue())
-    md = markdown(summary, stages, budget, settings)
+    md = markdown(summary, stages, budget, settings, kick_scale)
     atomic_write(out / "ablation.md", md)
     plot(summary, out / "ablation.png")
     say(md)

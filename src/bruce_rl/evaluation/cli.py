@@ -50,7 +50,8 @@ def cmd_ablation(args: argparse.Namespace) -> int:
         raise UserError(f"--seeds takes a comma list of integers, got {args.seeds!r}") from None
     minutes = None if args.steps is not None or args.stage_budgets else args.minutes
     ablation.run(args.out, variants, seeds, stages, tuple(args.set or ()), minutes=minutes, steps=args.steps,
-                 episodes=args.episodes, seconds=args.seconds, say=lambda m: print(m, flush=True))
+                 episodes=args.episodes, seconds=args.seconds, kick_scale=args.kick_scale,
+                 say=lambda m: print(m, flush=True))
     return 0
 
 
@@ -99,6 +100,9 @@ def add_cli(subparsers) -> None:
                              "STAGE.min_steps=N for the same steps in every run); a resumed run only completes it")
     a.add_argument("--episodes", type=int, default=100, help="evaluation episodes per policy and robot")
     a.add_argument("--seconds", type=float, default=20.0, help="length of an evaluation episode")
+    a.add_argument("--kick-scale", type=float, default=1.0,
+                   help="the evaluation's kicks at this fraction of the stage's speeds (default 1; the push "
+                        "curriculum trains the kicks stage from 0)")
     a.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting for every run")
     a.set_defaults(func=cmd_ablation)
     r = subparsers.add_parser("report", help="one self-contained HTML page of an evaluation or a training run")

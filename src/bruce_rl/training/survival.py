@@ -18,8 +18,11 @@ from bruce_rl.env.locomotion import LocomotionEnv
 
 
 def survival(env: LocomotionEnv, policy: Callable | None, episodes: int = 100, seed: int = 1234,
-             progress: Callable[[str], None] | None = None, record_steps: int = 0) -> dict:
+             progress: Callable[[str], None] | None = None, record_steps: int = 0, kick_scale: float = 1.0) -> dict:
     """``policy``: batched ``obs -> action`` (None: the zero action, the servos holding the nominal pose).
+
+    ``kick_scale``: the stage's kicks (large and small) at this fraction of their speed, as the push
+    curriculum scales them in training (1: the stage's kicks).
 
     ``record_steps``: also return the first environment's qpos over that many control steps
     (``"frames"``), for a video of the same rollout.
@@ -28,6 +31,8 @@ def survival(env: LocomotionEnv, policy: Callable | None, episodes: int = 100, s
     reset, step = env.batched
     act = jax.jit(policy) if policy is not None else (lambda obs: jnp.zeros((obs.shape[0], env.action_size)))
     s = reset(jax.random.split(jax.random.PRNGKey(seed), episodes))
+    if kick_scale != 1.0:
+        s = dataclasses.replace(s, kick_scale=jnp.full(episodes, kick_scale, jnp.float32))
     fell_at = np.full(episodes, -1)
     t0 = time.time()
     frames = []
