@@ -504,7 +504,7 @@ def walked(bruce):
         mujoco.mj_forward(m, d)     # the sensors of the state after the step
         touch = {s: d.sensordata[ctl.idx.touch_sensor[s]] > 5.0 for s in SIDES}
         ticks.append((sensors.read(d), d.qpos.copy(), d.qvel.copy(),
-                      ctl.stance_feet, touch))
+                      ctl.stance_feet, touch, d.qacc.copy()))
     assert ctl.steps_taken >= 1
     return m, ticks
 
@@ -525,7 +525,7 @@ def test_the_estimator_recovers_the_simulated_state_from_imu_and_encoders(walked
     hinges = np.array([j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE])
     hq, hv = m.jnt_qposadr[hinges], m.jnt_dofadr[hinges]
     joint_err, joint_vel_err, tilt, vel, agree = [], [], [], [], []
-    for readings, qpos, qvel, stance, touch in ticks:
+    for readings, qpos, qvel, stance, touch, _ in ticks:
         e = est.update(readings, stance)
         joint_err.append(np.abs(e.qpos[hq] - qpos[hq]).max())
         joint_vel_err.append(np.abs(e.qvel[hv] - qvel[hv]).max())
@@ -539,6 +539,71 @@ def test_the_estimator_recovers_the_simulated_state_from_imu_and_encoders(walked
     assert max(tilt) < 2.5
     assert np.sqrt(np.mean(np.square(vel))) < 0.03
     assert np.mean(agree) > 0.85
+
+
+@pytest.mark.parametrize("mode", ["timestamp", "mean"])
+def test_the_delay_compensation_predicts_the_state_of_now_from_late_readings(walked, mode):
+    """The recorded run's exact readings seen 20 ms late (10 ticks, timestamped): the estimate
+    predicted forward is closer to the simulator's state of now than the estimate without
+    compensation, by a stated margin: the loop-closed joints' error to a third or less (measured
+    0.058 -> 0.017 rad RMS of each tick's largest), the base velocity's by a fifth or more (0.047 ->
+    0.034 m/s RMS), the tilt no worse; with the true accelerations (``qacc``) given as the
+    commanded ones, the joints' rates closer too. "mean" predicts over the expected delay, here the
+    same 20 ms: the same estimate."""
+    from bruce_rl.control.estimator import EstimatorConfig, StateEstimator
+
+    m, ticks = walked
+    n, dt = 10, m.opt.timestep
+    free = m.joint("floating_base")
+    qa, da = int(free.qposadr[0]), int(free.dofadr[0])
+    hinges = np.array([j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE])
+    hq, hv = m.jnt_qposadr[hinges], m.jnt_dofadr[hinges]
+
+    def errors(cfg, commands):
+        start = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, start, m.key("home").id)
+        est = StateEstimator(m, cfg)
+        est.reset(start, dataclasses.replace(ticks[0][0], age_s=0.0), np.eye(3))
+        joint, rate, vel, tilt = [], [], [], []
+        for k, (_, qpos, qvel, stance, _, _) in enumerate(ticks):
+            j = max(0, k - n)
+            e = est.update(dataclasses.replace(ticks[j][0], age_s=(k - j) * dt), stance)
+            if commands:
+                est.applied(ticks[k][5])     # the acceleration of the step after this tick
+            if k < 250:                      # past the start-up (the first 10 ticks have no past)
+                continue
+            joint.append(np.abs(e.qpos[hq] - qpos[hq]).max())
+            rate.append(np.abs(e.qvel[hv] - qvel[hv]).max())
+            vel.append(np.linalg.norm(e.qvel[da:da + 3] - qvel[da:da + 3]))
+            z = [np.asarray(_quat_mat(q)).reshape(3, 3)[:, 2] for q in (e.qpos[qa + 3:qa + 7], qpos[qa + 3:qa + 7])]
+            tilt.append(np.degrees(np.arccos(np.clip(z[0] @ z[1], -1, 1))))
+        return {key: float(np.sqrt(np.mean(np.square(x)))) for key, x in
+                (("joint", joint), ("rate", rate), ("vel", vel), ("tilt", tilt))}
+
+    late = errors(EstimatorConfig(delay_compensation="none"), False)
+    comp = errors(EstimatorConfig(delay_compensation=mode, expected_delay_s=n * dt), False)
+    assert comp["joint"] < late["joint"] / 3
+    assert comp["vel"] < 0.8 * late["vel"]
+    assert comp["tilt"] <= late["tilt"] + 0.01
+    told = errors(EstimatorConfig(delay_compensation=mode, expected_delay_s=n * dt), True)
+    assert told["rate"] < 0.5 * comp["rate"]
+
+
+def test_the_delay_compensation_says_what_it_needs():
+    """A mode it does not know, a negative delay, and timestamp mode on readings without a
+    timestamp are refused, each naming the fix."""
+    from bruce_rl.control.estimator import EstimatorConfig, Readings, StateEstimator
+    from bruce_rl.control.closed_loop import make_sim
+
+    with pytest.raises(ValueError, match="none, mean, timestamp"):
+        EstimatorConfig(delay_compensation="smith")
+    with pytest.raises(ValueError, match=">= 0"):
+        EstimatorConfig(expected_delay_s=-0.01)
+    m, d = make_sim()
+    est = StateEstimator(m, EstimatorConfig(delay_compensation="timestamp"))
+    bare = Readings(gyro=np.zeros(3), acc=np.array([0.0, 0.0, 9.81]), motor_pos=np.zeros(16), motor_vel=np.zeros(16))
+    with pytest.raises(ValueError, match="delay_compensation='mean'"):
+        est.reset(d, bare, np.eye(3))
 
 
 def _quat_mat(q):
@@ -594,12 +659,14 @@ def test_the_sensors_carry_the_given_tilt_and_the_policys_observation_delay(bruc
         np.testing.assert_allclose(tilted.read(d).gyro, rx.T @ gyro, atol=1e-12)
         exact.append((gyro, d.sensordata[pos].copy()))
         r = late.read(d)
-        seen.append((r.gyro, r.motor_pos))
+        seen.append((r.gyro, r.motor_pos, r.age_s))
     assert np.ptp([e[1] for e in exact], axis=0).max() > 1e-3
     for k in range(30):
         want = exact[max(0, k - 10)]
         np.testing.assert_allclose(seen[k][0], want[0], atol=1e-12)
         np.testing.assert_allclose(seen[k][1], want[1], atol=1e-12)
+        assert seen[k][2] == pytest.approx(min(k, 10) * m.opt.timestep, abs=1e-12)    # its timestamp: the age
+    assert tilted.read(d).age_s == 0.0
 
 
 def test_the_estimate_error_is_the_tilt_and_velocity_difference(bruce):

@@ -106,6 +106,7 @@ def _run(cfg: MpcBenchConfig, pinned: str, progress) -> dict:
                 seen = sensed.update(data, ctl.stance_feet)
                 t_est = time.perf_counter() - t0
                 data.ctrl[:] = ctl.control(model, seen, cfg.command, touch=sensed.touch())
+                sensed.applied(ctl)
             else:
                 t_est = 0.0
                 data.ctrl[:] = ctl.control(model, data, cfg.command)

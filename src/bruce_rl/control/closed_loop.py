@@ -76,6 +76,7 @@ def run(seconds: float, command: Callable[[float], tuple[float, float, float]] |
         else:
             seen = sensed.update(data, ctl.stance_feet)
             data.ctrl[:] = ctl.control(model, seen, cmd_fn(data.time), touch=sensed.touch())
+            sensed.applied(ctl)
             errors.add(seen, data)
         times[k] = ctl.last_compute_s
         com_x[k] = ctl.last["rs"].com[0]

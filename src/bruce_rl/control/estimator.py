@@ -24,6 +24,16 @@ the encoders, a fixed IMU tilt (the environment's ``imu_tilt_rad``), optionally 
 displacement (``imu_displacement_m``) and the observation delay (``Latency.obs_delay_std_s``).
 ``closed_loop.run(..., estimator=...)`` and the evaluation (``rollout.run_mpc(..., state=
 "estimated")``) wire it in; the true-state mode stays the default.
+
+**Delay compensation** (``EstimatorConfig.delay_compensation``): readings arrive late, so the
+filters run on the past and the controller would act on a state ``age`` seconds old. The estimate
+handed on is predicted forward to now over the reading's age: the orientation with the gyro, the
+encoders' joints with their rates (the loop-closed joints follow from those), and the base's
+position and velocity by the Kalman filter, whose foot measurements then come from the predicted
+joints and orientation (so its state is now's, not the sample's). The age is the reading's own
+timestamp (``Readings.age_s``; "timestamp", as a real IMU and encoder bus stamp their samples) or
+the delay's expected value (``expected_delay_s``; "mean", for readings without a timestamp);
+"none" is the estimator without compensation.
 """
 
 from __future__ import annotations
@@ -68,6 +78,25 @@ class EstimatorConfig:
     contact_height_m: float = 0.004    # ASSUMED: a sole this close to the lowest is down
     newton_iterations: int = 3         # loop closure from the previous tick's joints: 1-2 suffice
     closure_tol: float = 1e-6          # rad / m of the constraints' residual (the encoders' noise is far larger)
+    # predict the estimate forward over the readings' delay (module docstring): "timestamp" (each
+    # reading's age_s, which SimSensors gives), "mean" (expected_delay_s for every reading) or "none"
+    delay_compensation: str = "timestamp"
+    # ASSUMED known: the policy's observation delay's mean, E[min(|N(0, (10 ms)^2)|, 20 ms)] = 7.8 ms
+    expected_delay_s: float = 0.0078
+    # the rates (gyro, encoders' joints) predicted with the controller's commanded accelerations of
+    # the ticks since the sample (StateEstimator.applied); without them they stay the sample's
+    command_accelerations: bool = True
+
+    def __post_init__(self):
+        if self.delay_compensation not in DELAY_COMPENSATION:
+            raise ValueError(f"EstimatorConfig.delay_compensation must be one of {', '.join(DELAY_COMPENSATION)}, "
+                             f"got {self.delay_compensation!r}")
+        if self.expected_delay_s < 0:
+            raise ValueError(f"EstimatorConfig.expected_delay_s is a delay and must be >= 0, got {self.expected_delay_s}")
+
+
+DELAY_COMPENSATION = ("none", "mean", "timestamp")
+MAX_COMMAND_TICKS = 50     # the commanded accelerations kept: 0.1 s at 500 Hz, past any delay modelled
 
 
 @dataclasses.dataclass
@@ -78,6 +107,8 @@ class Readings:
     acc: np.ndarray                # [3] m/s^2, specific force, IMU frame
     motor_pos: np.ndarray          # [16] rad, ACTUATORS order
     motor_vel: np.ndarray          # [16] rad/s
+    # s: how old the sample is when read (its timestamp against the controller's clock); None: no timestamp
+    age_s: float | None = None
 
 
 class SimSensors:
@@ -118,7 +149,7 @@ class SimSensors:
             return x + self.rng.uniform(-u * k, u * k, x.shape) if u > 0 else x
 
         now = Readings(gyro=noisy(scale @ sd[self._gyro]), acc=noisy(scale @ acc, 9.81),
-                       motor_pos=noisy(sd[self._pos].copy()), motor_vel=noisy(sd[self._vel].copy()))
+                       motor_pos=noisy(sd[self._pos].copy()), motor_vel=noisy(sd[self._vel].copy()), age_s=0.0)
         if self.noise.delay_std_s <= 0:
             return now
         return self._delayed(now)
@@ -133,13 +164,13 @@ class SimSensors:
         if self._ticks % self._period == 0:
             self.delay_s = min(abs(n.delay_std_s * self.rng.standard_normal()), n.delay_period_s)
         self._ticks += 1
-        x = self.delay_s / self.dt
+        last = len(self._past) - 1
+        x = min(self.delay_s / self.dt, last)      # the sample's age in ticks, as old as the past goes
         i = int(np.floor(x))
         w = x - i
-        last = len(self._past) - 1
-        v = (1.0 - w) * self._past[min(i, last)] + w * self._past[min(i + 1, last)]
+        v = (1.0 - w) * self._past[i] + w * self._past[min(i + 1, last)]
         k = len(ACTUATORS)
-        return Readings(gyro=v[:3], acc=v[3:6], motor_pos=v[6:6 + k], motor_vel=v[6 + k:])
+        return Readings(gyro=v[:3], acc=v[3:6], motor_pos=v[6:6 + k], motor_vel=v[6 + k:], age_s=x * self.dt)
 
 
 def imu_tilt(noise: SensorNoise, rng: np.random.Generator) -> np.ndarray:
@@ -183,16 +214,15 @@ class StateEstimator:
         self._site = {s: self.idx.foot_site[s] for s in SIDES}
         # the Kalman filter's constant matrices: transition F, process noise Q, and per number of
         # stance feet down the measurement H (each foot: p and v) and its noise
-        dt = self.dt
-        self._F = np.eye(6)
-        self._F[:3, 3:] = dt * np.eye(3)
-        B = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
-        self._Q = B @ B.T * cfg.accel_std ** 2
+        self._F, self._Q = self._transition(self.dt)
         noise = [cfg.foot_position_std ** 2] * 3 + [cfg.foot_velocity_std ** 2] * 3
         self._H = {k: np.vstack([np.eye(6)] * k) for k in (1, 2)}
         self._R = {k: np.diag(noise * k) for k in (1, 2)}
         self.anchor: dict[str, np.ndarray | None] = {s: None for s in SIDES}
         self.contact = {s: True for s in SIDES}
+        # the rates the delay compensation predicts: the base's angular dofs, then the encoders'
+        self._rate_dofs = np.concatenate([np.arange(self._da + 3, self._da + 6), self._motor_dof])
+        self._commands: list[np.ndarray] = []     # commanded accelerations of _rate_dofs, newest first
 
     def reset(self, data: mujoco.MjData, readings: Readings, tilt: np.ndarray) -> mujoco.MjData:
         """Start as the robot does, standing still before it is switched to the controller: the
@@ -206,6 +236,10 @@ class StateEstimator:
         R = rotation(data.qpos[self._qa + 3:self._qa + 7])
         self.madgwick = Madgwick(self.cfg.madgwick_beta, quat_from_accelerometer(tilt.T @ R.T @ -GRAVITY))
         e.qpos[self._qa + 3:self._qa + 7] = self.madgwick.quat
+        self._clock = 0.0               # the controller's time since reset (one tick per update)
+        # the sample time the filters' state is at: the start counts as a tick before this reading's
+        self._sample_t = -self._age(readings) - self.dt
+        self._a = np.zeros(3)
         e.qpos[self._qa:self._qa + 3] = 0.0
         self._joints(readings, tol=1e-12, iterations=20)     # once: closed to round-off
         mujoco.mj_kinematics(m, e)
@@ -214,13 +248,75 @@ class StateEstimator:
         self.v = np.zeros(3)
         self.P = np.diag([1e-6] * 3 + [1e-4] * 3)
         self.anchor = {s: None for s in SIDES}
+        self._commands = []
         return self.update(readings, {s: True for s in SIDES})
+
+    def applied(self, qacc: np.ndarray) -> None:
+        """The accelerations the controller commanded this tick (all ``model.nv`` dofs, the
+        whole-body QP's): the delay compensation moves the sample's rates forward with those of the
+        ticks since the sample, as they act after it."""
+        if self.cfg.delay_compensation == "none" or not self.cfg.command_accelerations:
+            return
+        self._commands.insert(0, np.asarray(qacc, float)[self._rate_dofs])
+        del self._commands[MAX_COMMAND_TICKS:]
+
+    def _rate_change(self, lag: float) -> np.ndarray:
+        """The rates' change over the last ``lag`` seconds of commanded accelerations (0 where
+        the controller gave none)."""
+        out = np.zeros(len(self._rate_dofs))
+        left = lag
+        for qacc in self._commands:
+            if left <= 1e-12:
+                break
+            out += qacc * min(self.dt, left)
+            left -= self.dt
+        return out
 
     # ------------------------------------------------------------------ one tick
     def update(self, readings: Readings, stance: dict[str, bool]) -> mujoco.MjData:
         """Fuse one tick; ``stance``: the feet the controller stands on (its schedule). Returns the
-        estimated MjData (positions and velocities set; the controller runs mj_forward on it)."""
-        m, e, cfg, dt = self.m, self.est, self.cfg, self.dt
+        estimated MjData (positions and velocities set; the controller runs mj_forward on it), the
+        filters' state at the readings' sample time predicted forward to now over their age."""
+        m, e, cfg = self.m, self.est, self.cfg
+        age = self._age(readings)
+        step = self.dt
+        if cfg.delay_compensation == "timestamp":
+            # the filters run on the samples' own times; a sample no newer than the last fused (the
+            # delay grew by more than a tick) is not fused again, only predicted forward
+            sample_t = self._clock - age
+            step = sample_t - self._sample_t
+            if abs(step - self.dt) < 1e-9:     # one tick on (the times' rounding aside)
+                step = self.dt
+            if step > 1e-9:
+                self._sample_t = sample_t
+        self._clock += self.dt
+        if step > 1e-9:
+            self._fuse(readings, stance, step)
+        lag = self._clock - self.dt - self._sample_t if cfg.delay_compensation == "timestamp" else age
+        if lag < 1e-9:
+            return e
+        # forward to now: the orientation at the gyro's rate (IMU frame, as MuJoCo's free joint), the
+        # base with the accelerometer, the encoders' joints at their rates (the loop-closed ones follow)
+        change = self._rate_change(lag)     # the rates' change since the sample (commanded accelerations)
+        gyro, motor_vel = readings.gyro + change[:3], readings.motor_vel + change[3:]
+        quat = self.madgwick.quat
+        mujoco.mju_quatIntegrate(quat, readings.gyro + 0.5 * change[:3], lag)
+        e.qpos[self._qa + 3:self._qa + 7] = quat
+        e.qpos[self._qa:self._qa + 3] = self.p + self.v * lag + 0.5 * self._a * lag * lag
+        e.qvel[self._da:self._da + 3] = self.v + self._a * lag
+        e.qvel[self._da + 3:self._da + 6] = gyro
+        self._joints(dataclasses.replace(readings, motor_pos=readings.motor_pos
+                                         + age * (readings.motor_vel + 0.5 * change[3:])))
+        self._joint_velocities(dataclasses.replace(readings, motor_vel=motor_vel))
+        mujoco.mj_kinematics(m, e)
+        low = min(e.site_xpos[self._site[s]][2] for s in SIDES)
+        self.contact = {s: bool(e.site_xpos[self._site[s]][2] - low < cfg.contact_height_m) for s in SIDES}
+        return e
+
+    def _fuse(self, readings: Readings, stance: dict[str, bool], dt: float) -> None:
+        """The filters on one sample, ``dt`` after the last: the orientation, the joints, the
+        contact and the base's position and velocity, all at the sample's time."""
+        m, e, cfg = self.m, self.est, self.cfg
         quat = self.madgwick.update(readings.gyro, readings.acc, dt)
         R = rotation(quat)
         e.qpos[self._qa + 3:self._qa + 7] = quat
@@ -244,11 +340,14 @@ class StateEstimator:
         low = min(r[s][2] for s in SIDES)
         self.contact = {s: bool(r[s][2] - low < cfg.contact_height_m) for s in SIDES}
         # Kalman filter over x = (p, v): predict with the accelerometer ...
-        a = R @ readings.acc + GRAVITY
-        F = self._F
+        a = self._a = R @ readings.acc + GRAVITY
+        if dt == self.dt:
+            F, Q = self._F, self._Q
+        else:
+            F, Q = self._transition(dt)
         self.p = self.p + self.v * dt + 0.5 * a * dt * dt
         self.v = self.v + a * dt
-        self.P = F @ self.P @ F.T + self._Q
+        self.P = F @ self.P @ F.T + Q
         # ... and correct with every stance foot that is down: p = anchor - r, v = -dr
         z = []
         for s in SIDES:
@@ -269,7 +368,27 @@ class StateEstimator:
             self.p, self.v = x[:3], x[3:]
         e.qpos[self._qa:self._qa + 3] = self.p
         e.qvel[self._da:self._da + 3] = self.v
-        return e
+
+    def _transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The Kalman filter's transition and process noise over ``dt``."""
+        F = np.eye(6)
+        F[:3, 3:] = dt * np.eye(3)
+        B = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
+        return F, B @ B.T * self.cfg.accel_std ** 2
+
+    def _age(self, readings: Readings) -> float:
+        """How far the estimate is predicted forward: the reading's age (its timestamp), the
+        expected delay, or 0 (``EstimatorConfig.delay_compensation``)."""
+        mode = self.cfg.delay_compensation
+        if mode == "none":
+            return 0.0
+        if mode == "mean":
+            return self.cfg.expected_delay_s
+        if readings.age_s is None:
+            raise ValueError("delay_compensation='timestamp' needs timestamped readings (Readings.age_s, which "
+                             "SimSensors gives); these carry none: set EstimatorConfig(delay_compensation='mean') "
+                             "with the delay's expected_delay_s, or 'none'")
+        return float(readings.age_s)
 
     def touch(self) -> dict[str, float]:
         """The contact estimate in the units of the foot's touch sensor (N): down or not."""
@@ -323,6 +442,12 @@ class SensedState:
     def update(self, data: mujoco.MjData, stance: dict[str, bool]) -> mujoco.MjData:
         self.seen = self.estimator.update(self.sensors.read(data), stance)
         return self.seen
+
+    def applied(self, controller) -> None:
+        """The tick's commanded accelerations (``Controller.last``: the whole-body QP's, reduced
+        coordinates through ``G`` to all dofs), for the estimator's delay compensation."""
+        last = controller.last
+        self.estimator.applied(last["rs"].G @ last["solution"].qdd)
 
     def touch(self) -> dict[str, float]:
         return self.estimator.touch()

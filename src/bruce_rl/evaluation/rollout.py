@@ -361,6 +361,7 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
                 else:
                     seen = sensed.update(data, ctl.stance_feet)
                     data.ctrl[:] = ctl.control(model, seen, j.command, touch=sensed.touch())
+                    sensed.applied(ctl)
                     errors.add(seen, data)
                 mujoco.mj_step(model, data)
             svel[k] = data.sensor("base_linvel").data
