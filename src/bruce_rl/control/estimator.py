@@ -28,9 +28,9 @@ displacement (``imu_displacement_m``) and the observation delay (``Latency.obs_d
 **Delay compensation** (``EstimatorConfig.delay_compensation``): readings arrive late, so the
 filters run on the past and the controller would act on a state ``age`` seconds old. The estimate
 handed on is predicted forward to now over the reading's age: the orientation with the gyro, the
-encoders' joints with their rates (the loop-closed joints follow from those), and the base's
-position and velocity by the Kalman filter, whose foot measurements then come from the predicted
-joints and orientation (so its state is now's, not the sample's). The age is the reading's own
+encoders' joints with their rates (the loop-closed joints follow from those), the base's
+position and velocity with the accelerometer, and the rates with the controller's commanded
+accelerations since the sample (``StateEstimator.applied``). The age is the reading's own
 timestamp (``Readings.age_s``; "timestamp", as a real IMU and encoder bus stamp their samples) or
 the delay's expected value (``expected_delay_s``; "mean", for readings without a timestamp);
 "none" is the estimator without compensation.
@@ -96,6 +96,7 @@ class EstimatorConfig:
 
 
 DELAY_COMPENSATION = ("none", "mean", "timestamp")
+PREDICTED_CLOSURE_TOL = 1e-3   # rad / m: predicted joints whose loops do not close to this are not used
 MAX_COMMAND_TICKS = 50     # the commanded accelerations kept: 0.1 s at 500 Hz, past any delay modelled
 
 
@@ -257,7 +258,8 @@ class StateEstimator:
         ticks since the sample, as they act after it."""
         if self.cfg.delay_compensation == "none" or not self.cfg.command_accelerations:
             return
-        self._commands.insert(0, np.asarray(qacc, float)[self._rate_dofs])
+        qacc = np.asarray(qacc, float)[self._rate_dofs]
+        self._commands.insert(0, qacc if np.all(np.isfinite(qacc)) else np.zeros_like(qacc))
         del self._commands[MAX_COMMAND_TICKS:]
 
     def _rate_change(self, lag: float) -> np.ndarray:
@@ -305,8 +307,16 @@ class StateEstimator:
         e.qpos[self._qa:self._qa + 3] = self.p + self.v * lag + 0.5 * self._a * lag * lag
         e.qvel[self._da:self._da + 3] = self.v + self._a * lag
         e.qvel[self._da + 3:self._da + 6] = gyro
+        sample_q = e.qpos[self._free_qpos].copy()
         self._joints(dataclasses.replace(readings, motor_pos=readings.motor_pos
                                          + age * (readings.motor_vel + 0.5 * change[3:])))
+        _closures(m, e)
+        if not np.max(np.abs(e.efc_pos[:e.ne]), initial=0.0) < PREDICTED_CLOSURE_TOL:
+            # the predicted joints leave the mechanisms' range (a fall's wild rates and commands):
+            # the sample's joints and rates, as without compensation
+            e.qpos[self._free_qpos] = sample_q
+            self._joints(readings)
+            motor_vel = readings.motor_vel
         self._joint_velocities(dataclasses.replace(readings, motor_vel=motor_vel))
         mujoco.mj_kinematics(m, e)
         low = min(e.site_xpos[self._site[s]][2] for s in SIDES)
