@@ -241,13 +241,14 @@ def _make_policy(path):
 
 @pytest.fixture(scope="module")
 def pushed(tmp_path_factory):
-    """The quick suite's push scenarios on a fresh policy, in MuJoCo C, with the forward push's video."""
+    """The quick suite's push scenarios and push envelope on a fresh policy, in MuJoCo C, with the
+    forward push's video."""
     from bruce_rl.evaluation.suite import run_suite
 
     root = tmp_path_factory.mktemp("eval")
     policy = _make_policy(root / "policy")
     trajs: list = []
-    results = run_suite(policy=str(policy), suite_name="quick", out=root / "out", only=("push",),
+    results = run_suite(policy=str(policy), suite_name="quick", out=root / "out", only=("push", "envelope"),
                        progress=lambda _m: None, trajectories=trajs)
     return root / "out", results, {t.job.label: t for t in trajs}
 
@@ -278,6 +279,20 @@ def test_push_results_and_files(pushed):
     for name in ("results.md", "runs.csv", "push_forward.png", "push_forward.mp4"):
         assert (out / name).stat().st_size > 0, name
     assert "| forward |" in (out / "results.md").read_text()
+
+
+def test_push_envelope_of_the_ankles_alone(pushed):
+    """A fresh policy holds the standing pose (the ankle strategy only): by the capture point (CoM
+    0.355 m high, toe 0.05 m and heel 0.035 m from the ankle) it absorbs about 0.26 m/s forward and
+    0.18 m/s backward, so of the quick envelope's 0.1 and 0.3 m/s it recovers 0.1 only; sideways the
+    outer sole's edge is 0.086 m from the midline (feet at +/-0.076 m, sole radius 0.01 m): about
+    0.45 m/s, so it recovers both."""
+    out, results, _ = pushed
+    env = results["scenarios"]["envelope"]
+    assert [r["speed_mps"] for r in env["forward"]["speeds"]] == [0.1, 0.3]
+    assert env["forward"]["largest_recovered_mps"] == 0.1 and env["backward"]["largest_recovered_mps"] == 0.1
+    assert env["left"]["largest_recovered_mps"] == 0.3 and env["right"]["largest_recovered_mps"] == 0.3
+    assert "Push-recovery envelope" in (out / "results.md").read_text()
 
 
 def _chromium():

@@ -6,7 +6,7 @@ import argparse
 import os
 
 from bruce_rl.engines import ENGINES
-from bruce_rl.evaluation.scenarios import SCENARIOS, SUITES
+from bruce_rl.evaluation.scenarios import DEFAULT_SCENARIOS, SCENARIOS, SUITES
 
 #: The suite's engines: MuJoCo C and MJX, the two it is tested on (Warp is not offered).
 EVAL_ENGINES = tuple(e for e in ENGINES if e != "warp")
@@ -31,7 +31,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         refuse_flags({"--state": args.state}, "--state is what the model-based baseline reads (the policy always "
                      "reads its sensors)", "or use --controller mpc")
     run_suite(policy=args.policy or "zero", engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
-              controller=args.controller, engine_gap_engine=args.engine_gap, only=only or SCENARIOS,
+              controller=args.controller, engine_gap_engine=args.engine_gap, only=only or DEFAULT_SCENARIOS,
               videos=not args.no_video, mpc_state=args.state or "true")
     return 0
 
@@ -82,7 +82,8 @@ def add_cli(subparsers) -> None:
                         "(MJX compiles for minutes on a CPU)")
     p.add_argument("--suite", default="paper", choices=list(SUITES))
     p.add_argument("--episodes", type=int, default=None, help="episodes per scenario (paper 10, quick 1)")
-    p.add_argument("--only", default=None, help=f"comma list of scenarios: {','.join(SCENARIOS)}")
+    p.add_argument("--only", default=None,
+                   help=f"comma list of scenarios: {','.join(SCENARIOS)} (default: all but envelope)")
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--out", default="eval", help="output folder (results.json, results.md, runs.csv, PNG, MP4)")
     p.set_defaults(func=cmd_eval)

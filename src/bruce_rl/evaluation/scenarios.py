@@ -17,7 +17,9 @@ from bruce_rl.env import kicks
 from bruce_rl.env.config import Disturbances
 from bruce_rl.evaluation import surfaces as surf
 
-SCENARIOS = ("surfaces", "push", "one_leg", "walking", "sweep", "robustness")
+SCENARIOS = ("surfaces", "push", "one_leg", "walking", "sweep", "robustness", "envelope")
+#: what a suite runs without ``--only`` (the envelope, beyond the paper, only when asked for)
+DEFAULT_SCENARIOS = SCENARIOS[:-1]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +97,22 @@ class Robustness:
 
 
 @dataclasses.dataclass(frozen=True)
+class Envelope:
+    """The push-recovery envelope (beyond the paper): standstill pushes in four directions at rising
+    speeds; per direction, the largest speed recovered in every episode at it and below. The
+    paper's pushes are four points of it. The ankles alone absorb about 0.26 m/s forward, 0.18
+    backward and 0.45 sideways (capture point: CoM 0.355 m high; toe 0.05 m and heel 0.035 m from the
+    ankle; the outer sole's edge 0.086 m from the midline)."""
+
+    speeds_mps: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+    directions: tuple[tuple[str, tuple[float, float]], ...] = (
+        ("forward", (1.0, 0.0)), ("backward", (-1.0, 0.0)), ("left", (0.0, 1.0)), ("right", (0.0, -1.0)))
+    time_s: float = 0.66                          # the push figure's time
+    duration_s: float = 5.0                       # ASSUMED: a fall after a push comes within 2 s here
+    episodes: int = 2                             # per direction and speed (48 runs)
+
+
+@dataclasses.dataclass(frozen=True)
 class Suite:
     name: str = "paper"
     episodes: int = 10
@@ -104,6 +122,7 @@ class Suite:
     walking: Walking = Walking()
     sweep: Sweep = Sweep()
     robustness: Robustness = Robustness()
+    envelope: Envelope = Envelope()
     videos: bool = True
     mpc_max_s: float = 60.0                       # cap of every MPC run (~3 ms per 2 ms step in Python)
 
@@ -123,7 +142,7 @@ def suite(name: str, episodes: int | None = None) -> Suite:
                   sweep=Sweep(commands=((0.0, 0.0, 0.0), (0.1, 0.0, 0.0), (0.2, 0.0, 0.0)), duration_s=5.0,
                               settle_s=1.5),
                   robustness=Robustness(randomized_s=10.0, push_mps=(0.7,), frictions=(0.2,), friction_s=5.0),
-                  mpc_max_s=3.0)
+                  envelope=Envelope(speeds_mps=(0.1, 0.3), duration_s=3.0, episodes=1), mpc_max_s=3.0)
     else:
         raise UserError(f"unknown suite {name!r}: choose {' or '.join(SUITES)}")
     if episodes is not None:
@@ -177,7 +196,8 @@ def training_kicks(dist: Disturbances, duration_s: float, dt: float, seed: int) 
     return tuple(out)
 
 
-def jobs(s: Suite, walk_vx: float, disturbances: Disturbances, dt: float, only: tuple[str, ...] = SCENARIOS) -> list[Job]:
+def jobs(s: Suite, walk_vx: float, disturbances: Disturbances, dt: float,
+         only: tuple[str, ...] = DEFAULT_SCENARIOS) -> list[Job]:
     """Every run of suite ``s``; ``walk_vx`` is the walking command, ``disturbances`` the policy's
     stage's (its kicks in the randomised robustness runs). Seeds differ per job and episode."""
     out: list[Job] = []
@@ -233,4 +253,11 @@ def jobs(s: Suite, walk_vx: float, disturbances: Disturbances, dt: float, only: 
             for e in range(max(1, n // 2)):
                 add(scenario="robustness", label=f"robustness/friction_{mu:g}", episode=e, duration_s=r.friction_s,
                     surface=surf.with_friction(surf.TRAINING, mu), pushes=((p0.time_s, *p0.velocity_mps),))
+    if "envelope" in only:
+        env_ = s.envelope
+        for name, (ux, uy) in env_.directions:
+            for v in env_.speeds_mps:
+                for e in range(env_.episodes):
+                    add(scenario="envelope", label=f"envelope/{name}/{v:g}", episode=e, duration_s=env_.duration_s,
+                        pushes=((env_.time_s, ux * v, uy * v),))
     return out

@@ -105,7 +105,8 @@ def summarize(trajs, s: scenarios.Suite, gait_hz: float) -> dict:
     without runs is left out."""
     lab = _by_label(trajs)
     parts = {"surfaces": _surfaces(lab, s, gait_hz), "standing": _standing(lab, s), "push": _pushes(lab, s), "one_leg": _one_leg(lab, s),
-             "walking": _walking(lab, s, gait_hz), "sweep": _sweep(lab, s), "robustness": _robustness(lab)}
+             "walking": _walking(lab, s, gait_hz), "sweep": _sweep(lab, s), "robustness": _robustness(lab),
+             "envelope": _envelope(lab, s)}
     return {k: v for k, v in parts.items() if v}
 
 
@@ -164,6 +165,28 @@ def _pushes(lab, s: scenarios.Suite) -> dict:
                       "peak_speed_after_mps": _mean([float(np.max(np.linalg.norm(t.vel[k:, :2], axis=1)))
                                                      for t in tr if len(t.vel) > k])}
     return pu
+
+
+def _envelope(lab, s: scenarios.Suite) -> dict:
+    """Per direction: survival at each speed and the largest speed recovered in every episode at
+    it and at every speed below (0: not even the smallest)."""
+    out = {}
+    for name, _ in s.envelope.directions:
+        rows = []
+        for v in s.envelope.speeds_mps:
+            tr = lab.get(f"envelope/{name}/{v:g}", [])
+            if tr:
+                rows.append({"speed_mps": v, "episodes": len(tr), "survival": _success_rate(tr),
+                             "steps_taken_mean": _mean([metrics.steps_taken(t.contact, t.dt, s.envelope.time_s) for t in tr]),
+                             "fell_at_s": [t.fell_at for t in tr]})
+        if rows:
+            largest = 0.0
+            for r in rows:
+                if r["survival"] < 1.0:
+                    break
+                largest = r["speed_mps"]
+            out[name] = {"speeds": rows, "largest_recovered_mps": largest}
+    return out
 
 
 def _one_leg(lab, s: scenarios.Suite) -> dict | None:
@@ -272,7 +295,8 @@ def markdown(results: dict) -> str:
     if r.get("mpc_state"):
         lines += [f"The MPC reads the {MPC_STATE_LABEL[r['mpc_state']]}.", ""]
     sections = (("surfaces", lambda v: _md_surfaces(v, who)), ("standing", _md_standing), ("push", _md_pushes), ("one_leg", _md_one_leg),
-                ("walking", _md_walking), ("sweep", _md_sweep), ("robustness", _md_robustness))
+                ("walking", _md_walking), ("sweep", _md_sweep), ("robustness", _md_robustness),
+                ("envelope", _md_envelope))
     for key, section in sections:
         if key in sc:
             lines += section(sc[key]) + [""]
@@ -318,6 +342,19 @@ def _md_pushes(pushes: dict) -> list[str]:
                      f"{v['success_rate']:.0%} | {_f(v['recovery_time_s_mean'])}"
                      f"{' (%d never settled)' % v['never_settled'] if v['never_settled'] else ''} | "
                      f"{_f(v['steps_taken_mean'], '{:.1f}')} | {_f(v['peak_speed_after_mps'])} |")
+    return lines
+
+
+def _md_envelope(v: dict) -> list[str]:
+    speeds = [r["speed_mps"] for r in next(iter(v.values()))["speeds"]]
+    lines = ["## Push-recovery envelope (beyond the paper): standstill pushes by direction and speed", "",
+             "Survival (steps taken after the push) per push speed; largest = the largest speed recovered in "
+             "every episode at it and below. The ankles alone absorb about 0.26 m/s forward, 0.18 backward, 0.45 sideways.", "",
+             "| direction | " + " | ".join(f"{x:g} m/s" for x in speeds) + " | largest recovered (m/s) |",
+             "|---|" + "---|" * (len(speeds) + 1)]
+    for name, d in v.items():
+        cells = [f"{r['survival']:.0%} ({_f(r['steps_taken_mean'], '{:.1f}')})" for r in d["speeds"]]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {d['largest_recovered_mps']:g} |")
     return lines
 
 
@@ -438,7 +475,7 @@ def _videos(trajs, model, out: Path, progress, max_s: float = 10.0) -> list[str]
 def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | scenarios.Suite = "quick",
              episodes: int | None = None,
              out: str | Path = "eval", controller: str = "rl", engine_gap_engine: str | None = None,
-             only: tuple[str, ...] = scenarios.SCENARIOS, videos: bool = True,
+             only: tuple[str, ...] = scenarios.DEFAULT_SCENARIOS, videos: bool = True,
              progress: Callable[[str], None] | None = None, trajectories: list | None = None,
              mpc_state: str = "true") -> dict:
     """Run suite ``suite_name`` (a name, or a ``scenarios.Suite`` as it stands: ``episodes`` is then
