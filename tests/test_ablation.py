@@ -19,11 +19,19 @@ def test_wilson_interval_by_hand():
 
 
 def test_two_variants_train_on_their_models_and_meet_the_test_robot(tmp_path, monkeypatch):
+    from bruce_rl.engines.base import usable_cores
     from bruce_rl.policy import load
 
+    if len(usable_cores()) < 2:
+        pytest.skip("the two runs train in parallel, one core each: this machine gives this process one core")
     monkeypatch.setattr(ablation, "TEST_BACKLASH_DEG", (1.0,))   # one test robot: each costs a compile
+    said: list[str] = []
     result = ablation.run(tmp_path, variants=("serial", "backlash"), seeds=(0,), stages=("stand",),
-                          settings=TRAIN_SETTINGS, minutes=None, episodes=2, seconds=0.1, say=lambda _m: None)
+                          settings=TRAIN_SETTINGS, minutes=None, episodes=2, seconds=0.1, say=said.append, jobs=2)
+    # --jobs 2: each run in its own process, its output in its own log
+    assert sum(m.endswith(": trained") for m in said) == 2, said
+    for v in ("serial", "backlash"):
+        assert "[stand]" in (tmp_path / v / "seed0" / "train.log").read_text()
     serial = load(tmp_path / "serial" / "seed0" / "stand" / "policy")
     closed = load(tmp_path / "backlash" / "seed0" / "stand" / "policy")
     assert serial.meta["env"]["model"]["mechanisms"] == "none" and serial.env_config.randomization.backlash_deg == (0, 0)
@@ -41,11 +49,11 @@ def test_two_variants_train_on_their_models_and_meet_the_test_robot(tmp_path, mo
         assert (tmp_path / name).stat().st_size > 0
     # a second call finds the finished runs and does not train them again
     before = (tmp_path / "serial" / "seed0" / "progress.json").read_text()
-    said: list[str] = []
+    said.clear()
     ablation.train_runs(tmp_path, ("serial",), (0,), ("stand",), TRAIN_SETTINGS, say=said.append)
     assert (tmp_path / "serial" / "seed0" / "progress.json").read_text() == before and "trained" in said[0]
     # and a second ablation over them reuses their evaluation (ablation.json) instead of repeating it
-    said = []
+    said.clear()
     again = ablation.run(tmp_path, variants=("serial", "backlash"), seeds=(0,), stages=("stand",),
                          settings=TRAIN_SETTINGS, minutes=None, episodes=2, seconds=0.1, say=said.append)
     assert sum("evaluated before" in m for m in said) == 2
@@ -55,6 +63,24 @@ def test_two_variants_train_on_their_models_and_meet_the_test_robot(tmp_path, mo
                  minutes=None, episodes=2, seconds=0.1, say=lambda _m: None)
     kept = json.loads((tmp_path / "evaluations.json").read_text())
     assert {r["variant"] for r in kept} == {"serial", "backlash"} and len(kept) == len(rows)
+
+
+def test_a_folder_of_other_stages_and_too_many_jobs_are_refused(tmp_path):
+    from bruce_rl.engines.base import usable_cores
+    from bruce_rl.files import UserError
+
+    run_dir = tmp_path / "serial" / "seed0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "progress.json").write_text(json.dumps({"stages": {"stand": {"status": "done"}}}))
+    assert ablation.train_runs(tmp_path, ("serial",), (0,), ("stand",), say=lambda _m: None)
+    # a stand-only run is not a finished stand,kicks run (nor one a resume would extend)
+    with pytest.raises(UserError, match="stages stand, not stand,kicks"):
+        ablation.train_runs(tmp_path, ("serial",), (0,), ("stand", "kicks"), say=lambda _m: None)
+    n = len(usable_cores())
+    assert [c for g in ablation.core_groups(n) for c in g] == usable_cores()
+    with pytest.raises(UserError, match=f"may use {n} core"):
+        ablation.run(tmp_path / "new", variants=("serial",), seeds=(0,), stages=("stand",), jobs=n + 1)
+    assert not (tmp_path / "new").exists()
 
 
 def test_the_evaluations_kicks_follow_kick_scale():

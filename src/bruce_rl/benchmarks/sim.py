@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 
 from bruce_rl.engines import ENGINES
+from bruce_rl.engines.base import usable_cores
 from bruce_rl.files import UserError
 
 PAPER_VARIANTS = ("serial", "four_bar", "five_bar", "differential", "all")
@@ -126,7 +127,7 @@ def prepare_mujoco(model: mujoco.MjModel, actions: np.ndarray, hold: int, nthrea
     from mujoco import batch as mjbatch
 
     envs = actions.shape[1]
-    sims = mjbatch.Batch(model, nsim=envs, nthread=nthreads or os.cpu_count() or 1)
+    sims = mjbatch.Batch(model, nsim=envs, nthread=nthreads or len(usable_cores()))
     key = _keyframe(model)
 
     def run(acts: np.ndarray = actions) -> tuple[float, int]:

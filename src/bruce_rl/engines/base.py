@@ -119,6 +119,14 @@ def _per_batch(fn):
     return one
 
 
+def usable_cores() -> list[int]:
+    """The cores this process may run on: its affinity (``taskset``, a job's share of the machine),
+    not the machine's count, so that ``nthreads=0`` never puts two threads on one core."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class PhysicsState:
@@ -212,7 +220,7 @@ class MujocoEngine:
     def __init__(self, model: mujoco.MjModel, substeps: int, nthreads: int = 0):
         self.model = model
         self.substeps = substeps
-        self.nthreads = nthreads or os.cpu_count() or 1
+        self.nthreads = nthreads or len(usable_cores())
         self._batches: dict[int, object] = {}
         self._randomized: set[int] = set()   # batch sizes whose batch holds another model's fields
         self._lock = threading.Lock()

@@ -16,7 +16,8 @@ Results: ``OUT/ablation.json`` (every run of the invocation), ``ablation.csv``, 
 with 95 % Wilson intervals over the pooled episodes of the seeds) and ``ablation.png`` (survival vs
 the test robot's backlash, one line per training model). A run folder ``OUT/<variant>/seed<k>``
 that already holds a finished run is evaluated as it is, once: ``OUT/evaluations.json`` keeps every
-evaluation made there, which a later invocation reuses; an unfinished run is resumed.
+evaluation made there, which a later invocation reuses; an unfinished run is resumed. ``jobs`` > 1
+trains that many runs at once, each in a spawned process pinned to its share of the cores.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import dataclasses
 import io
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -72,29 +74,121 @@ def parse_list(text: str, allowed=None, what: str = "") -> list[str]:
 
 
 def train_runs(out: Path, variants, seeds, stages, settings=(), minutes: float | None = None,
-               steps: int | None = None, say: Callable[[str], None] = print) -> dict[tuple[str, int], Path]:
-    """Train (or resume) every variant x seed; returns their run folders."""
-    from bruce_rl.training import config as tconfig
-    from bruce_rl.training.run import train
-
-    runs = {}
+               steps: int | None = None, say: Callable[[str], None] = print,
+               jobs: int = 1) -> dict[tuple[str, int], Path]:
+    """Train (or resume) every variant x seed; returns their run folders. ``jobs`` > 1 trains that
+    many runs at once, each in its own process on its own share of the cores."""
+    runs, todo = {}, []
     # seed-major: a run stopped part-way leaves every variant trained on the first seeds
     for seed in seeds:
         for v in variants:
             run_dir = out / v / f"seed{seed}"
             runs[(v, seed)] = run_dir
-            progress = run_dir / "progress.json"
-            if progress.is_file() and all(r.get("status") == "done"
-                                          for r in json.loads(progress.read_text())["stages"].values()):
+            if _finished(run_dir, stages):
                 say(f"[ablation] {v} seed {seed}: trained ({run_dir})")
                 continue
             resume = (run_dir / "config.json").is_file()
             say(f"[ablation] {v} seed {seed}: {'resuming' if resume else 'training'} {','.join(stages)} in {run_dir}")
             # the run's own end-of-stage evaluation is the ablation's job, on the test robot
-            cfg = tconfig.load(None, [*settings, *VARIANTS[v], f"ppo.seed={seed}", "stages=" + json.dumps(list(stages)),
-                                      "eval_episodes=0", "video_seconds=0"])
-            train(cfg, run_dir, resume=resume, minutes=minutes, steps=steps, say=say)
+            todo.append((run_dir, [*settings, *VARIANTS[v], f"ppo.seed={seed}", "stages=" + json.dumps(list(stages)),
+                                   "eval_episodes=0", "video_seconds=0"], resume))
+    if jobs <= 1:
+        for run_dir, run_settings, resume in todo:
+            _train_one(run_dir, run_settings, resume, minutes, steps, say)
+    elif todo:
+        _train_parallel(todo, minutes, steps, jobs, say)
     return runs
+
+
+def _finished(run_dir: Path, stages) -> bool:
+    """Whether ``run_dir`` holds a run of ``stages`` that is done; a run of other stages is refused
+    (its saved configuration is what a resume would train, not ``stages``)."""
+    progress = run_dir / "progress.json"
+    if not progress.is_file():
+        return False
+    recorded = json.loads(progress.read_text())["stages"]
+    if list(recorded) != list(stages):
+        raise UserError(f"{run_dir} holds a run of the stages {','.join(recorded)}, not {','.join(stages)}: "
+                        f"give another --out (a resumed run trains the stages it was started with)")
+    return all(r.get("status") == "done" for r in recorded.values())
+
+
+def _train_one(run_dir: Path, run_settings, resume: bool, minutes, steps, say=print) -> None:
+    from bruce_rl.training import config as tconfig
+    from bruce_rl.training.run import train
+
+    train(tconfig.load(None, run_settings), run_dir, resume=resume, minutes=minutes, steps=steps, say=say)
+
+
+def core_groups(jobs: int) -> list[list[int]]:
+    """The cores this process may use, split into ``jobs`` contiguous groups as even as they go."""
+    from bruce_rl.engines.base import usable_cores
+
+    cores = usable_cores()
+    if not 1 <= jobs <= len(cores):
+        raise UserError(f"--jobs {jobs}: this process may use {len(cores)} core(s); give --jobs 1 to {len(cores)}")
+    return [cores[i * len(cores) // jobs:(i + 1) * len(cores) // jobs] for i in range(jobs)]
+
+
+def _pin(slots) -> None:
+    """A worker's initialiser: keep to one group of cores (MuJoCo C's threads follow the affinity)."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, slots.get())
+
+
+def _train_logged(run_dir: str, run_settings, resume: bool, minutes, steps) -> None:
+    """One run in a worker process, its output (progress bars included) in ``RUN/train.log``."""
+    import contextlib
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "train.log", "a", buffering=1) as log, contextlib.redirect_stdout(log), \
+            contextlib.redirect_stderr(log):
+        _train_one(run_dir, run_settings, resume, minutes, steps, say=lambda m: print(m, flush=True))
+
+
+def _train_parallel(todo, minutes, steps, jobs: int, say) -> None:
+    """``todo``'s runs, ``jobs`` at a time in spawned processes; a status line per running run
+    every minute (from its progress and metrics files); the first failure is raised."""
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = multiprocessing.get_context("spawn")      # a fresh interpreter: no forked JAX or MuJoCo threads
+    slots = ctx.Queue()
+    for group in core_groups(jobs):
+        slots.put(group)
+    say(f"[ablation] {len(todo)} run(s), {jobs} at a time; each one's output in RUN/train.log")
+    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_pin, initargs=(slots,)) as pool:
+        pending = {pool.submit(_train_logged, str(r), s, resume, minutes, steps): r for r, s, resume in todo}
+        while pending:
+            done, _ = wait(pending, timeout=60.0, return_when=FIRST_COMPLETED)
+            for f in done:
+                run_dir = pending.pop(f)
+                try:
+                    f.result()
+                except Exception as e:
+                    raise UserError(f"training {run_dir} failed ({e}); its output is in {run_dir}/train.log") from e
+                say(f"[ablation] {run_dir}: trained")
+            for run_dir in pending.values():
+                line = _status(run_dir)
+                if line:
+                    say(f"[ablation] {run_dir}: {line}")
+
+
+def _status(run_dir: Path) -> str:
+    """Where a run stands: its running stage, steps and last training survival (empty before it starts)."""
+    progress = run_dir / "progress.json"
+    if not progress.is_file():
+        return ""
+    for stage, rec in json.loads(progress.read_text())["stages"].items():
+        if rec.get("status") != "done":
+            metrics = run_dir / stage / "metrics.csv"
+            rows = metrics.read_text().splitlines() if metrics.is_file() else []
+            if len(rows) < 2:
+                return f"{stage} starting"
+            last = dict(zip(rows[0].split(","), rows[-1].split(","), strict=False))
+            return f"{stage} {float(last['env_steps']):,.0f} steps, training survival {float(last['survival']):.2f}"
+    return "finishing"
 
 
 def test_config(policy_cfg, backlash_deg: float | None, seconds: float):
@@ -244,16 +338,17 @@ def plot(summary: list[dict], path: Path) -> None:
 
 def run(out: str | Path, variants=tuple(VARIANTS), seeds=(0, 1, 2), stages=("stand", "kicks"), settings=(),
         minutes: float | None = 15.0, steps: int | None = None, episodes: int = 100, seconds: float = 20.0,
-        kick_scale: float = 1.0, say: Callable[[str], None] = print) -> dict:
+        kick_scale: float = 1.0, say: Callable[[str], None] = print, jobs: int = 1) -> dict:
     if minutes is not None and steps is not None:
         raise UserError("give --minutes or --steps per run, not both")
     if not 0.0 <= kick_scale <= 1.0:
         raise UserError(f"--kick-scale must be in [0, 1] (a fraction of the stage's kick speeds), got {kick_scale}")
     if episodes < 1 or seconds <= 0:
         raise UserError(f"--episodes must be >= 1 and --seconds > 0, got {episodes}, {seconds}")
+    core_groups(jobs)                       # a --jobs this machine cannot give fails before any training
     out = Path(out)
     t0 = time.time()
-    runs = train_runs(out, variants, seeds, stages, settings, minutes, steps, say)
+    runs = train_runs(out, variants, seeds, stages, settings, minutes, steps, say, jobs)
     previous = _evaluations(out)
     rows = evaluate_runs(runs, episodes, seconds, say, previous, kick_scale)
     # every evaluation made in OUT, this invocation's and earlier ones' (of runs it did not ask for too)

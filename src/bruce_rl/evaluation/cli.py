@@ -51,7 +51,7 @@ def cmd_ablation(args: argparse.Namespace) -> int:
     minutes = None if args.steps is not None or args.stage_budgets else args.minutes
     ablation.run(args.out, variants, seeds, stages, tuple(args.set or ()), minutes=minutes, steps=args.steps,
                  episodes=args.episodes, seconds=args.seconds, kick_scale=args.kick_scale,
-                 say=lambda m: print(m, flush=True))
+                 say=lambda m: print(m, flush=True), jobs=args.jobs)
     return 0
 
 
@@ -105,6 +105,9 @@ def add_cli(subparsers) -> None:
                    help="the evaluation's kicks at this fraction of the stage's speeds (default 1; the push "
                         "curriculum trains the kicks stage from 0)")
     a.add_argument("--set", action="append", metavar="KEY=VALUE", help="a training setting for every run")
+    a.add_argument("--jobs", type=int, default=1,
+                   help="runs trained at once, each in its own process on its share of the cores, its output in "
+                        "RUN/train.log (default 1: one run at a time on every core)")
     a.set_defaults(func=cmd_ablation)
     r = subparsers.add_parser("report", help="one self-contained HTML page of an evaluation or a training run")
     r.add_argument("dir", help="an eval folder (results.json) or a run folder (runs/NAME)")
