@@ -438,6 +438,37 @@ def test_a_new_episode_keeps_the_curriculums_scales_and_draws_its_command_at_the
     assert 0.15 <= vx <= 0.25 and vy == 0.0 and yaw == 0.0
 
 
+def test_kick_levels_rise_with_each_kick_survived_and_drop_with_a_fall():
+    """The push curriculum per environment: +up when a large kick comes due, -down at a fall,
+    within [0, 1]; the time limit keeps the level; the probe's and a trained policy's robot has none."""
+    from bruce_rl.training.run import unassisted
+
+    d = dataclasses.replace(stage("kicks").disturbances, kick_interval_steps=5, small_kicks=False,
+                            kick_level_up=0.1, kick_level_down=0.3)
+    env = LocomotionEnv(build(), dataclasses.replace(stage("kicks"), disturbances=d, episode_steps=12))
+    step = jax.jit(env.step)
+    zero = jnp.zeros(env.action_size)
+    s = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), kick_scale=jnp.asarray(0.0))
+    levels = []
+    for _ in range(12):
+        s = step(s, zero)
+        levels.append(float(s.kick_scale))
+    # kicks due after steps 5 and 10 (at 0 and 0.1 x their speed: the robot stays up); the time limit at 12
+    assert levels == pytest.approx([0.0] * 4 + [0.1] * 5 + [0.2] * 3) and bool(s.truncated)
+    near_top = dataclasses.replace(s, kick_scale=jnp.asarray(0.95), step=jnp.asarray(4, jnp.int32))
+    assert float(step(near_top, zero).kick_scale) == pytest.approx(1.0)          # capped at full speed
+    # a fall (the base rolled 1.4 rad) lowers it by 0.3 for the next episode
+    s = dataclasses.replace(env.reset(jax.random.PRNGKey(1)), kick_scale=jnp.asarray(1.0))
+    q = s.physics.qpos.at[3:7].set(jnp.array([np.cos(0.7), np.sin(0.7), 0.0, 0.0]))
+    s = step(dataclasses.replace(s, physics=dataclasses.replace(s.physics, qpos=q)), zero)
+    assert bool(s.done) and not bool(s.truncated) and float(s.kick_scale) == pytest.approx(0.7)
+    low = dataclasses.replace(s, kick_scale=jnp.asarray(0.2), physics=dataclasses.replace(s.physics, qpos=q))
+    assert float(step(low, zero).kick_scale) == 0.0                              # and not below 0
+    assert not unassisted(env).cfg.disturbances.kick_levels
+    with pytest.raises(ValueError, match="both be > 0"):
+        dataclasses.replace(d, kick_level_down=0.0)
+
+
 def test_command_ranges_move_linearly_from_the_start_box_to_the_stage_ranges():
     from bruce_rl.env.config import Commands
 

@@ -185,6 +185,21 @@ print(json.dumps(out))
 
 
 @pytest.mark.xdist_group("mjx-env")
+def test_kick_levels_replace_the_stages_push_curriculum_in_training(tmp_path):
+    """With ``env.disturbances.kick_level_*`` each environment's kicks grow with the kicks it
+    survives (here 4 per environment and iteration, +0.05 each, none fatal at 0.05 m/s) and the
+    stage's global push curriculum, which would jump 0.5 -> 1 after the first iteration, stays off."""
+    cfg = tiny('stages=["kicks"]', f"kicks.max_steps={2 * ITER}", "kicks.min_steps=0", "eval_episodes=0",
+               "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5", "kicks.kick_scale_start=0.5",
+               "env.disturbances.kick_interval_steps=5", "env.disturbances.small_kicks=false",
+               "env.disturbances.kick_speed_mps=[0.05, 0.05]",
+               "env.disturbances.kick_level_up=0.05", "env.disturbances.kick_level_down=0.5")
+    train(cfg, tmp_path / "run", say=lambda _m: None)
+    rows = curves.read_rows(tmp_path / "run" / "kicks" / "metrics.csv")
+    assert [r["falls"] for r in rows] == [0.0, 0.0]
+    assert [r["kick_scale"] for r in rows] == pytest.approx([0.7, 0.9]) and [r["kick_level_full"] for r in rows] == [0, 0]
+
+
 def test_mjx_trains_two_iterations_and_its_first_update_is_mujoco_cs(tmp_path):
     """Training over MJX: two iterations of a tiny run write a valid checkpoint; and its first
     update, from the same seeds, is MuJoCo C's within what float32 and MJX's solver leave: the
@@ -543,6 +558,11 @@ def test_the_propelling_assistant_pulls_along_the_heading_and_comes_off_wherever
         env_config(apply_overrides(TrainConfig(), ["env.assist_gain=2"]), "stand")
     meta = {"env": to_dict(env_config(cfg, "stand"))}
     assert meta["env"]["assist_gain"] == 0.25 and TrainedPolicy(None, None, None, meta).env_config.assist_gain == 0.0
+    # nor do the kick levels of a push curriculum per environment
+    levels = env_config(apply_overrides(TrainConfig(), ["env.disturbances.kick_level_up=0.01",
+                                                        "env.disturbances.kick_level_down=0.2"]), "kicks")
+    assert levels.disturbances.kick_levels
+    assert not TrainedPolicy(None, None, None, {"env": to_dict(levels)}).env_config.disturbances.kick_levels
 
 
 @pytest.mark.parametrize("argv,needle", [

@@ -77,6 +77,24 @@ class Disturbances:
     imu_displacement_m: float = 0.006             # [P] IMU displacement ±0.006 m (xyz)
     kicks: bool = True
     small_kicks: bool = True
+    # Ours, not the paper's (0, 0: off): a push curriculum per environment, after Rudin et al.'s
+    # terrain levels (CoRL 2021). Each large kick that comes due finds the robot up since the last
+    # one and raises that environment's kick scale by ``kick_level_up``; a fall lowers it by
+    # ``kick_level_down``; the scale stays in [0, 1] and a new episode keeps it. Where on, it
+    # replaces the stage's global push curriculum (``StageGoal.kick_scale_*``) in training; a
+    # trained policy's robot never has it.
+    kick_level_up: float = 0.0
+    kick_level_down: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kick_level_up < 0 or self.kick_level_down < 0 or (self.kick_level_up > 0) != (self.kick_level_down > 0):
+            raise ValueError(f"disturbances.kick_level_up and kick_level_down must both be > 0 (a push curriculum "
+                             f"per environment) or both 0 (off), got {self.kick_level_up}, {self.kick_level_down}")
+
+    @property
+    def kick_levels(self) -> bool:
+        """Whether each environment keeps its own kick level (``kick_level_up`` > 0, large kicks on)."""
+        return self.kick_level_up > 0 and self.kicks
 
 
 @dataclasses.dataclass(frozen=True)

@@ -104,7 +104,8 @@ class EnvState:
     # rotation; about the vertical alone while the filter's gravity is exact): ``imu_estimate``
     attitude_error: jax.Array
     # [] every kick's speed relative to the stage's (1 = as configured): a push curriculum sets it
-    # between training iterations; a new episode keeps it
+    # between training iterations, or each environment's own (``Disturbances.kick_level_up``) moves
+    # it with every kick and fall; a new episode keeps it
     kick_scale: jax.Array
     # [3] vx, vy, yaw rate the tracking terms compare: the base's, low-passed over
     # ``reward_shape.tracking_filter_s`` (0: as measured); 0 at rest at an episode's start
@@ -536,6 +537,7 @@ class LocomotionEnv:
         act = self._act(state, action)
         physics = self.engine.step(state.physics, act.target, self.model_fields(state.randomized))
         physics, kicked = self._kick(physics, step_count, k_kick, k_small, state.kick_scale)
+        kick_scale = self._kick_level(state.kick_scale, step_count)
         physics = self.assisted(physics, state.command, state.assist_scale)
         push_timer = gait.push_timer(state.push_timer, kicked, cfg.gait, cfg.control_dt_s, jnp)
         sd = physics.sensordata
@@ -569,7 +571,7 @@ class LocomotionEnv:
                                         step_order, tracked), seen.history,
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
                        push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
-                       key, reward, end.done, end.truncated, metrics, seen.attitude_error, state.kick_scale, tracked,
+                       key, reward, end.done, end.truncated, metrics, seen.attitude_error, kick_scale, tracked,
                        state.assist_scale, state.command_scale)
         return self._reset_done(new, k_reset)
 
@@ -594,6 +596,15 @@ class LocomotionEnv:
                     big = kicks.due(kick, step) & (scale > 0)
         qvel = physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv)  # free joint's linear velocity, world frame
         return dataclasses.replace(physics, qvel=qvel), big
+
+    def _kick_level(self, scale, step):
+        """The push curriculum per environment (``Disturbances.kick_level_up``): a large kick due
+        after control step ``step`` finds the robot up since the last one, so its level rises."""
+        d = self.cfg.disturbances
+        if not d.kick_levels:
+            return scale
+        due = kicks.due(kicks.kinds(d)[0], step)
+        return jnp.where(due, jnp.minimum(scale + d.kick_level_up, 1.0), scale)
 
     def assisted(self, physics: PhysicsState, command, scale=1.0) -> PhysicsState:
         """``scale x assist_gain`` (a training aid; 0: none) of the gap between the commanded vx and
@@ -663,8 +674,13 @@ class LocomotionEnv:
     def _reset_done(self, new: EnvState, key) -> EnvState:
         """Environments that ended, fell or diverged start a new episode (new randomisation). The
         step's reward, flags and metrics describe the episode that just ended."""
+        kick_scale = new.kick_scale
+        if self.cfg.disturbances.kick_levels:       # a fall (not a diverged simulation) lowers the level
+            fell = new.done & ~new.truncated & ~new.physics.diverged
+            kick_scale = jnp.where(fell, jnp.maximum(kick_scale - self.cfg.disturbances.kick_level_down, 0.0),
+                                   kick_scale)
         fresh = dataclasses.replace(self.reset(key, new.command_scale), reward=new.reward, done=new.done,
-                                    truncated=new.truncated, metrics=new.metrics, kick_scale=new.kick_scale,
+                                    truncated=new.truncated, metrics=new.metrics, kick_scale=kick_scale,
                                     assist_scale=new.assist_scale)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(new.done, a, b), fresh, new)
 

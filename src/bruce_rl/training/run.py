@@ -356,7 +356,9 @@ class _StageLoop:
         self.logger = Logger(run_dir, stage)
         self.window = deque(maxlen=self.goal.window)
         rows = self.logger.rows
-        # the push curriculum's scale: where the logged iterations left it (a resumed stage)
+        # each environment's own push curriculum (env.disturbances.kick_level_*) instead of the stage's
+        self.kick_levels = env.cfg.disturbances.kick_levels
+        # the push curriculum's scale (with kick levels: their mean): where the logged iterations left it
         self.kick_scale = float(rows[-1].get("kick_scale", self.goal.kick_scale_start)) if rows \
             else self.goal.kick_scale_start
         # the assist curriculum's share of env.assist_gain (without an assistant it stays 1 and acts on nothing)
@@ -365,13 +367,13 @@ class _StageLoop:
         self.command_scale = float(rows[-1].get("command_scale", self.goal.command_scale_start)) if rows \
             else self.goal.command_scale_start
         for r in rows[-self.goal.window:]:
-            if all(float(r.get(k, now)) == now for k, now in self._scales().items()):
+            if all(float(r.get(k, now)) == now for k, now in self._scales(moving=False).items()):
                 self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"],
                                     "gain": self._tracking_gain(r)})
         key = jax.random.PRNGKey(cfg.ppo.seed + int(ts.env_steps))
         self.rts = learner.replicate(ts)
         self.env_state = learner.reset_envs(key)
-        self._apply_scales()
+        self._apply_scales(self._scales())
         self.steps = int(ts.env_steps)
         self.wall_s = wall0   # the stage's wall time at the last iteration
         self._iterations = 0  # in this invocation: the probe's clock
@@ -385,9 +387,13 @@ class _StageLoop:
         """Whether the propelling assistant still acts (``env.assist_gain`` > 0 and its share > 0)."""
         return self.env.cfg.assist_gain > 0.0 and self.assist_scale > 0.0
 
-    def _scales(self) -> dict[str, float]:
-        """The curriculums' current scales, as ``EnvState`` and ``metrics.csv`` name them."""
-        return {"kick_scale": self.kick_scale, "assist_scale": self.assist_scale, "command_scale": self.command_scale}
+    def _scales(self, moving: bool = True) -> dict[str, float]:
+        """The curriculums' current scales, as ``EnvState`` and ``metrics.csv`` name them; without
+        ``moving``, only those set between iterations (not the kick levels' mean, which moves in them)."""
+        scales = {"kick_scale": self.kick_scale, "assist_scale": self.assist_scale, "command_scale": self.command_scale}
+        if self.kick_levels and not moving:
+            del scales["kick_scale"]
+        return scales
 
     def _tracking(self, stats: dict) -> float:
         """The mean velocity-tracking reward per step relative to its weight (``StageGoal.tracking``)."""
@@ -396,11 +402,13 @@ class _StageLoop:
     def _tracking_gain(self, stats: dict) -> float:
         return tracking_gain(self._tracking(stats), float(stats.get("command/at_rest_tracking", 1.0)))
 
-    def _apply_scales(self) -> None:
+    def _apply_scales(self, scales: dict[str, float]) -> None:
+        """Every environment takes ``scales`` (the stage's start: all of them; later: those set
+        between iterations, so the kick levels keep each environment's own)."""
         ps = self.env_state.pipeline_state
         shape = np.shape(ps.kick_scale)
         self.env_state = self.env_state.replace(pipeline_state=dataclasses.replace(
-            ps, **{k: np.full(shape, v, np.float32) for k, v in self._scales().items()}))
+            ps, **{k: np.full(shape, v, np.float32) for k, v in scales.items()}))
 
     @property
     def _window_full(self) -> bool:
@@ -412,7 +420,7 @@ class _StageLoop:
         from tqdm import tqdm
 
         self.window.clear()
-        self._apply_scales()
+        self._apply_scales(self._scales(moving=False))
         tqdm.write(f"[{self.stage}] {message} from {self.steps:,} steps")
 
     def _lower_assist(self, surv: float) -> None:
@@ -429,7 +437,7 @@ class _StageLoop:
         """The push curriculum (``StageGoal.kick_scale_*``): a full window of iterations at the
         current scale with the survival asked for raises the kicks' speed by one step."""
         goal = self.goal
-        if self.kick_scale >= 1.0 or not self._window_full or surv < goal.kick_scale_survival:
+        if self.kick_levels or self.kick_scale >= 1.0 or not self._window_full or surv < goal.kick_scale_survival:
             return
         self.kick_scale = min(1.0, round(self.kick_scale + goal.kick_scale_step, 6))
         self._moved(f"survival {surv:.2f} >= {goal.kick_scale_survival}: kicks at {self.kick_scale:.0%} of their speed")
@@ -492,6 +500,10 @@ class _StageLoop:
         self.rts, self.env_state, stats = self.learner.iteration(self.rts, self.env_state)
         stats = {k: float(np.asarray(v)[0]) for k, v in stats.items()}
         dt = time.time() - t0
+        if self.kick_levels:
+            levels = np.asarray(self.env_state.pipeline_state.kick_scale)
+            self.kick_scale = float(np.mean(levels))
+            stats["kick_level_full"] = float(np.mean(levels >= 1.0))   # the share of environments at full kicks
         self.steps += n
         self.window.append({"steps": n, "falls": stats["falls"], "gain": self._tracking_gain(stats)})
         surv, n_ep = _window_stats(self.window, self.env.cfg.episode_steps)
@@ -614,13 +626,16 @@ def _actuators():
 
 
 def unassisted(env, engine: str = "mujoco"):
-    """``env`` without the propelling assistant (``env.assist_gain``, a training aid): what the
-    policy does alone (``env`` itself where it has none)."""
+    """``env`` without the training aids that move during training, the propelling assistant
+    (``env.assist_gain``) and the per-environment kick levels (``disturbances.kick_level_up``):
+    what the policy does alone, under the kicks it is given (``env`` itself where it has neither)."""
     from bruce_rl.env.locomotion import LocomotionEnv
 
-    if env.cfg.assist_gain == 0.0:
+    d = env.cfg.disturbances
+    if env.cfg.assist_gain == 0.0 and not d.kick_levels:
         return env
-    return LocomotionEnv.from_config(dataclasses.replace(env.cfg, assist_gain=0.0), engine)
+    return LocomotionEnv.from_config(dataclasses.replace(
+        env.cfg, assist_gain=0.0, disturbances=dataclasses.replace(d, kick_level_up=0.0, kick_level_down=0.0)), engine)
 
 
 def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env) -> None:
