@@ -81,6 +81,11 @@ def test_a_folder_of_other_stages_and_too_many_jobs_are_refused(tmp_path):
     with pytest.raises(UserError, match=f"may use {n} core"):
         ablation.run(tmp_path / "new", variants=("serial",), seeds=(0,), stages=("stand",), jobs=n + 1)
     assert not (tmp_path / "new").exists()
+    if n >= 2:       # a run that fails in its worker is named, with its log
+        for v in ("closed", "poly"):
+            (tmp_path / v).write_text("a file where the variant's folder should be")
+        with pytest.raises(UserError, match=r"training .*seed0 failed"):
+            ablation.train_runs(tmp_path, ("closed", "poly"), (0,), ("stand",), say=lambda _m: None, jobs=2)
 
 
 def test_the_evaluations_kicks_follow_kick_scale():

@@ -78,6 +78,8 @@ def train_runs(out: Path, variants, seeds, stages, settings=(), minutes: float |
                jobs: int = 1) -> dict[tuple[str, int], Path]:
     """Train (or resume) every variant x seed; returns their run folders. ``jobs`` > 1 trains that
     many runs at once, each in its own process on its own share of the cores."""
+    from bruce_rl.training import config as tconfig
+
     runs, todo = {}, []
     # seed-major: a run stopped part-way leaves every variant trained on the first seeds
     for seed in seeds:
@@ -90,8 +92,10 @@ def train_runs(out: Path, variants, seeds, stages, settings=(), minutes: float |
             resume = (run_dir / "config.json").is_file()
             say(f"[ablation] {v} seed {seed}: {'resuming' if resume else 'training'} {','.join(stages)} in {run_dir}")
             # the run's own end-of-stage evaluation is the ablation's job, on the test robot
-            todo.append((run_dir, [*settings, *VARIANTS[v], f"ppo.seed={seed}", "stages=" + json.dumps(list(stages)),
-                                   "eval_episodes=0", "video_seconds=0"], resume))
+            run_settings = [*settings, *VARIANTS[v], f"ppo.seed={seed}", "stages=" + json.dumps(list(stages)),
+                            "eval_episodes=0", "video_seconds=0"]
+            tconfig.load(None, run_settings)        # a bad --set fails here, before any run starts
+            todo.append((run_dir, run_settings, resume))
     if jobs <= 1:
         for run_dir, run_settings, resume in todo:
             _train_one(run_dir, run_settings, resume, minutes, steps, say)
@@ -149,7 +153,8 @@ def _train_logged(run_dir: str, run_settings, resume: bool, minutes, steps) -> N
 
 def _train_parallel(todo, minutes, steps, jobs: int, say) -> None:
     """``todo``'s runs, ``jobs`` at a time in spawned processes; a status line per running run
-    every minute (from its progress and metrics files); the first failure is raised."""
+    every minute (from its progress and metrics files). A failed run cancels those not started;
+    the running ones finish (or checkpoint) first, then the failure is raised."""
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -158,21 +163,31 @@ def _train_parallel(todo, minutes, steps, jobs: int, say) -> None:
     for group in core_groups(jobs):
         slots.put(group)
     say(f"[ablation] {len(todo)} run(s), {jobs} at a time; each one's output in RUN/train.log")
+    failure = None
     with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_pin, initargs=(slots,)) as pool:
         pending = {pool.submit(_train_logged, str(r), s, resume, minutes, steps): r for r, s, resume in todo}
         while pending:
             done, _ = wait(pending, timeout=60.0, return_when=FIRST_COMPLETED)
             for f in done:
                 run_dir = pending.pop(f)
+                if f.cancelled():
+                    continue
                 try:
                     f.result()
                 except Exception as e:
-                    raise UserError(f"training {run_dir} failed ({e}); its output is in {run_dir}/train.log") from e
+                    failure = failure or UserError(f"training {run_dir} failed ({e}); its output is in "
+                                                   f"{run_dir}/train.log")
+                    cancelled = sum(g.cancel() for g in pending)
+                    say(f"[ablation] {run_dir} failed: {cancelled} run(s) not started are cancelled, "
+                        f"the running ones finish first")
+                    continue
                 say(f"[ablation] {run_dir}: trained")
-            for run_dir in pending.values():
-                line = _status(run_dir)
+            for f, run_dir in pending.items():
+                line = _status(run_dir) if f.running() else ""
                 if line:
                     say(f"[ablation] {run_dir}: {line}")
+    if failure is not None:
+        raise failure
 
 
 def _status(run_dir: Path) -> str:
