@@ -197,12 +197,13 @@ def _status(run_dir: Path) -> str:
         return ""
     for stage, rec in json.loads(progress.read_text())["stages"].items():
         if rec.get("status") != "done":
+            from bruce_rl.training.curves import read_rows
+
             metrics = run_dir / stage / "metrics.csv"
-            rows = metrics.read_text().splitlines() if metrics.is_file() else []
-            if len(rows) < 2:
+            rows = read_rows(metrics) if metrics.is_file() else []
+            if not rows:
                 return f"{stage} starting"
-            last = dict(zip(rows[0].split(","), rows[-1].split(","), strict=False))
-            return f"{stage} {float(last['env_steps']):,.0f} steps, training survival {float(last['survival']):.2f}"
+            return f"{stage} {rows[-1]['env_steps']:,.0f} steps, training survival {rows[-1]['survival']:.2f}"
     return "finishing"
 
 
