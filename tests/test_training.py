@@ -122,6 +122,7 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
         assert len(rows) == 1 + result["stages"][stage]["steps"] // ITER
         assert "reward/feet_phase" in rows[0] and "diverged_total" in rows[0] and "steps_per_s" in rows[0]
         assert "loss/symmetry_loss" in rows[0]           # the mirror loss is on (ppo.symmetry_weight)
+        assert "survival_standing" in rows[0] and "survival_gait" in rows[0]
         assert (d / "curves.png").stat().st_size > 1000
         assert (d / "policy" / "policy.json").is_file()
         ev = result["stages"][stage]["eval"]
@@ -230,6 +231,24 @@ def test_mjx_trains_two_iterations_and_its_first_update_is_mujoco_cs(tmp_path):
     assert float(mjx @ c) / (np.linalg.norm(mjx) * np.linalg.norm(c)) >= 0.99
     assert np.linalg.norm(mjx - c) <= 0.15 * np.linalg.norm(c)
     assert out["mjx"]["reward_per_step"] == pytest.approx(out["mujoco"]["reward_per_step"], rel=0.02)
+
+
+def test_survival_is_also_read_apart_for_standing_and_for_an_ordered_gait():
+    """Two iterations of 1,000 steps, 40 % of them with a gait ordered, 5 falls of which 4 ordered:
+    standing 1 fall in 1,200 steps, the gait 4 in 800; episodes of 1,000 steps."""
+    from collections import deque
+
+    from bruce_rl.training.run import _survival_per_order
+
+    window = deque([{"steps": 1000, "falls": 2.0, "falls_gait": 2.0, "gait_share": 0.4},
+                    {"steps": 1000, "falls": 3.0, "falls_gait": 2.0, "gait_share": 0.4}])
+    got = _survival_per_order(window, 1000)
+    assert got["survival_standing"] == pytest.approx(np.exp(-1000 / 1200))
+    assert got["survival_gait"] == pytest.approx(np.exp(-4000 / 800))
+    # a stage that never orders a gait has no gait survival; a window of older rows none at all
+    alone = _survival_per_order(deque([{"steps": 1000, "falls": 0.0, "falls_gait": 0.0, "gait_share": 0.0}]), 1000)
+    assert alone["survival_standing"] == 1.0 and np.isnan(alone["survival_gait"])
+    assert all(np.isnan(v) for v in _survival_per_order(deque([{"steps": 1000, "falls": 1.0}]), 1000).values())
 
 
 def test_the_tracking_gain_is_what_standing_still_would_not_earn():

@@ -392,6 +392,8 @@ class Learner:
         stats = {
             "episodes": ended,
             "falls": jax.lax.psum(jnp.sum(m["fell"]), AXIS),
+            # falls with a gait ordered (a command, or stepping in place): the survival per order
+            "falls_gait": jax.lax.psum(jnp.sum(m["fell"] * m["gait/ordered"]), AXIS),
             "episode_length_sum": jax.lax.psum(jnp.sum(m["episode_length"]), AXIS),
             "diverged_total": jax.lax.psum(jnp.sum(env_state.pipeline_state.metrics["diverged"]), AXIS),
             "reward_per_step": jax.lax.pmean(jnp.mean(data.reward), AXIS),

@@ -172,6 +172,22 @@ def _window_stats(window: deque, episode_steps: int) -> tuple[float, float]:
     return float(np.exp(-episode_steps * falls / max(steps, 1))), steps / episode_steps
 
 
+def _survival_per_order(window: deque, episode_steps: int) -> dict:
+    """``_window_stats``' survival apart for the steps standing and those with a gait ordered (a
+    command or stepping in place; ``gait/ordered`` is their share of an iteration's steps): the
+    balancing stages pool both, and their falls are mostly the stepping episodes' (measured:
+    docs/training.md, "The stepping orders"). NaN where the window holds no such steps, or rows
+    of a version that did not count them."""
+    if not window or any("falls_gait" not in w for w in window):
+        return {"survival_standing": float("nan"), "survival_gait": float("nan")}
+    out = {}
+    for name, ordered in (("survival_standing", False), ("survival_gait", True)):
+        steps = sum(w["steps"] * (w["gait_share"] if ordered else 1.0 - w["gait_share"]) for w in window)
+        falls = sum(w["falls_gait"] if ordered else w["falls"] - w["falls_gait"] for w in window)
+        out[name] = float(np.exp(-episode_steps * falls / steps)) if steps > 0 else float("nan")
+    return out
+
+
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False, steps: int | None = None,
           minutes: float | None = None, say=print) -> dict:
     run_dir = Path(run_dir)
@@ -369,7 +385,7 @@ class _StageLoop:
         for r in rows[-self.goal.window:]:
             if all(float(r.get(k, now)) == now for k, now in self._scales(moving=False).items()):
                 self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"],
-                                    "gain": self._tracking_gain(r)})
+                                    "gain": self._tracking_gain(r), **self._order_counts(r)})
         key = jax.random.PRNGKey(cfg.ppo.seed + int(ts.env_steps))
         self.rts = learner.replicate(ts)
         self.env_state = learner.reset_envs(key)
@@ -505,10 +521,12 @@ class _StageLoop:
             self.kick_scale = float(np.mean(levels))
             stats["kick_level_full"] = float(np.mean(levels >= 1.0))   # the share of environments at full kicks
         self.steps += n
-        self.window.append({"steps": n, "falls": stats["falls"], "gain": self._tracking_gain(stats)})
+        self.window.append({"steps": n, "falls": stats["falls"], "gain": self._tracking_gain(stats),
+                            **self._order_counts(stats)})
         surv, n_ep = _window_stats(self.window, self.env.cfg.episode_steps)
         self.wall_s = self.current_wall_s()
         row = {"env_steps": self.steps, "wall_s": self.wall_s, "steps_per_s": n / dt, "survival": surv,
+               **_survival_per_order(self.window, self.env.cfg.episode_steps),
                "window_episodes": n_ep, **self._scales(), "tracking_gain": self._tracking_gain(stats),
                "mean_episode_length": stats["episode_length_sum"] / max(stats["episodes"], 1.0), **stats}
         self.logger.log(row, self.steps)
@@ -517,6 +535,14 @@ class _StageLoop:
                 and self._iterations % self.cfg.probe_every == 0:
             self.probe()
         return row, stats, surv, n_ep
+
+    @staticmethod
+    def _order_counts(r: dict) -> dict:
+        """An iteration's falls with a gait ordered and its share of such steps, where its row or
+        statistics have them (a run logged by an older version has not)."""
+        if "falls_gait" not in r or not np.isfinite(r["falls_gait"]):
+            return {}
+        return {"falls_gait": r["falls_gait"], "gait_share": r["gait/ordered"]}
 
     @functools.cached_property
     def _probe_env(self):
