@@ -392,14 +392,14 @@ class Learner:
         stats = {
             "episodes": ended,
             "falls": jax.lax.psum(jnp.sum(m["fell"]), AXIS),
-            # falls with a gait ordered (a command, or stepping in place): the survival per order
-            "falls_gait": jax.lax.psum(jnp.sum(m["fell"] * m["gait/ordered"]), AXIS),
             "episode_length_sum": jax.lax.psum(jnp.sum(m["episode_length"]), AXIS),
             "diverged_total": jax.lax.psum(jnp.sum(env_state.pipeline_state.metrics["diverged"]), AXIS),
             "reward_per_step": jax.lax.pmean(jnp.mean(data.reward), AXIS),
             **{k: jax.lax.pmean(jnp.mean(v), AXIS) for k, v in m.items() if k.startswith(("reward/", "gait/", "command/"))},
             **{f"loss/{k}": jax.lax.pmean(jnp.mean(v), AXIS) for k, v in loss.items()},
         }
+        if "gait/ordered" in m:   # falls with a gait ordered (a command, or stepping in place): survival per order
+            stats["falls_gait"] = jax.lax.psum(jnp.sum(m["fell"] * m["gait/ordered"]), AXIS)
         new = TrainingState(params, optimizer_state, normalizer, key_next, ts.env_steps + cfg.steps_per_iteration)
         return new, env_state, stats
 
