@@ -133,7 +133,8 @@ class Logger:
     def log(self, row: dict, total_steps: int):
         self.rows.append(row)
         for k, v in row.items():
-            self.tb.add_scalar(f"{self.stage}/{k}", v, total_steps)
+            if np.isfinite(v):     # NaN: not measured this iteration (e.g. no gait ordered), not a value
+                self.tb.add_scalar(f"{self.stage}/{k}", v, total_steps)
         new = not self.csv_path.exists()
         # a resumed run's file keeps its header: a column this version adds is left out, not shifted
         keys = list(row) if new else _header(self.csv_path)
