@@ -7,9 +7,10 @@ robot, built by ``LocomotionEnv.from_config``), each staged with ``jax.stages`` 
 * ``step``: ``jit(vmap(env.step))``, one control step of ``envs`` environments;
 * ``rollout``: a ``lax.scan`` of that step over ``unroll_length`` control steps (training's
   unroll, with the actions as an input instead of the policy);
-* ``iteration``: one whole training iteration of ``training.ppo.Learner`` (rollout, GAE, SGD,
-  normaliser) at a tiny PPO size: one minibatch, one epoch, ``envs`` environments (the program's
-  size does not depend on those counts: they are scan lengths and array shapes).
+* ``iteration``: one whole training iteration of ``training.ppo.Learner`` at a tiny PPO size: one
+  minibatch, one epoch, ``envs`` environments (the programs' size does not depend on those counts:
+  they are scan lengths and array shapes). It is two programs, the rollout (policy and physics)
+  and the update (GAE, SGD, normaliser), reported summed and apart (``parts``).
 
 For each: the time to trace (Python -> jaxpr; jit only, pmap stages it inside ``lower``), to lower
 (jaxpr -> StableHLO, including the trace) and to compile (StableHLO -> executable, XLA), and the
@@ -124,8 +125,17 @@ def programs(env, envs: int, unroll_length: int, wanted: tuple[str, ...]) -> dic
         from bruce_rl.training.ppo import Learner
 
         learner = Learner(env, tiny_ppo(envs, unroll_length))
-        out["iteration"] = (learner.pmapped_iteration, learner.abstract_iteration_inputs(), False)
+        out["iteration"] = (learner.iteration_programs(), None, False)
     return {name: out[name] for name in wanted}
+
+
+def stage_iteration(parts: dict) -> dict:
+    """The training iteration's two programs (``Learner.iteration_programs``: the rollout with the
+    physics, the update) staged one after the other: their sums, and each under ``parts``."""
+    staged = {name: stage(fn, args, jit=False) for name, (fn, args) in parts.items()}
+    total = {k: sum(r[k] for r in staged.values()) for k in ("lower_s", "compile_s", "hlo_chars", "hlo_ops",
+                                                             "hlo_constant_chars")}
+    return {"trace_s": None, **total, "parts": staged}
 
 
 def run(config: CompileBenchConfig, progress: Callable[[str], None] = print) -> dict:
@@ -143,10 +153,11 @@ def run(config: CompileBenchConfig, progress: Callable[[str], None] = print) -> 
         row = {"variant": variant, "nq": m.nq, "nv": m.nv, "neq": m.neq}
         for name, (fn, args, jit) in programs(env, envs, config.unroll_length, config.programs).items():
             progress(f"  {variant} / {name}: lowering and compiling ...")
-            r = row[name] = stage(fn, args, jit)
+            r = row[name] = stage_iteration(fn) if name == "iteration" else stage(fn, args, jit)
             progress(f"  {variant} / {name}: lower {r['lower_s']:.1f} s"
                      + (f" (trace {r['trace_s']:.1f} s)" if r["trace_s"] is not None else "")
-                     + f", compile {r['compile_s']:.1f} s; {r['hlo_chars']:,} HLO chars, {r['hlo_ops']:,} ops")
+                     + f", compile {r['compile_s']:.1f} s; {r['hlo_chars']:,} HLO chars, {r['hlo_ops']:,} ops"
+                     + "".join(f"; {k} {p['lower_s']:.1f} + {p['compile_s']:.1f} s" for k, p in r.get("parts", {}).items()))
         rows.append(row)
     return {"engine": config.engine, "envs": envs, "envs_note": why, "unroll_length": config.unroll_length,
             "programs": list(config.programs),

@@ -270,7 +270,12 @@ class Learner:
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         # devices=None: JAX's own placement, whose axis spans every host's devices
         pmap = functools.partial(jax.pmap, axis_name=AXIS, devices=None if devices is None else self.devices)
-        self._pmapped = pmap(self._iteration, donate_argnums=(0, 1))
+        # Two programs per iteration: the rollout (the physics, a host callback on MuJoCo C) and the
+        # update (GAE, SGD, normaliser). JAX never caches a program with host callbacks on disk;
+        # apart, the update is cached (tests/conftest.py's cache, a user's JAX_COMPILATION_CACHE_DIR)
+        # and compiles once for every process that trains the same networks and batch.
+        self._pmapped_rollout = pmap(self._rollout, donate_argnums=(1,))
+        self._pmapped_update = pmap(self._update, donate_argnums=(0,))
         self._reset = pmap(self.benv.reset)
         self._place = pmap(lambda tree: tree)
 
@@ -298,20 +303,22 @@ class Learner:
     def iteration(self, ts: TrainingState, env_state: BraxState):
         """One training step on every device: ``(state, env_state) -> (state, env_state, stats)``."""
         # as Brax does around each call: weak types in or out would make the next call recompile
-        return _strip_weak_type(self._pmapped(*_strip_weak_type((ts, env_state))))
+        ts, env_state = _strip_weak_type((ts, env_state))
+        env_state, data, stats = self._pmapped_rollout(ts, env_state)
+        ts, loss = self._pmapped_update(ts, data)
+        return _strip_weak_type((ts, env_state, {**stats, **loss}))
 
-    @property
-    def pmapped_iteration(self):
-        """The pmapped training step ``iteration`` calls (to stage it: ``.lower(*abstract_iteration_inputs())``)."""
-        return self._pmapped
-
-    def abstract_iteration_inputs(self) -> tuple:
-        """``(state, env_state)`` as ``jax.ShapeDtypeStruct`` trees with the device axis, for staging
-        the iteration (``jax.stages``) without running or compiling anything."""
+    def iteration_programs(self) -> dict:
+        """``name -> (pmapped function, abstract arguments)`` of the two programs ``iteration`` runs
+        (``rollout``: ``(state, env_state)``; ``update``: ``(state, data)``), as
+        ``jax.ShapeDtypeStruct`` trees with the device axis, for staging them (``jax.stages``)
+        without running or compiling anything."""
         n = len(self.devices)
         ts = jax.eval_shape(lambda: _strip_weak_type(self.init(0)))
+        ts = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((n, *x.shape), x.dtype), ts)
         env_state = jax.eval_shape(self.reset_envs, jax.random.PRNGKey(0))
-        return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((n, *x.shape), x.dtype), ts), env_state
+        _, data, _ = jax.eval_shape(self._pmapped_rollout, ts, env_state)
+        return {"rollout": (self._pmapped_rollout, (ts, env_state)), "update": (self._pmapped_update, (ts, data))}
 
     def reset_envs(self, key):
         # each host its own environments (one host: the key itself)
@@ -350,9 +357,10 @@ class Learner:
             minibatch, (optimizer_state, params, key_grad), jax.tree_util.tree_map(shuffle, data), length=mb)
         return (optimizer_state, params, key), metrics
 
-    def _iteration(self, ts: TrainingState, env_state: BraxState):
+    def _rollout(self, ts: TrainingState, env_state: BraxState):
+        """The iteration's data (``[rollouts * envs, T, ...]``) and the environment's statistics."""
         cfg = self.cfg
-        key_sgd, key_unroll, key_next = jax.random.split(ts.key, 3)
+        _, key_unroll, _ = jax.random.split(ts.key, 3)
         params = (ts.normalizer_params, ts.params.policy)
         envs = cfg.num_envs // len(self.devices)
         if cfg.exploration == "sde":
@@ -375,6 +383,25 @@ class Learner:
         if self.benv.with_step:   # the networks' observations only (the normaliser's tree)
             data = data._replace(observation={k: data.observation[k] for k in (POLICY_KEY, CRITIC_KEY)},
                                  next_observation={k: data.next_observation[k] for k in (POLICY_KEY, CRITIC_KEY)})
+        m = data.extras["state_extras"]["metrics"]
+        stats = {
+            "episodes": jax.lax.psum(jnp.sum(data.discount == 0.0), AXIS),
+            "falls": jax.lax.psum(jnp.sum(m["fell"]), AXIS),
+            "episode_length_sum": jax.lax.psum(jnp.sum(m["episode_length"]), AXIS),
+            "diverged_total": jax.lax.psum(jnp.sum(env_state.pipeline_state.metrics["diverged"]), AXIS),
+            "reward_per_step": jax.lax.pmean(jnp.mean(data.reward), AXIS),
+            **{k: jax.lax.pmean(jnp.mean(v), AXIS) for k, v in m.items() if k.startswith(("reward/", "gait/", "command/"))},
+        }
+        if "gait/ordered" in m:   # falls with a gait ordered (a command, or stepping in place): survival per order
+            stats["falls_gait"] = jax.lax.psum(jnp.sum(m["fell"] * m["gait/ordered"]), AXIS)
+        # the update reads the loss's fields only
+        extras = {**data.extras, "state_extras": {"truncation": data.extras["state_extras"]["truncation"]}}
+        return env_state, data._replace(extras=extras), stats
+
+    def _update(self, ts: TrainingState, data):
+        """``num_updates_per_batch`` epochs of minibatch SGD on ``data`` and the normaliser's update."""
+        cfg = self.cfg
+        key_sgd, _, key_next = jax.random.split(ts.key, 3)
         # With the adaptive-KL schedule the normaliser is updated after SGD (as in Brax), so the KL
         # compares the policy before and after the update on the same normalised inputs.
         adaptive = cfg.learning_rate_schedule == "ADAPTIVE_KL"
@@ -386,22 +413,8 @@ class Learner:
             (ts.optimizer_state, ts.params, key_sgd), (), length=cfg.num_updates_per_batch)
         if cfg.normalize_observations and adaptive:
             normalizer = running_statistics.update(normalizer, data.observation, pmap_axis_name=AXIS)
-
-        m = data.extras["state_extras"]["metrics"]
-        ended = jax.lax.psum(jnp.sum(data.discount == 0.0), AXIS)
-        stats = {
-            "episodes": ended,
-            "falls": jax.lax.psum(jnp.sum(m["fell"]), AXIS),
-            "episode_length_sum": jax.lax.psum(jnp.sum(m["episode_length"]), AXIS),
-            "diverged_total": jax.lax.psum(jnp.sum(env_state.pipeline_state.metrics["diverged"]), AXIS),
-            "reward_per_step": jax.lax.pmean(jnp.mean(data.reward), AXIS),
-            **{k: jax.lax.pmean(jnp.mean(v), AXIS) for k, v in m.items() if k.startswith(("reward/", "gait/", "command/"))},
-            **{f"loss/{k}": jax.lax.pmean(jnp.mean(v), AXIS) for k, v in loss.items()},
-        }
-        if "gait/ordered" in m:   # falls with a gait ordered (a command, or stepping in place): survival per order
-            stats["falls_gait"] = jax.lax.psum(jnp.sum(m["fell"] * m["gait/ordered"]), AXIS)
         new = TrainingState(params, optimizer_state, normalizer, key_next, ts.env_steps + cfg.steps_per_iteration)
-        return new, env_state, stats
+        return new, {f"loss/{k}": jax.lax.pmean(jnp.mean(v), AXIS) for k, v in loss.items()}
 
 
 def mirror_of(env: LocomotionEnv) -> symmetry.Mirror:
