@@ -125,6 +125,33 @@ def test_capture_point_is_the_lip_capture_point():
                                        jnp.array([0.3, -0.2]), 0.02)) == pytest.approx(1.0)
 
 
+def test_capture_point_pays_after_a_push_only_with_its_own_sigma():
+    """``reward_shape.capture_point_pushed_sigma_m``: 0 (the default) leaves the term off while a
+    push allows steps; > 0 pays it then with that sigma; standing keeps sigma 0.02, an order none."""
+    from bruce_rl.env.config import RewardScales, RewardShape
+
+    z, n = jnp.zeros, 16
+    # pushed to 0.3 m/s over the feet's midpoint, CoM 0.355 m high: xi = 0.3 / sqrt(9.81 / 0.355) = 0.0571 m
+    x = rewards.Inputs(command=z(3), tracked=z(3), base_linvel=z(3), base_angvel=z(3), gravity=jnp.array([0.0, 0.0, -1.0]),
+                       motor_forces=z(n), q_motor=z(n), q_nom=z(n), action=z(n), last_action=z(n), contact=jnp.ones(2),
+                       first_contact=z(2), air_time=z(2), foot_linvel=z((2, 3)), foot_angvel=z((2, 3)), foot_z=z(2),
+                       phase=z(2), ordered=jnp.array(False), pushed=jnp.array(True), foot_force=jnp.full(2, 25.0),
+                       weight=jnp.array(50.0), failed=jnp.array(False), step=jnp.array(5),
+                       balance=(z(2), jnp.array([0.3, 0.0]), jnp.array(0.355), z(2)))
+    xi2 = (0.3 / math.sqrt(9.81 / 0.355)) ** 2
+
+    def term(shape, **change):
+        return float(rewards.compute(x._replace(**change), RewardScales(capture_point=2.0), shape, 1000)["capture_point"])
+
+    wide = RewardShape(capture_point_pushed_sigma_m=0.05)
+    assert term(RewardShape()) == 0.0
+    assert term(wide) == pytest.approx(2.0 * math.exp(-xi2 / (2 * 0.05**2)), rel=1e-5)   # 2 x 0.521
+    assert term(wide, pushed=jnp.array(False)) == pytest.approx(2.0 * math.exp(-xi2 / (2 * 0.02**2)), rel=1e-5)
+    assert term(wide, ordered=jnp.array(True)) == 0.0
+    with pytest.raises(ValueError, match="capture_point_pushed_sigma_m"):
+        RewardShape(capture_point_pushed_sigma_m=-0.01)
+
+
 def test_fifteen_terms_the_tables_thirteen_the_balance_stages_capture_point_and_swing_load():
     assert len(rewards.TERMS) == 15 and all(hasattr(rewards, t) for t in rewards.TERMS)
 

@@ -160,12 +160,19 @@ class RewardShape:
     swing_height_m: float = 0.035                 # BRUCE's stock swing apex (bruce-facts)
     gait_frequency_hz: float = 1.9                # the paper's stepping frequency (§V-B)
     capture_point_sigma_m: float = 0.02           # ASSUMED: near the settled CoM's 26 mm margin to the sole's end
+    # not in the paper (0 = off): > 0 pays the capture-point term also while a large kick allows
+    # steps (gait.push_hold_s), with this sigma, m: a push moves the capture point v / omega_0 off
+    # the feet (57 mm for 0.3 m/s), where sigma 0.02 pays exp(-4); a step under it pays again
+    capture_point_pushed_sigma_m: float = 0.0
     # not in the paper (0 = its instantaneous velocity): the tracking terms compare the command with
     # the base velocity low-passed over this time constant, s (rewards.low_pass), so the sideways
     # sway of a stepping gait, at half the step frequency, is not scored as a velocity error
     tracking_filter_s: float = 0.0
 
     def __post_init__(self) -> None:
+        if not self.capture_point_pushed_sigma_m >= 0:
+            raise ValueError(f"reward_shape.capture_point_pushed_sigma_m must be >= 0 m (0: the term is off while "
+                             f"pushed), got {self.capture_point_pushed_sigma_m}")
         if not self.tracking_filter_s >= 0:
             raise ValueError(f"reward_shape.tracking_filter_s must be >= 0 s (0: the instantaneous velocity), "
                              f"got {self.tracking_filter_s}")

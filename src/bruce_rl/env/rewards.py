@@ -192,8 +192,11 @@ def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: 
                                  shape.feet_phase_sigma),
         "stand_still": stand_still(x.q_motor, x.q_nom, ~x.ordered & ~x.pushed),
         "termination": termination(x.failed, x.step, episode_steps),
-        # standing only: stepping moves the CoM over one foot, away from the feet's midpoint
-        "capture_point": (~x.ordered & ~x.pushed) * capture_point(*x.balance, shape.capture_point_sigma_m),
+        # standing only: stepping moves the CoM over one foot, away from the feet's midpoint; after a
+        # push (capture_point_pushed_sigma_m > 0) also, wider: the feet stepped under the capture point
+        "capture_point": (~x.ordered & ~x.pushed) * capture_point(*x.balance, shape.capture_point_sigma_m)
+        + ((~x.ordered & x.pushed) * capture_point(*x.balance, shape.capture_point_pushed_sigma_m)
+           if shape.capture_point_pushed_sigma_m > 0 else 0.0),
         "swing_load": swing_load(x.foot_force, x.phase, x.ordered, x.weight),
     }
     return {k: terms[k] * getattr(scales, k) for k in TERMS}
