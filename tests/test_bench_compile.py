@@ -127,3 +127,25 @@ def test_gpu_check_refuses_a_used_folder_and_the_full_size_without_a_gpu(tmp_pat
         assert main(["bench", "gpu-check", "--out", str(tmp_path / "new")]) == 2
         err = capsys.readouterr().err
         assert "no GPU here" in err and gpu_check.REDUCED in err and not (tmp_path / "new").exists()
+
+
+def test_the_iteration_is_a_physics_rollout_and_an_update_without_host_callbacks():
+    """JAX's disk cache skips programs with host callbacks: the learner's update must have none
+    (so it is cached across processes) and the MuJoCo C rollout holds the physics' callback."""
+    import jax
+
+    from bruce_rl.env.config import EnvConfig
+    from bruce_rl.env.locomotion import LocomotionEnv
+    from bruce_rl.training.ppo import Learner
+
+    parts = Learner(LocomotionEnv.from_config(EnvConfig()), compile_bench.tiny_ppo(2, 4)).iteration_programs()
+    assert list(parts) == ["rollout", "update"]
+    text = {name: fn.lower(*args).as_text() for name, (fn, args) in parts.items()}
+    assert "callback" in text["rollout"] and "callback" not in text["update"]
+
+    def fake(k):   # two tiny pmapped programs: the iteration's totals are their sums
+        return jax.pmap(lambda x: x * k), (jax.ShapeDtypeStruct((1, 4), "float32"),)
+    r = compile_bench.stage_iteration({"a": fake(2.0), "b": fake(3.0)})
+    assert set(r["parts"]) == {"a", "b"} and r["trace_s"] is None
+    for k in ("lower_s", "compile_s", "hlo_ops", "hlo_chars"):
+        assert r[k] == pytest.approx(r["parts"]["a"][k] + r["parts"]["b"][k])

@@ -22,6 +22,7 @@ compile longer).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 import time
 from collections.abc import Callable
@@ -104,8 +105,9 @@ def tiny_ppo(envs: int, unroll_length: int):
                      num_updates_per_batch=1)
 
 
-def programs(env, envs: int, unroll_length: int, wanted: tuple[str, ...]) -> dict[str, tuple[Callable, tuple, bool]]:
-    """``name -> (function, abstract arguments, jit)`` of each wanted program of ``env``."""
+def programs(env, envs: int, unroll_length: int, wanted: tuple[str, ...]) -> dict[str, Callable[[], dict]]:
+    """``name -> stager`` of each wanted program of ``env``: a call traces, lowers and compiles it
+    (``stage``, or ``stage_iteration`` for the training iteration's two programs)."""
     import jax
     import jax.numpy as jnp
 
@@ -115,17 +117,18 @@ def programs(env, envs: int, unroll_length: int, wanted: tuple[str, ...]) -> dic
     if "step" in wanted or "rollout" in wanted:
         state = jax.eval_shape(jax.vmap(env.reset), jax.ShapeDtypeStruct((envs, 2), jnp.uint32))
         action = jax.ShapeDtypeStruct((envs, env.action_size), f32)
-        out["step"] = (step, (state, action), True)
+        out["step"] = functools.partial(stage, step, (state, action))
 
         def rollout(state, actions):
             return jax.lax.scan(lambda s, a: (step(s, a), s.reward), state, actions)
 
-        out["rollout"] = (rollout, (state, jax.ShapeDtypeStruct((unroll_length, envs, env.action_size), f32)), True)
+        out["rollout"] = functools.partial(
+            stage, rollout, (state, jax.ShapeDtypeStruct((unroll_length, envs, env.action_size), f32)))
     if "iteration" in wanted:
         from bruce_rl.training.ppo import Learner
 
         learner = Learner(env, tiny_ppo(envs, unroll_length))
-        out["iteration"] = (learner.iteration_programs(), None, False)
+        out["iteration"] = functools.partial(stage_iteration, learner.iteration_programs())
     return {name: out[name] for name in wanted}
 
 
@@ -151,9 +154,9 @@ def run(config: CompileBenchConfig, progress: Callable[[str], None] = print) -> 
                                         engine=config.engine)
         m = env.model
         row = {"variant": variant, "nq": m.nq, "nv": m.nv, "neq": m.neq}
-        for name, (fn, args, jit) in programs(env, envs, config.unroll_length, config.programs).items():
+        for name, staged in programs(env, envs, config.unroll_length, config.programs).items():
             progress(f"  {variant} / {name}: lowering and compiling ...")
-            r = row[name] = stage_iteration(fn) if name == "iteration" else stage(fn, args, jit)
+            r = row[name] = staged()
             progress(f"  {variant} / {name}: lower {r['lower_s']:.1f} s"
                      + (f" (trace {r['trace_s']:.1f} s)" if r["trace_s"] is not None else "")
                      + f", compile {r['compile_s']:.1f} s; {r['hlo_chars']:,} HLO chars, {r['hlo_ops']:,} ops"
