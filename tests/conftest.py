@@ -7,8 +7,8 @@ if not os.environ.get("DISPLAY"):
 
 # JAX's persistent compilation cache, shared by both xdist workers and every subprocess a test
 # starts (they inherit the variables): a program compiled by one test is loaded by the next that
-# builds the same one (MJX's step in the parity, benchmark and training tests). Programs with
-# host callbacks (the MuJoCo C engine's) are never cached by JAX. A developer's reruns reuse it;
+# builds the same one (MJX's step in the parity, benchmark and training tests; the MuJoCo C
+# engine's, whose physics is an FFI target: engines/ffi.py). A developer's reruns reuse it;
 # CI starts from an empty one. filelock serialises the workers' writes (the size cap enables it).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(os.path.dirname(os.path.dirname(__file__)), ".pytest_cache", "jax"))

@@ -130,18 +130,21 @@ def test_gpu_check_refuses_a_used_folder_and_the_full_size_without_a_gpu(tmp_pat
 
 
 def test_the_iteration_is_a_physics_rollout_and_an_update_without_host_callbacks():
-    """JAX's disk cache skips programs with host callbacks: the learner's update must have none
-    (so it is cached across processes) and the MuJoCo C rollout holds the physics' callback."""
+    """JAX's disk cache skips programs with host callbacks: neither program has one; the physics
+    (the MuJoCo C engine's FFI target) is in the rollout only, so the update is the robot's none."""
     import jax
 
     from bruce_rl.env.config import EnvConfig
     from bruce_rl.env.locomotion import LocomotionEnv
     from bruce_rl.training.ppo import Learner
 
-    parts = Learner(LocomotionEnv.from_config(EnvConfig()), compile_bench.tiny_ppo(2, 4)).iteration_programs()
+    env = LocomotionEnv.from_config(EnvConfig())
+    parts = Learner(env, compile_bench.tiny_ppo(2, 4)).iteration_programs()
     assert list(parts) == ["rollout", "update"]
     text = {name: fn.lower(*args).as_text() for name, (fn, args) in parts.items()}
-    assert "callback" in text["rollout"] and "callback" not in text["update"]
+    physics = env.engine._target
+    assert physics in text["rollout"] and physics not in text["update"]
+    assert "callback" not in text["rollout"] + text["update"]
 
     def fake(k):   # two tiny pmapped programs: the iteration's totals are their sums
         return jax.pmap(lambda x: x * k), (jax.ShapeDtypeStruct((1, 4), "float32"),)

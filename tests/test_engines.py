@@ -3,6 +3,8 @@ whole environment: tests/test_env_parity.py)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +12,7 @@ import pytest
 
 from bruce_rl.engines import make_engine
 from bruce_rl.model import build
+from bruce_rl.model.builder import BuildOptions
 
 B = 4
 STEPS = 50  # control steps of 20 ms: 1 s
@@ -94,6 +97,47 @@ def test_a_control_step_is_plain_mj_step_substeps(setup):
         np.testing.assert_allclose(out[0][i], d.qpos, rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(out[5][i], d.sensordata, rtol=1e-5, atol=1e-5 * (1 + np.abs(d.sensordata).max()))
         assert np.abs(d.sensordata).max() > 0  # a real reading, not the zeros of disabled sensors
+
+
+def test_the_ffi_step_is_the_host_step_and_its_program_is_cacheable(setup):
+    """Through XLA FFI (``engines/ffi.py``), jitted and vmapped: exactly what the host function
+    gives for the same inputs, and a program with no host callback (which JAX would not cache)
+    but the engine's named custom call."""
+    m, q0, v0, c0, acts = setup
+    engine = make_engine("mujoco", m, substeps=10)
+    s = jax.vmap(engine.init)(q0, v0, c0)
+    step = jax.jit(jax.vmap(engine.step))
+    got = step(s, acts[0])
+    want = engine._run(s.qpos, s.qvel, s.act, s.qacc_warmstart, s.time, acts[0], nstep=10)
+    for a, b in zip(dataclasses.astuple(got), want):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    text = step.lower(s, acts[0]).as_text()
+    assert "callback" not in text and f"{engine._target}_10" in text
+    # a second engine of the same model names the same target; another model, another
+    other = build(BuildOptions(mechanisms=frozenset())).model   # the serial robot
+    assert make_engine("mujoco", m, 10)._target == engine._target != make_engine("mujoco", other, 10)._target
+
+
+def test_an_ffi_target_computes_in_place_and_raises_its_functions_error():
+    from bruce_rl.engines import ffi
+
+    def double(args, rets):
+        rets[0][...] = 2.0 * args[0]
+        rets[1][...] = args[0] > 1.0
+
+    ffi.register("bruce_rl_test_double", double)
+    shapes = lambda x: (jax.ShapeDtypeStruct(x.shape, jnp.float32), jax.ShapeDtypeStruct(x.shape, jnp.bool_))
+    x = jnp.arange(6, dtype=jnp.float32).reshape(2, 3)
+    y, big = jax.jit(jax.vmap(lambda r: ffi.call("bruce_rl_test_double", shapes(r), r)))(x)
+    np.testing.assert_array_equal(np.asarray(y), 2.0 * np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(big), np.asarray(x) > 1.0)
+
+    def broken(args, rets):
+        raise ValueError("the host side failed")
+
+    ffi.register("bruce_rl_test_broken", broken)
+    with pytest.raises(Exception, match="the host side failed"):
+        jax.block_until_ready(jax.jit(lambda r: ffi.call("bruce_rl_test_broken", shapes(r), r))(x))
 
 
 def test_a_call_without_fields_runs_the_nominal_model_after_randomised_ones(setup):
@@ -185,6 +229,7 @@ import bruce_rl.engines as engines
 import brax.training.acting
 from bruce_rl.files import UserError
 from bruce_rl.model import build
+from bruce_rl.model.builder import BuildOptions
 m = build().model
 engines.make_engine("mjx", m, 1)
 try:

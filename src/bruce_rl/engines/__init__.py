@@ -3,8 +3,9 @@
 Every engine steps one environment's simulation ``substeps`` times per call and is jittable and
 vmappable, so the environment never knows which one runs:
 
-* ``mujoco``: MuJoCo C through ``mujoco.batch.Batch`` (all cores), called from JAX with
-  ``jax.pure_callback``; under ``vmap`` the whole batch goes to C in one call.
+* ``mujoco``: MuJoCo C through ``mujoco.batch.Batch`` (all cores), called from JAX as an XLA
+  FFI target (``ffi.py``: JAX caches the programs that call it); under ``vmap`` the whole batch
+  goes to C in one call.
 * ``mjx``: MJX's JAX implementation; ``warp``: MuJoCo Warp through MJX (``impl="warp"``), its
   buffers sized for the batch by ``warp_sizes`` (as ``bruce-rl bench sim`` should size them).
 

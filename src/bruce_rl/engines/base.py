@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import hashlib
 import io
 import os
 import sys
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from bruce_rl.engines import ENGINES
+from bruce_rl.engines import ENGINES, ffi
 from bruce_rl.files import UserError
 
 _CLOCK_OFFSET_S = 1.0e4
@@ -224,6 +225,10 @@ class MujocoEngine:
         self._batches: dict[int, object] = {}
         self._randomized: set[int] = set()   # batch sizes whose batch holds another model's fields
         self._lock = threading.Lock()
+        # the FFI target's name says what its results depend on: the model (its MJB bytes)
+        mjb = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+        mujoco.mj_saveModel(model, None, mjb)
+        self._target = f"bruce_rl_mujoco_{hashlib.sha256(mjb.tobytes()).hexdigest()[:20]}"
 
     def _batch(self, n: int):
         from mujoco import batch as mjbatch
@@ -314,9 +319,16 @@ class MujocoEngine:
     def _call(self, qpos, qvel, act, warm, time, ctrl, nstep: int, fields: ModelFields | None = None):
         shapes = self._shapes(tuple(qpos.shape[:-1]))
         extra = () if fields is None else tuple(getattr(fields, name) for name in MODEL_FIELDS)
-        out = jax.pure_callback(lambda *a: self._run(*a, nstep=nstep), shapes, qpos, qvel, act, warm, time, ctrl,
-                                *extra, vmap_method="broadcast_all")
-        return PhysicsState(*out)
+        # an XLA FFI target rather than jax.pure_callback: JAX caches programs that call it (ffi.py)
+        name = f"{self._target}_{nstep}"
+
+        def run(args, rets):
+            for ret, value in zip(rets, self._run(*args, nstep=nstep)):
+                ret[...] = value
+
+        ffi.register(name, run)
+        args = tuple(jnp.asarray(x, jnp.float32) for x in (qpos, qvel, act, warm, time, ctrl, *extra))
+        return PhysicsState(*ffi.call(name, shapes, *args))
 
     def init(self, qpos, qvel, ctrl) -> PhysicsState:
         m = self.model

@@ -270,10 +270,11 @@ class Learner:
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         # devices=None: JAX's own placement, whose axis spans every host's devices
         pmap = functools.partial(jax.pmap, axis_name=AXIS, devices=None if devices is None else self.devices)
-        # Two programs per iteration: the rollout (the physics, a host callback on MuJoCo C) and the
-        # update (GAE, SGD, normaliser). JAX never caches a program with host callbacks on disk;
-        # apart, the update is cached (tests/conftest.py's cache, a user's JAX_COMPILATION_CACHE_DIR)
-        # and compiles once for every process that trains the same networks and batch.
+        # Two programs per iteration: the rollout (policy and physics) and the update (GAE, SGD,
+        # normaliser). The update does not depend on the robot, so JAX's disk cache (tests/conftest.py's,
+        # a user's JAX_COMPILATION_CACHE_DIR) keeps one for every model variant that trains the same
+        # networks and batch (the ablation's), and a program without physics can never hold a host
+        # callback, which JAX would not cache.
         self._pmapped_rollout = pmap(self._rollout, donate_argnums=(1,))
         self._pmapped_update = pmap(self._update, donate_argnums=(0,))
         self._reset = pmap(self.benv.reset)
