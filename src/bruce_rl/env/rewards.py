@@ -177,6 +177,10 @@ class Inputs(NamedTuple):
 
 def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: int) -> dict:
     """Every term of ``TERMS`` (in that order) times its scale."""
+    # the capture point: standing only (stepping moves the CoM over one foot, away from the feet's
+    # midpoint); after a push also where capture_point_pushed_sigma_m > 0, wider: the feet stepped under it
+    pushed_cp = x.pushed & (shape.capture_point_pushed_sigma_m > 0)
+    cp_sigma = jnp.where(pushed_cp, shape.capture_point_pushed_sigma_m, shape.capture_point_sigma_m)
     terms = {
         "tracking_lin_vel": tracking_lin_vel(x.command[:2], x.tracked[:2], shape.tracking_sigma),
         "tracking_ang_vel": tracking_ang_vel(x.command[2], x.tracked[2], shape.tracking_sigma),
@@ -192,11 +196,7 @@ def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: 
                                  shape.feet_phase_sigma),
         "stand_still": stand_still(x.q_motor, x.q_nom, ~x.ordered & ~x.pushed),
         "termination": termination(x.failed, x.step, episode_steps),
-        # standing only: stepping moves the CoM over one foot, away from the feet's midpoint; after a
-        # push (capture_point_pushed_sigma_m > 0) also, wider: the feet stepped under the capture point
-        "capture_point": (~x.ordered & ~x.pushed) * capture_point(*x.balance, shape.capture_point_sigma_m)
-        + ((~x.ordered & x.pushed) * capture_point(*x.balance, shape.capture_point_pushed_sigma_m)
-           if shape.capture_point_pushed_sigma_m > 0 else 0.0),
+        "capture_point": (~x.ordered & (~x.pushed | pushed_cp)) * capture_point(*x.balance, cp_sigma),
         "swing_load": swing_load(x.foot_force, x.phase, x.ordered, x.weight),
     }
     return {k: terms[k] * getattr(scales, k) for k in TERMS}

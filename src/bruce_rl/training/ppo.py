@@ -273,8 +273,7 @@ class Learner:
         # Two programs per iteration: the rollout (policy and physics) and the update (GAE, SGD,
         # normaliser). The update does not depend on the robot, so JAX's disk cache (tests/conftest.py's,
         # a user's JAX_COMPILATION_CACHE_DIR) keeps one for every model variant that trains the same
-        # networks and batch (the ablation's), and a program without physics can never hold a host
-        # callback, which JAX would not cache.
+        # networks and batch (the ablation's).
         self._pmapped_rollout = pmap(self._rollout, donate_argnums=(1,))
         self._pmapped_update = pmap(self._update, donate_argnums=(0,))
         self._reset = pmap(self.benv.reset)
