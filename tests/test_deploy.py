@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -794,3 +795,14 @@ def test_closed_loop_feedback_stands_on_a_tilting_board_only_with_the_right_sign
     for (name, seed), t in fell_at.items():
         if name != "right":
             assert t is not None and t < 3.5, (name, seed, fell_at)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="CPU affinity is Linux's")
+def test_bench_inference_pinned_to_a_core_gives_the_process_its_cores_back(exported):
+    from bruce_rl.deploy.bench import bench_inference
+
+    before = os.sched_getaffinity(0)
+    core = min(before)
+    r = bench_inference(exported[1], n=20, warmup=2, core=core)
+    assert r["affinity"] == [core] and r["onnxruntime"]["calls"] == 20
+    assert os.sched_getaffinity(0) == before

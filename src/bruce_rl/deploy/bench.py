@@ -36,15 +36,26 @@ def _time(fn, obs, n: int, warmup: int) -> dict:
 
 def bench_inference(onnx_path: str | Path, n: int = 5000, warmup: int = 500, core: int | None = None,
                     seed: int = 0) -> dict:
+    """The timings, pinned to ``core`` if given; the process's CPU affinity is restored afterwards
+    (it may be a test runner, whose later work would otherwise keep to that one core)."""
     if n < 1 or warmup < 0:
         raise UserError(f"--calls must be >= 1 and --warmup >= 0, got {n} and {warmup}")
-    if core is not None:
-        if not hasattr(os, "sched_setaffinity"):
-            raise UserError("--core needs Linux (os.sched_setaffinity)")
-        try:
-            os.sched_setaffinity(0, {core})
-        except OSError as e:
-            raise UserError(f"cannot pin to core {core} ({e}): choose one of {sorted(os.sched_getaffinity(0))}")
+    if core is None:
+        return _bench(onnx_path, n, warmup, core, seed)
+    if not hasattr(os, "sched_setaffinity"):
+        raise UserError("--core needs Linux (os.sched_setaffinity)")
+    allowed = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {core})
+    except OSError as e:
+        raise UserError(f"cannot pin to core {core} ({e}): choose one of {sorted(allowed)}")
+    try:
+        return _bench(onnx_path, n, warmup, core, seed)
+    finally:
+        os.sched_setaffinity(0, allowed)
+
+
+def _bench(onnx_path, n: int, warmup: int, core: int | None, seed: int) -> dict:
     ort_pol, np_pol = OnnxPolicy(onnx_path, threads=1), NumpyPolicy(onnx_path)
     # an observation like the training data: the normaliser's mean +- one std
     rng = np.random.default_rng(seed)
