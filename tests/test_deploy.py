@@ -23,7 +23,8 @@ ACT = 16
 
 
 def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer_spread=True, out_gain=1.0,
-                out_bias=None, gyro="yaw", gait_clock=False, gait_reference=False, edit=None, clock_command=0):
+                out_bias=None, gyro="yaw", gait_clock=False, gait_reference=False, edit=None, clock_command=0,
+                trigger_hold_s=0.0):
     """A policy folder as training writes it (``save_policy``), without training. ``out_bias``:
     added to the output layer's bias (a constant action); ``edit(params)``: sets the parameters by hand."""
     from bruce_rl.env import observation
@@ -36,10 +37,13 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks
 
     cfg = PPOConfig(policy_hidden=hidden, distribution=distribution)
+    from bruce_rl.env.gait import Gait
+
     env_cfg = dataclasses.replace(paper_stage("stand"), gyro=gyro, gait_clock=gait_clock, gait_reference=gait_reference,
-                                  clock_command=clock_command)
+                                  clock_command=clock_command, gait=Gait(trigger_hold_s=trigger_hold_s))
     n = env_cfg.history * observation.Layout(gyro, gait_clock, clock_command).size
-    net = make_networks(cfg, n, PRIVILEGED_SIZE, ACT)
+    n_act = ACT + int(trigger_hold_s > 0)
+    net = make_networks(cfg, n, PRIVILEGED_SIZE, n_act)
     tree = fresh_policy_tree(net, n, PRIVILEGED_SIZE)
     params = net.policy_network.init(jax.random.PRNGKey(seed))
     if out_gain != 1.0:  # make actions O(1), so a 1e-5 agreement means something
@@ -55,7 +59,7 @@ def make_policy(path, hidden=(32, 32), distribution="normal", seed=0, normalizer
         norm = norm.replace(mean={**norm.mean, "state": jnp.asarray(rng.normal(0, 0.5, n), jnp.float32)},
                             std={**norm.std, "state": jnp.asarray(rng.uniform(0.05, 2.0, n), jnp.float32)})
     meta = {"ppo": to_dict(cfg), "env": to_dict(env_cfg), "stage": "stand", "observation_size": n,
-            "privileged_size": PRIVILEGED_SIZE, "action_size": ACT, "actuators": list(ACTUATORS),
+            "privileged_size": PRIVILEGED_SIZE, "action_size": n_act, "actuators": list(ACTUATORS),
             "provenance": {"command": "tests/test_deploy.py"}}
     save_policy(path, norm, params, meta)
     return path
@@ -195,6 +199,42 @@ def test_a_gait_clock_policy_exports_its_frequency_and_the_runtime_keeps_the_clo
     bad = _edit_observation_metadata(tmp_path / "p.onnx", tmp_path / "bad.onnx", lambda d: d.pop("gait_clock_hz"))
     with pytest.raises(UserError, match="gait_clock_hz"):
         OnnxPolicy(bad)
+
+
+def test_a_gait_trigger_policy_exports_its_hold_and_the_runtime_runs_the_clock_on_it(tmp_path):
+    """``env.gait.trigger_hold_s``: the network gives the motors' 16 actions and the trigger; a
+    positive trigger runs the runtime's clock for the hold (0.1 s: 5 ticks at 50 Hz), as
+    ``LocomotionEnv.step`` does, and the motors get only their own 16 entries."""
+    from bruce_rl.deploy.export import export
+    from bruce_rl.deploy.policy import OnnxPolicy
+    from bruce_rl.deploy.robot import SensorReading
+    from bruce_rl.deploy.runtime import PolicyRuntime
+    from bruce_rl.model import build
+
+    path = export(make_policy(tmp_path / "p", gyro="xyz", gait_clock=True, trigger_hold_s=0.1),
+                  tmp_path / "p.onnx")["output"]
+    policy = OnnxPolicy(path)
+    cfg = policy.config
+    assert (cfg.action_size, cfg.motors, cfg.gait_trigger_hold_s) == (17, 16, pytest.approx(0.1))
+    assert policy(np.zeros(cfg.observation_size, np.float32)).shape == (17,)
+    q = build().q_nom
+    ctl = PolicyRuntime(policy, cfg)
+    reading = SensorReading(0.0, np.zeros(3), np.array([0.0, 0.0, 9.81]), q)
+    ctl.reset(reading)
+    shown = []
+    for k in range(1, 10):
+        obs = ctl.observe(reading)
+        shown.append(not np.allclose(obs[9:11], [0.0, -1.0], atol=1e-6))
+        trigger = 1.0 if k == 2 else -1.0
+        target = ctl.act(np.r_[np.zeros(16), trigger], q)
+        assert target.shape == (16,) and ctl.last_action.shape == (16,)
+    # triggered after tick 2's observation: the clock shows in the next 5 observations (ticks 3-7)
+    assert shown == [False, False, True, True, True, True, True, False, False]
+    w = 2 * np.pi * 1.9 * 0.02 * 3
+    ctl.reset(reading)
+    ctl.observe(reading), ctl.observe(reading)
+    ctl.act(np.r_[np.zeros(16), 1.0], q)
+    np.testing.assert_allclose(ctl.observe(reading)[9:11], [np.sin(w), np.cos(w)], atol=1e-6)
 
 
 def test_a_command_clock_policy_exports_and_the_runtime_observes_the_products(tmp_path):

@@ -485,19 +485,46 @@ def test_command_ranges_move_linearly_from_the_start_box_to_the_stage_ranges():
 def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
     """``gait.py``: at zero command with no order, the stand-still penalty (and the capture point)
     acts until a large kick; then it is off (the air-time reward on) for ``push_hold_s``; an order
-    to step in place turns on the feet-phase and swing-load terms instead."""
-    cfg = dataclasses.replace(stage("kicks"), disturbances=dataclasses.replace(stage("kicks").disturbances,
-                                                                               small_kicks=False))
+    to step in place turns on the feet-phase and swing-load terms instead. The gait trigger
+    (``trigger_hold_s`` 0.1 s: 5 control steps, the action's 17th entry) runs the clock without
+    an order; it pays the feet-phase term only while a push allows steps."""
+    from bruce_rl.env.gait import Gait
+
+    base = stage("kicks")
+    cfg = dataclasses.replace(base, disturbances=dataclasses.replace(base.disturbances, small_kicks=False),
+                              gait=dataclasses.replace(base.gait, trigger_hold_s=0.1))
     env = LocomotionEnv.from_config(cfg)
+    assert env.action_size == 17
     step = jax.jit(env.step)
     s0 = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), command=jnp.zeros(3), step_order=jnp.array(False))
-    a = 0.05 * jnp.ones(16)                   # off the nominal pose: stand_still has something to penalise
+    a = jnp.r_[0.05 * jnp.ones(16), -1.0]    # off the nominal pose: stand_still has something to penalise; no trigger
+    clock = env.layout.offset("gait_clock")
+
+    def clock_shown(s):
+        return not np.allclose(np.asarray(s.history[0, clock:clock + 2]), [0.0, -1.0], atol=1e-6)
+
+    s, shown = s0, []
+    for k in range(8):
+        s = step(s, a.at[16].set(1.0 if k == 1 else -1.0))
+        shown.append((clock_shown(s), float(s.metrics["gait/triggered"])))
+        if k == 1:    # triggered, not pushed: the stand-still penalty stays, no feet-phase pay
+            assert float(s.metrics["reward/stand_still"]) < 0 and float(s.metrics["reward/feet_phase"]) == 0.0
+    assert shown == [(False, 0.0)] + [(True, 1.0)] * 5 + [(False, 0.0)] * 2
+    with pytest.raises(ValueError, match="gait_clock"):
+        dataclasses.replace(cfg, gait_clock=False)
+    with pytest.raises(ValueError, match="trigger_hold_s"):
+        Gait(trigger_hold_s=-0.1)
     quiet = step(s0, a)
     assert float(quiet.metrics["reward/stand_still"]) < 0 and float(quiet.push_timer) == 0.0
     assert float(quiet.metrics["reward/feet_phase"]) == 0.0 and float(quiet.metrics["reward/swing_load"]) == 0.0
     kicked = step(dataclasses.replace(s0, step=jnp.asarray(cfg.disturbances.kick_interval_steps - 1)), a)
     assert float(kicked.push_timer) == pytest.approx(cfg.gait.push_hold_s)
     assert float(kicked.metrics["reward/stand_still"]) == 0.0 and float(kicked.metrics["gait/pushed"]) == 1.0
+    assert float(kicked.metrics["reward/feet_phase"]) == 0.0     # pushed, the clock not running
+    pushed_triggered = step(dataclasses.replace(s0, step=jnp.asarray(cfg.disturbances.kick_interval_steps - 1)),
+                            a.at[16].set(1.0))
+    assert float(pushed_triggered.metrics["reward/feet_phase"]) > 0.0
+    assert float(pushed_triggered.metrics["reward/swing_load"]) < 0.0
     later = step(kicked, a)
     assert float(later.push_timer) == pytest.approx(cfg.gait.push_hold_s - cfg.control_dt_s)
     ordered = step(dataclasses.replace(s0, step_order=jnp.array(True)), a)

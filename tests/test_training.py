@@ -428,6 +428,37 @@ def test_a_policy_without_the_command_clock_products_warm_starts_one_with_them_a
         _warm_state(path, learner.init(1), learner)
 
 
+def test_a_policy_without_the_gait_trigger_warm_starts_one_with_it_moving_the_motors_as_before(tmp_path):
+    """``--init-from`` a checkpoint of 16 actions into an environment with the gait trigger
+    (``env.gait.trigger_hold_s``): the motors' means are the old policy's on every observation,
+    the trigger's mean is ``ppo.trigger_init_mean`` whatever the observation, with std
+    ``ppo.trigger_init_std``; a fresh learner starts its trigger there too. A checkpoint of
+    another action count is refused."""
+    from bruce_rl.training.ppo import Learner
+    from bruce_rl.training.run import _warm_state
+
+    old_env = stage_env(tiny(), "stand")
+    old = Learner(old_env, tiny().ppo)
+    ts = old.init(0)
+    ts = ts.replace(params=ts.params.replace(policy=jax.tree_util.tree_map(lambda x: x + 0.05, ts.params.policy)))
+    path = checkpoint.save(tmp_path, ts, {"stage": "stand"})
+    cfg = tiny("env.gait.trigger_hold_s=0.6", "ppo.trigger_init_mean=-0.5", "ppo.trigger_init_std=0.25")
+    learner = Learner(stage_env(cfg, "stand"), cfg.ppo)
+    assert learner.env.action_size == old_env.action_size + 1 == 17
+    obs = {"state": jax.random.normal(jax.random.PRNGKey(2), (6, old_env.observation_size))}
+    for got in (_warm_state(path, learner.init(1), learner)[0], learner.init(1)):
+        loc, std = learner.network.policy_network.apply(got.normalizer_params, got.params.policy, obs)
+        np.testing.assert_allclose(np.asarray(loc[:, 16]), -0.5, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(std[:, 16]), 0.25, rtol=1e-5)
+    warm = _warm_state(path, learner.init(1), learner)[0]
+    loc_new = learner.network.policy_network.apply(warm.normalizer_params, warm.params.policy, obs)
+    loc_old = old.network.policy_network.apply(ts.normalizer_params, ts.params.policy, obs)
+    for new, before in zip(loc_new, loc_old):       # mean and std of the motors' 16 actions
+        np.testing.assert_allclose(np.asarray(new[:, :16]), np.asarray(before), rtol=1e-6, atol=1e-7)
+    with pytest.raises(UserError, match="trigger_hold_s it was trained with"):
+        _warm_state(checkpoint.save(tmp_path / "t", warm, {"stage": "stand"}), old.init(1), old)
+
+
 def test_a_critic_without_the_tracked_velocity_resumes_with_it_valuing_as_before(tmp_path):
     """A checkpoint from before the critic's ``tracked_velocity`` (its input 3 entries shorter,
     saved by a learner of that size) resumes (``run._warm_state``) with the new entries' weights

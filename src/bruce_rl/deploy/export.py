@@ -130,6 +130,9 @@ def _metadata(meta: dict, layers: list, q_nom, ctrl_lo, ctrl_hi, source: dict, i
               "gait_clock_step_in_place": bool(env.get("commands", {}).get("step_probability", 0.0) > 0)}
              if layout.clock else {})
     reference = _gait_reference(meta)
+    hold = float(env.get("gait", {}).get("trigger_hold_s", 0.0))
+    # the last action entry, after the motors': a positive value runs the clock for this long
+    trigger = {"gait_trigger_hold_s": hold} if hold > 0 else {}
     return {
         "format": deploy_policy.FORMAT,
         "observation": {"layout": [list(x) for x in layout.entries], "frame_size": layout.size,
@@ -139,7 +142,7 @@ def _metadata(meta: dict, layers: list, q_nom, ctrl_lo, ctrl_hi, source: dict, i
                    "clip": [-1.0, 1.0], "q_nom": [float(v) for v in q_nom],
                    "ctrl_lo": [float(v) for v in ctrl_lo], "ctrl_hi": [float(v) for v in ctrl_hi],
                    "targets": "q_nom + scale * clip(a, -1, 1), clipped to [ctrl_lo, ctrl_hi], then low-pass",
-                   **reference},
+                   **reference, **trigger},
         "actuators": list(meta["actuators"]),
         # when training called it a fall (the simulated robot's test, a real robot's safety stop)
         "termination": {"min_base_height_m": float(env["min_base_height_m"]), "max_tilt_rad": float(env["max_tilt_rad"]),

@@ -62,6 +62,13 @@ class DeployConfig:
     gait_reference: np.ndarray | None = None   # [2K, A] Fourier coefficients added to the targets (env.gait_reference)
     gait_reference_ramp_s: float = 0.0    # its amplitude ramps over this time when the command starts or stops
     fall_limits: tuple[float, float] | None = None   # (min base height m, max tilt rad) of training; older files: None
+    # > 0: the action's last entry is the gait trigger, which runs the clock this long (env/gait.py)
+    gait_trigger_hold_s: float = 0.0
+
+    @property
+    def motors(self) -> int:
+        """The action's motor entries (all of them but a gait trigger)."""
+        return self.action_size - int(self.gait_trigger_hold_s > 0)
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str], where: str) -> "DeployConfig":
@@ -88,7 +95,8 @@ class DeployConfig:
                   float(r["imu_hz"]), lowpass(f["action"]), lowpass(f["observation"]), float(d["madgwick"]["beta"]),
                   float(o.get("gait_clock_hz", 0.0)), float(o.get("gait_clock_cmd_epsilon", 0.0)),
                   bool(o.get("gait_clock_step_in_place", False)),
-                  *cls._reference(a.get("gait_reference"), where), cls._fall_limits(meta.get("termination")))
+                  *cls._reference(a.get("gait_reference"), where), cls._fall_limits(meta.get("termination")),
+                  float(a.get("gait_trigger_hold_s", 0.0)))
         cfg.check(where)
         return cfg
 
@@ -135,14 +143,17 @@ class DeployConfig:
             if not self.observation_layout.clock or self.action_space != "position":
                 raise UserError(f"{where}: a gait reference needs a gait clock and the position action space: "
                                 f"damaged metadata; export the policy again")
-            if c.ndim != 2 or c.shape[0] % 2 or c.shape[1] != self.action_size:
+            if c.ndim != 2 or c.shape[0] % 2 or c.shape[1] != self.motors:
                 raise UserError(f"{where}: gait reference coefficients of shape {c.shape}, expected "
-                                f"[2 x harmonics, {self.action_size}]: damaged metadata; export the policy again")
+                                f"[2 x harmonics, {self.motors}]: damaged metadata; export the policy again")
+        if self.gait_trigger_hold_s > 0 and not self.observation_layout.clock:
+            raise UserError(f"{where}: a gait trigger needs a gait clock in the observation: damaged metadata; "
+                            f"export the policy again")
         for name, v in (("q_nom", self.q_nom), ("ctrl_lo", self.ctrl_lo), ("ctrl_hi", self.ctrl_hi)):
-            if v.shape != (self.action_size,):
-                raise UserError(f"{where}: {name} has {v.shape} entries, the action has {self.action_size}")
-        if len(self.actuators) != self.action_size:
-            raise UserError(f"{where}: {len(self.actuators)} actuator names for {self.action_size} actions")
+            if v.shape != (self.motors,):
+                raise UserError(f"{where}: {name} has {v.shape} entries, the action has {self.motors} motors")
+        if len(self.actuators) != self.motors:
+            raise UserError(f"{where}: {len(self.actuators)} actuator names for {self.motors} motor actions")
         if self.action_space not in ("position", "residual", "residual_previous"):
             raise UserError(f"{where}: unknown action space {self.action_space!r}")
 
@@ -178,7 +189,7 @@ def load_onnx(path: str | Path):
                         f"from mismatched parts; export the policy folder again")
     if n_out != cfg.action_size:
         raise UserError(f"{path}: the network gives {n_out} actions but its metadata names {cfg.action_size} "
-                        f"actuators: export the policy folder again")
+                        f"actions: export the policy folder again")
     return model, cfg
 
 

@@ -7,7 +7,8 @@ the simulator's orientation), passed through the same Butterworth and deadband a
 (``bruce_rl.env.filters``, coefficients from the metadata) and pushed into the ``H``-frame
 history (with the gait clock, where the layout has one, advanced a control period a tick from 0 at
 ``reset`` and shown while the gait is ordered — a command above epsilon or ``step_in_place`` —
-as in training, ``env/gait.py``); the policy's action becomes
+as in training, ``env/gait.py``, or while the policy's own gait trigger runs it, where the
+action has one); the policy's action becomes
 ``q_nom + action_scale * clip(a, -1, 1)`` (plus the gait reference at the clock's phase, ramped
 in and out with the command, where the policy has one), clipped to the servos' range and
 low-passed as in ``LocomotionEnv.step``. What training adds on purpose and the robot brings
@@ -87,9 +88,10 @@ class PolicyRuntime:
         first frame and the filters at rest on it, targets at the nominal pose (as ``LocomotionEnv.reset``)."""
         cfg = self.cfg
         self.madgwick.reset(r.acc if gravity is None else gravity)
-        self.last_action = np.zeros(cfg.action_size, np.float32)
+        self.last_action = np.zeros(cfg.motors, np.float32)
         self.stride = 0.0
         self.phase = 0.0
+        self.trigger_timer = 0.0
         frame = self._raw_frame(r)
         self.history = np.broadcast_to(frame, (cfg.history, cfg.frame_size)).copy()
         self.last_frame = frame
@@ -104,7 +106,7 @@ class PolicyRuntime:
         cfg, phase = self.cfg, None
         if self.layout.clock:
             ordered = gait.ordered(self.command, float(self.step_in_place), cfg.gait_clock_cmd_epsilon, np)
-            phase = gait.shown(self.phase, ordered, np)
+            phase = gait.shown(self.phase, ordered | (self.trigger_timer > 0), np)
         return self.layout.frame(np.asarray(r.gyro), self.madgwick.quat, self.command, np.asarray(r.q_motor),
                                  cfg.q_nom, self.last_action, xp=np, phase=phase).astype(np.float32)
 
@@ -124,6 +126,11 @@ class PolicyRuntime:
         """Action -> motor targets, the pipeline of ``LocomotionEnv.step`` without the delay."""
         cfg = self.cfg
         a = np.clip(np.asarray(action, np.float32).reshape(-1), -1.0, 1.0)
+        if cfg.gait_trigger_hold_s > 0:
+            self.trigger_timer = float(gait.trigger_timer(self.trigger_timer, a[cfg.motors],
+                                                          gait.Gait(trigger_hold_s=cfg.gait_trigger_hold_s),
+                                                          cfg.control_dt_s, np))
+        a = a[:cfg.motors]
         base = {"position": cfg.q_nom, "residual": np.asarray(q_motor, np.float32),
                 "residual_previous": self.last_target}[cfg.action_space]
         q = base + cfg.action_scale * a

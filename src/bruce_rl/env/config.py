@@ -318,6 +318,9 @@ class EnvConfig:
         if self.commands.step_probability > 0 and not self.gait_clock:
             raise ValueError("commands.step_probability > 0 needs gait_clock=true: the policy sees an order to step "
                              "in place only through its clock (set env.gait_clock=true)")
+        if self.gait.trigger and not self.gait_clock:
+            raise ValueError("gait.trigger_hold_s > 0 needs gait_clock=true: the trigger runs the clock the policy "
+                             "observes (set env.gait_clock=true)")
         if self.gait_reference_ramp_s < 0:
             raise ValueError(f"gait_reference_ramp_s must be >= 0, got {self.gait_reference_ramp_s}")
         if self.gait_reference and self.action_space != "position":

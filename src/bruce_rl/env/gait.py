@@ -12,6 +12,11 @@ docs/training.md). Two additions, each a setting whose default is the paper's:
 * **pushed**: for ``Gait.push_hold_s`` after a large kick (the stage's ``kicks``, 0.2-0.45 m/s),
   the robot may step: the stand-still penalty is off and the air-time reward on. The policy is
   not told (it must feel the push); the critic is (``LocomotionEnv._privileged``).
+* **triggered** gait (``Gait.trigger_hold_s`` > 0): the policy's action has one entry more than
+  the motors, its **gait trigger**; a positive trigger runs the clock (shows the phase) for
+  ``trigger_hold_s``, so the policy can call up, when it feels a push, the stepping in place it
+  learnt on order. Triggered and pushed, the feet-phase and swing-load terms pay as when ordered;
+  triggered without a push changes no reward (the stand-still penalty still applies).
 
 No JAX at import: ``xp`` is numpy (the runtime) or ``jax.numpy`` (the environment).
 """
@@ -28,10 +33,20 @@ class Gait:
     # ASSUMED: about two steps at 1.9 Hz, what the paper's robot took after its push; 0 = the
     # paper's gates (a push changes no reward)
     push_hold_s: float = 0.0
+    # ASSUMED: one gait cycle at 1.9 Hz, the least a step needs; 0 = no trigger (the paper's
+    # action: the motors only)
+    trigger_hold_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.push_hold_s >= 0:
             raise ValueError(f"gait.push_hold_s must be >= 0, got {self.push_hold_s}")
+        if not self.trigger_hold_s >= 0:
+            raise ValueError(f"gait.trigger_hold_s must be >= 0 (0: no gait trigger), got {self.trigger_hold_s}")
+
+    @property
+    def trigger(self) -> bool:
+        """Whether the action carries a gait trigger after the motors' entries."""
+        return self.trigger_hold_s > 0
 
 
 def ordered(command, step_order, epsilon: float, xp):
@@ -53,3 +68,10 @@ def push_timer(timer, pushed, gait: Gait, dt: float, xp):
     """Seconds the push allowance still lasts after a control step: ``push_hold_s`` after a
     large kick (``pushed``), else counting down to 0."""
     return xp.where(pushed, gait.push_hold_s, xp.maximum(timer - dt, 0.0))
+
+
+def trigger_timer(timer, trigger, gait: Gait, dt: float, xp):
+    """Seconds the policy's own gait still runs after a control step: ``trigger_hold_s`` while the
+    action's trigger entry is positive, else counting down to 0."""
+    left = timer - dt
+    return xp.where(trigger > 0, gait.trigger_hold_s, xp.where(left > 1e-6, left, 0.0))   # no float remainder

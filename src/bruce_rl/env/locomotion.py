@@ -116,6 +116,8 @@ class EnvState:
     # [] where the command ranges stand between ``commands.start_*`` (0) and the configured ranges
     # (1, the paper's): a command curriculum sets it between training iterations; a new episode keeps it
     command_scale: jax.Array
+    # [] s the policy's own gait still runs (``gait.trigger_timer``; 0 without a gait trigger)
+    trigger_timer: jax.Array
 
 
 class LocomotionEnv:
@@ -411,7 +413,8 @@ class LocomotionEnv:
         feet = jnp.stack([self.sensor(sensordata, f"foot_pos_{s}") for s in "rl"])
         return com[:2], self.sensor(sensordata, "com_linvel")[:2], com[2] - jnp.mean(feet[:, 2]), jnp.mean(feet[:, :2], axis=0)
 
-    def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action, push_timer, step_order, tracked):
+    def _privileged(self, sd, rnd: Randomized, command, phase, contact, last_action, push_timer, step_order, tracked,
+                    triggered):
         """The critic's observation: ground truth the policy cannot see (asymmetric actor-critic),
         its parts in the order and of the sizes of ``PRIVILEGED``."""
         parts = {
@@ -426,7 +429,9 @@ class LocomotionEnv:
             "kp_offset": rnd.kp / self.kp0 - 1.0, "base_com_offset": (rnd.base_com - self.base_com0) / 0.015,
             "action_delay": rnd.action_delay[None].astype(jnp.float32), "backlash_deg": rnd.backlash_deg[None],
             "timeconst_scale": rnd.timeconst_scale[None], "terrain_height": rnd.terrain_pos[2:3] * 50.0,
-            "gait": jnp.stack([push_timer / max(self.cfg.gait.push_hold_s, 1e-3), step_order.astype(jnp.float32)]),
+            # the clock's run without a command: stepping in place ordered, or the policy's trigger
+            "gait": jnp.stack([push_timer / max(self.cfg.gait.push_hold_s, 1e-3),
+                               (step_order | triggered).astype(jnp.float32)]),
             # the velocity the tracking terms compare with the command (low-passed where
             # reward_shape.tracking_filter_s > 0): without it the critic cannot know that reward
             "tracked_velocity": tracked,
@@ -466,6 +471,7 @@ class LocomotionEnv:
         command = jnp.asarray(command, jnp.float32)
         step_order = jnp.asarray(step_order, bool)
         zeros = jnp.zeros(self.nu)
+        false = jnp.zeros((), bool)
         phase, contact = jnp.array([0.0, jnp.pi]), jnp.ones(2)
         ordered = gait.ordered(command, step_order, cfg.reward_shape.cmd_epsilon, jnp)
         attitude_error = self.imu_estimate_reset(physics.sensordata, rnd)
@@ -475,17 +481,16 @@ class LocomotionEnv:
         metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
         metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()),
                        **{f"gait/{k}": jnp.zeros(()) for k in GAIT_METRICS}, **{"command/at_rest_tracking": jnp.ones(())})
-        false = jnp.zeros((), bool)
         timer = jnp.zeros(())
         return EnvState(physics, history.reshape(-1),
                         self._privileged(physics.sensordata, rnd, command, phase, contact, zeros, timer, step_order,
-                                         jnp.zeros(3)),
+                                         jnp.zeros(3), false),
                         history, frame,
                         zeros, self.q_nom, latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
                         self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, timer, step_order,
                         jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
-                        attitude_error, jnp.ones(()), jnp.zeros(3), jnp.ones(()), jnp.ones(()))
+                        attitude_error, jnp.ones(()), jnp.zeros(3), jnp.ones(()), jnp.ones(()), timer)
 
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):
@@ -532,6 +537,11 @@ class LocomotionEnv:
         ``_terminate``, the rewards (``rewards.compute``), and ``_reset_done``."""
         cfg = self.cfg
         action = jnp.clip(action, -1.0, 1.0)
+        # the gait trigger (gait.py) after the motors' entries; ``action`` is the motors' from here
+        trigger_timer = (gait.trigger_timer(state.trigger_timer, action[self.nu], cfg.gait, cfg.control_dt_s, jnp)
+                         if cfg.gait.trigger else state.trigger_timer)
+        action = action[:self.nu]
+        triggered = trigger_timer > 0
         key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd, k_order = jax.random.split(state.key, 8)
         step_count = state.step + 1
         act = self._act(state, action)
@@ -541,13 +551,13 @@ class LocomotionEnv:
         physics = self.assisted(physics, state.command, state.assist_scale)
         push_timer = gait.push_timer(state.push_timer, kicked, cfg.gait, cfg.control_dt_s, jnp)
         sd = physics.sensordata
-        seen = self._observe(state, sd, action, k_obs, k_delay)
+        seen = self._observe(state, sd, action, k_obs, k_delay, triggered)
         feet = self._feet(state, sd)
         end = self._terminate(physics, step_count)
         tracked = rewards.low_pass(state.tracked, self.base_velocity(sd), cfg.control_dt_s,
                                    cfg.reward_shape.tracking_filter_s)
-        scaled = rewards.compute(self._reward_inputs(state, sd, action, seen.phase, push_timer > 0, feet, end.failed,
-                                                     step_count, tracked),
+        scaled = rewards.compute(self._reward_inputs(state, sd, action, seen.phase, push_timer > 0, triggered, feet,
+                                                     end.failed, step_count, tracked),
                                  cfg.reward_scales, cfg.reward_shape, cfg.episode_steps)
         reward = jnp.where(physics.diverged, 0.0, sum(scaled.values()) * cfg.control_dt_s)
         metrics = {f"reward/{k}": v for k, v in scaled.items()}
@@ -557,6 +567,7 @@ class LocomotionEnv:
         metrics["fell"] = (end.done & end.failed).astype(jnp.float32)
         metrics["gait/ordered"] = self._ordered(state).astype(jnp.float32)
         metrics["gait/pushed"] = (push_timer > 0).astype(jnp.float32)
+        metrics["gait/triggered"] = triggered.astype(jnp.float32)
         # what the linear tracking term would pay a robot at rest under this command: the baseline
         # against which a command curriculum reads how much of the command the policy follows
         metrics["command/at_rest_tracking"] = rewards.tracking_lin_vel(state.command[:2], jnp.zeros(2),
@@ -568,11 +579,11 @@ class LocomotionEnv:
         step_order = jnp.where(resample, self._sample_order(k_order, new_command), state.step_order)
         new = EnvState(physics, seen.history.reshape(-1),
                        self._privileged(sd, state.randomized, command, seen.phase, feet.contact, action, push_timer,
-                                        step_order, tracked), seen.history,
+                                        step_order, tracked, triggered), seen.history,
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
                        push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
                        key, reward, end.done, end.truncated, metrics, seen.attitude_error, kick_scale, tracked,
-                       state.assist_scale, state.command_scale)
+                       state.assist_scale, state.command_scale, trigger_timer)
         return self._reset_done(new, k_reset)
 
     def _act(self, state: EnvState, action) -> "_Act":
@@ -619,14 +630,15 @@ class LocomotionEnv:
         dv = gain * (command[0] - heading @ v) * heading
         return dataclasses.replace(physics, qvel=physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv))
 
-    def _observe(self, state: EnvState, sd, action, k_obs, k_delay) -> "_Seen":
-        """The policy's view after the physics: the gait phase advanced, the Madgwick estimate, a
-        noisy frame, Butterworth and deadband, the observation delay on the sensor part, the history."""
+    def _observe(self, state: EnvState, sd, action, k_obs, k_delay, triggered) -> "_Seen":
+        """The policy's view after the physics: the gait phase advanced (shown while ordered or
+        ``triggered``), the Madgwick estimate, a noisy frame, Butterworth and deadband, the
+        observation delay on the sensor part, the history."""
         cfg = self.cfg
         phase = gait.advance(state.phase[0], cfg.reward_shape.gait_frequency_hz, cfg.control_dt_s, jnp)
         quat, attitude_error = self.imu_estimate(sd, state.randomized, state.attitude_error)
         raw = self._frame(sd, state.randomized, state.command, action, k_obs,
-                          gait.shown(phase, self._ordered(state), jnp), quat)
+                          gait.shown(phase, self._ordered(state) | triggered, jnp), quat)
         obs_filter, frame_now = self._filter_frame(state.obs_filter, state.last_frame, raw)
         delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s)
         frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
@@ -654,7 +666,7 @@ class LocomotionEnv:
         failed = fell | physics.diverged
         return _End(failed, failed | timeout, timeout & ~fell & ~physics.diverged)
 
-    def _reward_inputs(self, state: EnvState, sd, action, phase, pushed, feet: "_Feet", failed,
+    def _reward_inputs(self, state: EnvState, sd, action, phase, pushed, triggered, feet: "_Feet", failed,
                        step_count, tracked) -> rewards.Inputs:
         """What the reward terms read, from the sensors after the step."""
         def both(name):
@@ -666,7 +678,7 @@ class LocomotionEnv:
             q_motor=self._motor_positions(sd), q_nom=self.q_nom, action=action, last_action=state.last_action,
             contact=feet.contact, first_contact=feet.first_contact, air_time=feet.air_time,
             foot_linvel=both("foot_linvel"), foot_angvel=both("foot_angvel"), foot_z=both("foot_pos")[:, 2],
-            phase=phase, ordered=self._ordered(state), pushed=pushed,
+            phase=phase, ordered=self._ordered(state), pushed=pushed, triggered=triggered,
             foot_force=jnp.stack([self.sensor(sd, f"foot_touch_{s}")[0] for s in "rl"]),
             weight=9.81 * jnp.sum(state.randomized.body_mass), failed=failed, step=step_count,
             balance=self.balance_state(sd))
@@ -704,8 +716,14 @@ class LocomotionEnv:
         return PRIVILEGED_SIZE
 
     @property
+    def gait_trigger(self) -> bool:
+        """Whether the action's last entry is the gait trigger (``gait.trigger_hold_s`` > 0)."""
+        return self.cfg.gait.trigger
+
+    @property
     def action_size(self) -> int:
-        return self.nu
+        """The motors' targets, and the gait trigger after them where ``gait.trigger_hold_s`` > 0."""
+        return self.nu + int(self.gait_trigger)
 
 
 class _Act(NamedTuple):
@@ -743,7 +761,7 @@ def _uniform(keys):
 
 
 #: share of steps per iteration (``gait/<name>`` metrics) with the gait ordered, and with stepping allowed by a push
-GAIT_METRICS = ("ordered", "pushed")
+GAIT_METRICS = ("ordered", "pushed", "triggered")
 
 _NU = len(ACTUATORS)
 #: The critic's observation (``LocomotionEnv._privileged``), part by part: name -> size.

@@ -14,7 +14,9 @@ default), asks for the weight to leave the foot the gait clock swings.
 The gait terms' gates (``feet_air_time``, ``feet_phase``, ``stand_still``, and ``capture_point``'s,
 which pays only while standing) are the table's
 ``|c| > eps`` generalised by ``gait.py`` (stepping in place ordered; stepping allowed after a push):
-without step orders and with ``gait.push_hold_s`` 0 they are exactly the table's.
+without step orders and with ``gait.push_hold_s`` 0 they are exactly the table's. The feet-phase
+and swing-load terms also pay where the policy's own gait trigger runs the clock while a push
+allows steps (``gait.trigger_hold_s``).
 """
 
 from __future__ import annotations
@@ -173,6 +175,7 @@ class Inputs(NamedTuple):
     failed: jnp.ndarray         # fell or diverged
     step: jnp.ndarray           # steps of the episode, this one included
     balance: tuple              # (com_xy, com_vel_xy, com_height, support_xy): ``LocomotionEnv.balance_state``
+    triggered: jnp.ndarray = False   # the policy's gait trigger runs the clock (gait.trigger_timer)
 
 
 def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: int) -> dict:
@@ -181,6 +184,8 @@ def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: 
     # midpoint); after a push also where capture_point_pushed_sigma_m > 0, wider: the feet stepped under it
     pushed_cp = x.pushed & (shape.capture_point_pushed_sigma_m > 0)
     cp_sigma = jnp.where(pushed_cp, shape.capture_point_pushed_sigma_m, shape.capture_point_sigma_m)
+    # stepping on the clock: ordered, or the policy's own trigger while a push allows steps (gait.py)
+    clocked = x.ordered | (x.pushed & x.triggered)
     terms = {
         "tracking_lin_vel": tracking_lin_vel(x.command[:2], x.tracked[:2], shape.tracking_sigma),
         "tracking_ang_vel": tracking_ang_vel(x.command[2], x.tracked[2], shape.tracking_sigma),
@@ -192,11 +197,11 @@ def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: 
         "action_magnitude": action_magnitude(x.action),
         "feet_air_time": feet_air_time(x.air_time, x.first_contact, x.ordered | x.pushed, shape.air_time_threshold_s),
         "foot_slip": foot_slip(x.foot_linvel, x.foot_angvel, x.contact),
-        "feet_phase": feet_phase(x.foot_z, phase_swing_height(x.phase, shape.swing_height_m), x.ordered,
+        "feet_phase": feet_phase(x.foot_z, phase_swing_height(x.phase, shape.swing_height_m), clocked,
                                  shape.feet_phase_sigma),
         "stand_still": stand_still(x.q_motor, x.q_nom, ~x.ordered & ~x.pushed),
         "termination": termination(x.failed, x.step, episode_steps),
         "capture_point": (~x.ordered & (~x.pushed | pushed_cp)) * capture_point(*x.balance, cp_sigma),
-        "swing_load": swing_load(x.foot_force, x.phase, x.ordered, x.weight),
+        "swing_load": swing_load(x.foot_force, x.phase, clocked, x.weight),
     }
     return {k: terms[k] * getattr(scales, k) for k in TERMS}

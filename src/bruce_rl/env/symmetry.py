@@ -95,5 +95,7 @@ class Mirror:
         return out.reshape(obs.shape)
 
     def action(self, action):
-        """The mirrored action ``[..., nu]`` (motor targets or their offsets)."""
-        return action[..., self.perm]
+        """The mirrored action ``[..., nu (+ 1)]``: motor targets or their offsets, and a gait
+        trigger after them (``gait.trigger_hold_s``), which has no side, unchanged."""
+        n = len(self.perm)
+        return action[..., np.concatenate([self.perm, np.arange(n, action.shape[-1])])]

@@ -69,6 +69,12 @@ class PPOConfig:
     # ours (paper, Brax: none): Yu, Turk & Liu's mirror loss |mu(o) - M mu(M o)|^2 on the policy's
     # mean, with this weight (training/ppo.py; env/symmetry.py gives BRUCE's mirror)
     symmetry_weight: float = 0.0
+    # ours (env.gait.trigger_hold_s > 0): the gait trigger's initial mean and std, for a fresh
+    # policy and for one warm-started without a trigger. ASSUMED: mean / std = -2.33 fires ~1 % of
+    # the control steps (the clock runs ~25 % of the time at 0.6 s a fire): the trigger is tried,
+    # not always on
+    trigger_init_mean: float = -0.7
+    trigger_init_std: float = 0.3
     policy_hidden: tuple[int, ...] = (128, 128, 128)
     value_hidden: tuple[int, ...] = (256, 256, 256)
     seed: int = 0
@@ -84,6 +90,8 @@ class PPOConfig:
             raise UserError(f"ppo.distribution must be normal or tanh_normal, got {self.distribution!r}")
         if self.exploration not in ("gaussian", "sde"):
             raise UserError(f"ppo.exploration must be gaussian or sde, got {self.exploration!r}")
+        if not self.trigger_init_std > 0:
+            raise UserError(f"ppo.trigger_init_std must be > 0, got {self.trigger_init_std}")
         if self.exploration == "sde" and self.distribution != "normal":
             raise UserError("ppo.exploration=sde adds its noise before any squashing: set ppo.distribution=normal "
                             "(or ppo.exploration=gaussian for tanh_normal)")

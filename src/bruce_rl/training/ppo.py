@@ -170,12 +170,13 @@ def with_noise_std(policy_params: dict, std: float) -> dict:
 
 
 def stored_template(learner: "Learner", ts: TrainingState, sde_noise: bool, obs_size: int,
-                    privileged_size: int) -> TrainingState:
+                    privileged_size: int, action_size: int | None = None) -> TrainingState:
     """``ts`` reshaped as a checkpoint of the same networks with another noise (gSDE's or Brax's
-    Gaussian) or other input sizes stores it: the template that checkpoint is read into before
-    ``gaussian_to_sde`` / ``widen_inputs`` bring it to ``learner``'s shapes."""
+    Gaussian), other input sizes or ``action_size`` actions stores it: the template that
+    checkpoint is read into before ``gaussian_to_sde`` / ``widen_inputs`` / ``add_trigger`` bring
+    it to ``learner``'s shapes."""
     cfg = dataclasses.replace(learner.cfg, exploration="sde" if sde_noise else "gaussian")
-    net = make_networks(cfg, obs_size, privileged_size, learner.env.action_size)
+    net = make_networks(cfg, obs_size, privileged_size, action_size or learner.env.action_size)
     k_policy, k_value = jax.random.split(jax.random.PRNGKey(0))
     params = ppo_losses.PPONetworkParams(policy=net.policy_network.init(k_policy), value=net.value_network.init(k_value))
     norm = running_statistics.init_state(obs_spec(obs_size, privileged_size))
@@ -238,6 +239,30 @@ def widen_inputs(learner: "Learner", ts: TrainingState, policy_columns=(), criti
     return _fresh_optimizer(learner, ts.replace(normalizer_params=norm), params)
 
 
+def with_trigger(policy_params: dict, mean: float, std: float) -> dict:
+    """A Gaussian policy's parameters with its last action, the gait trigger
+    (``env.gait.trigger_hold_s``), at ``mean`` whatever the observation (zero weights) and ``std``."""
+    p = policy_params["params"]
+    if sde.PARAM in p:
+        raise UserError("the gait trigger (env.gait.trigger_hold_s > 0) has no gSDE form: set ppo.exploration=gaussian")
+    dense = {"kernel": p["Dense_0"]["kernel"].at[:, -1].set(0.0), "bias": p["Dense_0"]["bias"].at[-1].set(mean)}
+    log_value = p["std_logparam"]["log_value"].at[-1].set(np.log(std))
+    return {**policy_params, "params": {**p, "Dense_0": dense, "std_logparam": {"log_value": log_value}}}
+
+
+def add_trigger(learner: "Learner", ts: TrainingState) -> TrainingState:
+    """A state whose policy has one action fewer than ``learner``'s (a policy trained without the
+    gait trigger) with the trigger added after its actions (``with_trigger``: the learner's initial
+    mean and std): the motors' actions as before. The optimiser's moments start afresh, its
+    learning rate is kept."""
+    p = ts.params.policy["params"]
+    dense = {"kernel": jnp.pad(p["Dense_0"]["kernel"], ((0, 0), (0, 1))), "bias": jnp.pad(p["Dense_0"]["bias"], (0, 1))}
+    log_value = jnp.pad(p["std_logparam"]["log_value"], (0, 1))
+    policy = {**ts.params.policy, "params": {**p, "Dense_0": dense, "std_logparam": {"log_value": log_value}}}
+    policy = with_trigger(policy, learner.cfg.trigger_init_mean, learner.cfg.trigger_init_std)
+    return _fresh_optimizer(learner, ts, ts.params.replace(policy=policy))
+
+
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
     # inject_hyperparams keeps the learning rate in the optimiser state, where Brax's adaptive-KL
     # schedule changes it (and a checkpoint keeps it)
@@ -283,8 +308,10 @@ class Learner:
     def init(self, seed: int) -> TrainingState:
         key = jax.random.PRNGKey(seed)
         k_policy, k_value, k_run = jax.random.split(key, 3)
-        params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(k_policy),
-                                             value=self.network.value_network.init(k_value))
+        policy = self.network.policy_network.init(k_policy)
+        if getattr(self.env, "gait_trigger", False):    # an environment without gaits has none
+            policy = with_trigger(policy, self.cfg.trigger_init_mean, self.cfg.trigger_init_std)
+        params = ppo_losses.PPONetworkParams(policy=policy, value=self.network.value_network.init(k_value))
         spec = obs_spec(self.env.observation_size, self.env.privileged_size)
         return TrainingState(params, self.optimizer.init(params), running_statistics.init_state(spec), k_run,
                              jnp.zeros((), jnp.int32))

@@ -316,12 +316,20 @@ def _warm_state(path: Path, ts, learner):
     stored_sde = any(sde.PARAM in k for k in shapes)
     stored_obs = shapes.get("normalizer_params/mean/state", [env.observation_size])[0]
     stored_priv = shapes.get("normalizer_params/mean/privileged_state", [env.privileged_size])[0]
+    stored_act = shapes.get("params/policy/params/std_logparam/log_value", [env.action_size])[0]
     want_sde = learner.cfg.exploration == "sde"
-    if stored_sde == want_sde and (stored_obs, stored_priv) == (env.observation_size, env.privileged_size):
+    if stored_sde == want_sde and (stored_obs, stored_priv, stored_act) == (env.observation_size, env.privileged_size,
+                                                                            env.action_size):
         return checkpoint.load(path, ts)
     if stored_sde and not want_sde:
         raise UserError(f"checkpoint {path} has a gSDE policy: continue it with ppo.exploration=sde")
-    state, meta = checkpoint.load(path, ppo.stored_template(learner, ts, stored_sde, stored_obs, stored_priv))
+    if stored_act != env.action_size and not (env.gait_trigger and stored_act == env.action_size - 1):
+        raise UserError(f"checkpoint {path} has {stored_act} actions, this environment {env.action_size}: "
+                        "use the env.gait.trigger_hold_s it was trained with (0: no gait trigger)")
+    state, meta = checkpoint.load(path, ppo.stored_template(learner, ts, stored_sde, stored_obs, stored_priv,
+                                                            stored_act))
+    if stored_act != env.action_size:
+        state = ppo.add_trigger(learner, state)
     policy_cols = critic_cols = ()
     if stored_obs != env.observation_size:
         if not env.layout.clock_command:
