@@ -33,8 +33,8 @@ class Gait:
     # ASSUMED: about two steps at 1.9 Hz, what the paper's robot took after its push; 0 = the
     # paper's gates (a push changes no reward)
     push_hold_s: float = 0.0
-    # ASSUMED: one gait cycle at 1.9 Hz, the least a step needs; 0 = no trigger (the paper's
-    # action: the motors only)
+    # s the clock runs after the policy's trigger fires (the runs in docs/training.md: 0.6, about
+    # one gait cycle at 1.9 Hz); 0 = no trigger, the paper's action (the motors only)
     trigger_hold_s: float = 0.0
 
     def __post_init__(self) -> None:
