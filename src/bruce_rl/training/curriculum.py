@@ -98,9 +98,11 @@ CURRICULUM: dict[str, Stage] = {s.name: s for s in (
     # ASSUMED budgets: stepping in place and the large kicks are learnt here (docs/training.md)
     # ours: the kicks grow from nothing (measured: docs/training.md, "An end-to-end policy")
     Stage("kicks", StageGoal(min_steps=4_000_000, max_steps=12_000_000, survival=0.95, kick_scale_start=0.0)),
-    # ASSUMED start: the paper's kicks (0.2-0.45 m/s every 50 steps) are 3 x as frequent as the
-    # kicks stage's large ones, so these stages start them at half speed
-    Stage("terrain", StageGoal(max_steps=8_000_000, kick_scale_start=0.5)),
+    # ours: the paper's kicks (0.2-0.45 m/s every 50 steps) are 3 x as frequent as the kicks
+    # stage's large ones; at 0.5 x the kicks stage's best policy trained at survival 0.025 for 2.8M
+    # steps, at 0.2 x it grew them (measured: docs/training.md, "The terrain stage's first kicks")
+    Stage("terrain", StageGoal(max_steps=8_000_000, kick_scale_start=0.2)),
+    # ASSUMED: the kicks from half speed (not measured as the terrain stage's start was)
     # ours: forward commands first, widened as the tracking shows (measured: docs/training.md, G7)
     Stage("walk", StageGoal(min_steps=5_000_000, max_steps=40_000_000, survival=0.9, tracking=0.6,
                             kick_scale_start=0.5, command_scale_start=0.0)),
