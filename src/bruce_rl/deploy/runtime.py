@@ -80,6 +80,7 @@ class PolicyRuntime:
         self.obs_lpf = filters.Butterworth(config.obs_filter.b, config.obs_filter.a)
         self.layout = config.observation_layout
         self.mask = self.layout.sensor_mask
+        self.gait = gait.Gait(trigger_hold_s=config.gait_trigger_hold_s)
         self.inference_s: list[float] = []
 
     def reset(self, r: SensorReading, gravity=None) -> None:
@@ -126,9 +127,8 @@ class PolicyRuntime:
         """Action -> motor targets, the pipeline of ``LocomotionEnv.step`` without the delay."""
         cfg = self.cfg
         a = np.clip(np.asarray(action, np.float32).reshape(-1), -1.0, 1.0)
-        if cfg.gait_trigger_hold_s > 0:
-            self.trigger_timer = float(gait.trigger_timer(self.trigger_timer, a[cfg.motors],
-                                                          gait.Gait(trigger_hold_s=cfg.gait_trigger_hold_s),
+        if self.gait.trigger:
+            self.trigger_timer = float(gait.trigger_timer(self.trigger_timer, a[cfg.motors], self.gait,
                                                           cfg.control_dt_s, np))
         a = a[:cfg.motors]
         base = {"position": cfg.q_nom, "residual": np.asarray(q_motor, np.float32),

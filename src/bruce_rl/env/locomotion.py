@@ -539,7 +539,7 @@ class LocomotionEnv:
         action = jnp.clip(action, -1.0, 1.0)
         # the gait trigger (gait.py) after the motors' entries; ``action`` is the motors' from here
         trigger_timer = (gait.trigger_timer(state.trigger_timer, action[self.nu], cfg.gait, cfg.control_dt_s, jnp)
-                         if cfg.gait.trigger else state.trigger_timer)
+                         if self.gait_trigger else state.trigger_timer)
         action = action[:self.nu]
         triggered = trigger_timer > 0
         key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd, k_order = jax.random.split(state.key, 8)
