@@ -152,8 +152,28 @@ def test_capture_point_pays_after_a_push_only_with_its_own_sigma():
         RewardShape(capture_point_pushed_sigma_m=-0.01)
 
 
-def test_fifteen_terms_the_tables_thirteen_the_balance_stages_capture_point_and_swing_load():
-    assert len(rewards.TERMS) == 15 and all(hasattr(rewards, t) for t in rewards.TERMS)
+def test_foot_placement_pays_a_touchdown_by_its_distance_to_the_capture_point_target():
+    """Hand-computed: the target is the capture point plus the foot's standing offset turned to the
+    heading; a touchdown there pays 1, one sigma off exp(-1/2); no touchdown or no gate, nothing."""
+    # heading +y (a quarter turn): the offset (0.01, -0.076) of the right foot turns to (0.076, 0.01)
+    targets = rewards.placement_targets(jnp.array([1.0, 2.0]), jnp.array([0.0, 1.0]),
+                                        jnp.array([[0.01, -0.076], [0.01, 0.076]]))
+    assert targets.ravel().tolist() == pytest.approx([1.076, 2.01, 0.924, 2.01], abs=1e-6)
+    feet = targets + jnp.array([[0.0, 0.0], [0.03, 0.04]])       # the left foot 0.05 m off
+    touch = jnp.array([1.0, 1.0])
+    r = rewards.foot_placement(feet, touch, targets, jnp.array(True), 0.05)
+    assert float(r) == pytest.approx(1.0 + math.exp(-0.5), rel=1e-5)
+    assert float(rewards.foot_placement(feet, jnp.array([0.0, 1.0]), targets, jnp.array(True), 0.05)) == \
+        pytest.approx(math.exp(-0.5), rel=1e-5)
+    assert float(rewards.foot_placement(feet, touch, targets, jnp.array(False), 0.05)) == 0.0
+    from bruce_rl.env.config import RewardShape
+
+    with pytest.raises(ValueError, match="foot_placement_sigma_m"):
+        RewardShape(foot_placement_sigma_m=0.0)
+
+
+def test_sixteen_terms_the_tables_thirteen_capture_point_swing_load_and_foot_placement():
+    assert len(rewards.TERMS) == 16 and all(hasattr(rewards, t) for t in rewards.TERMS)
 
 
 # ---------------------------------------------------------------------- filters vs scipy

@@ -143,6 +143,7 @@ class RewardScales:
     termination: float = 1.0
     capture_point: float = 0.0                    # not in [R]; the stages before walking set it
     swing_load: float = 0.0                       # not in [R]: the load on the foot the clock swings (rewards.py)
+    foot_placement: float = 0.0                   # not in [R]: touchdowns where the capture point asks (rewards.py)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -168,8 +169,13 @@ class RewardShape:
     # the base velocity low-passed over this time constant, s (rewards.low_pass), so the sideways
     # sway of a stepping gait, at half the step frequency, is not scored as a velocity error
     tracking_filter_s: float = 0.0
+    # the foot_placement term's sigma, m (ASSUMED): a 0.38 m/s push moves the capture point 72 mm
+    # ahead of the feet, where 0.04 pays exp(-1.6) for a foot set down in place
+    foot_placement_sigma_m: float = 0.04
 
     def __post_init__(self) -> None:
+        if not self.foot_placement_sigma_m > 0:
+            raise ValueError(f"reward_shape.foot_placement_sigma_m must be > 0 m, got {self.foot_placement_sigma_m}")
         if not self.capture_point_pushed_sigma_m >= 0:
             raise ValueError(f"reward_shape.capture_point_pushed_sigma_m must be >= 0 m (0: the term is off while "
                              f"pushed), got {self.capture_point_pushed_sigma_m}")

@@ -184,6 +184,12 @@ class LocomotionEnv:
         mujoco.mj_resetDataKeyframe(m, data, key)
         mujoco.mj_forward(m, data)
         self.sensordata0 = jnp.asarray(data.sensordata, jnp.float32)
+        # each foot's standing place relative to the CoM, in the IMU's heading frame: the
+        # foot_placement term's targets are the capture point plus these (rewards.placement_targets)
+        sd0 = self.sensordata0
+        rel = jnp.stack([self.sensor(sd0, f"foot_pos_{s}")[:2] for s in "rl"]) - self.sensor(sd0, "com_pos")[:2]
+        c, sn = observation.heading(self.sensor(sd0, "imu_quat"))
+        self.stance_offsets = rel @ jnp.array([[c, -sn], [sn, c]])
         self.action_lpf = filters.Butterworth.design(config.filters.action_cutoff_hz, 1.0 / config.control_dt_s)
         self.obs_lpf = filters.Butterworth.design(config.filters.obs_cutoff_hz, 1.0 / config.control_dt_s)
         self._terrain(bm, data)
@@ -623,9 +629,7 @@ class LocomotionEnv:
         if self.cfg.assist_gain == 0.0:
             return physics
         gain = self.cfg.assist_gain * scale
-        w, x, y, z = (physics.qpos[self.base_qadr + 3 + i] for i in range(4))
-        forward = jnp.stack([1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z)])   # the body x axis, in the floor's plane
-        heading = forward / jnp.linalg.norm(forward)
+        heading = observation.heading(physics.qpos[self.base_qadr + 3:self.base_qadr + 7])
         v = physics.qvel[self.base_dadr:self.base_dadr + 2]
         dv = gain * (command[0] - heading @ v) * heading
         return dataclasses.replace(physics, qvel=physics.qvel.at[self.base_dadr:self.base_dadr + 2].add(dv))
@@ -681,7 +685,16 @@ class LocomotionEnv:
             phase=phase, ordered=self._ordered(state), pushed=pushed, triggered=triggered,
             foot_force=jnp.stack([self.sensor(sd, f"foot_touch_{s}")[0] for s in "rl"]),
             weight=9.81 * jnp.sum(state.randomized.body_mass), failed=failed, step=step_count,
-            balance=self.balance_state(sd))
+            balance=self.balance_state(sd), placement=self._placement(sd))
+
+    def _placement(self, sd):
+        """``(foot_xy, target_xy)`` of the foot_placement term, or ``()`` where its weight is 0."""
+        if self.cfg.reward_scales.foot_placement == 0.0:
+            return ()
+        com_xy, com_vel_xy, com_height, _ = self.balance_state(sd)
+        xi = rewards.capture_point_xy(com_xy, com_vel_xy, com_height)
+        feet = jnp.stack([self.sensor(sd, f"foot_pos_{s}")[:2] for s in "rl"])
+        return feet, rewards.placement_targets(xi, observation.heading(self.sensor(sd, "imu_quat")), self.stance_offsets)
 
     def _reset_done(self, new: EnvState, key) -> EnvState:
         """Environments that ended, fell or diverged start a new episode (new randomisation). The

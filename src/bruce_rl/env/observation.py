@@ -128,6 +128,14 @@ def projected_gravity(quat_wxyz, xp=None):
     return -xp.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=-1)
 
 
+def heading(quat_wxyz, xp=None):
+    """The unit vector of the frame's x axis projected on the floor's plane (world x, y): its heading."""
+    xp = array_module(xp)
+    w, x, y, z = quat_wxyz[..., 0], quat_wxyz[..., 1], quat_wxyz[..., 2], quat_wxyz[..., 3]
+    forward = xp.stack([1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z)], axis=-1)
+    return forward / xp.maximum(xp.linalg.norm(forward, axis=-1, keepdims=True), 1e-6)
+
+
 def quat_from_gravity(up, xp=None):
     """The zero-yaw orientation (wxyz, IMU -> world) whose up axis in the IMU frame is ``up``: the
     Madgwick filter's start from an accelerometer at rest (``env.madgwick.quat_from_accelerometer``)."""

@@ -9,7 +9,9 @@ eleven rows the text names two more, "penalizing vertical motion" (``lin_vel_z``
 A fourteenth, ``capture_point``, stands for the first stages' "penalize deviations in the center of
 mass and body sway" (§IV-E), whose form the paper does not give; the final-stage table has no such
 term, so its default weight is 0. A fifteenth, ``swing_load`` (not in the paper, weight 0 by
-default), asks for the weight to leave the foot the gait clock swings.
+default), asks for the weight to leave the foot the gait clock swings. A sixteenth,
+``foot_placement`` (not in the paper, weight 0 by default), pays a touchdown near where the
+capture point asks the foot to land.
 
 The gait terms' gates (``feet_air_time``, ``feet_phase``, ``stand_still``, and ``capture_point``'s,
 which pays only while standing) are the table's
@@ -138,6 +140,24 @@ def capture_point_xy(com_xy: jnp.ndarray, com_vel_xy: jnp.ndarray, com_height: j
     return com_xy + com_vel_xy / jnp.sqrt(9.81 / jnp.maximum(com_height, 0.05))
 
 
+def foot_placement(foot_xy: jnp.ndarray, first_contact: jnp.ndarray, target_xy: jnp.ndarray, gate: jnp.ndarray,
+                   sigma: float) -> jnp.ndarray:
+    """``1[gate] * sum_f 1[touchdown_f] exp(-|p_f - p*_f|^2 / (2 sigma^2))`` (not in the paper): a
+    touchdown near its target ``p*_f = xi + R(yaw) o_f`` (``placement_targets``) pays up to 1. At rest
+    the target is the foot's own standing place; after a push it lies ``v / omega_0`` ahead of it,
+    where a step stops the push (the capture point, Pratt et al. 2006)."""
+    d2 = jnp.sum((foot_xy - target_xy) ** 2, axis=-1)
+    return gate.astype(foot_xy.dtype) * jnp.sum(first_contact * jnp.exp(-d2 / (2.0 * sigma**2)))
+
+
+def placement_targets(capture_xy: jnp.ndarray, forward_xy: jnp.ndarray, offsets: jnp.ndarray) -> jnp.ndarray:
+    """``[2, 2]``: each foot's landing target, the capture point plus the foot's standing offset from
+    the CoM (``offsets [2, 2]``, heading frame) turned to the heading ``forward_xy`` (a unit vector)."""
+    c, s = forward_xy[0], forward_xy[1]
+    rot = jnp.array([[c, -s], [s, c]])
+    return capture_xy + offsets @ rot.T
+
+
 def termination(done: jnp.ndarray, step: jnp.ndarray, max_steps: int) -> jnp.ndarray:
     """``-1[done and t < t_max]``: an early end (a fall), not the time limit."""
     return -jnp.logical_and(done, step < max_steps).astype(jnp.float32)
@@ -145,7 +165,7 @@ def termination(done: jnp.ndarray, step: jnp.ndarray, max_steps: int) -> jnp.nda
 
 TERMS = ("tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "orientation", "torques",
          "action_rate", "action_magnitude", "feet_air_time", "foot_slip", "feet_phase", "stand_still", "termination",
-         "capture_point", "swing_load")
+         "capture_point", "swing_load", "foot_placement")
 
 
 class Inputs(NamedTuple):
@@ -176,6 +196,7 @@ class Inputs(NamedTuple):
     step: jnp.ndarray           # steps of the episode, this one included
     balance: tuple              # (com_xy, com_vel_xy, com_height, support_xy): ``LocomotionEnv.balance_state``
     triggered: jnp.ndarray = False   # the policy's gait trigger runs the clock (gait.trigger_timer)
+    placement: tuple = ()       # (foot_xy [2, 2], target_xy [2, 2]): ``placement_targets``; () where unscored
 
 
 def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: int) -> dict:
@@ -203,5 +224,8 @@ def compute(x: Inputs, scales: RewardScales, shape: RewardShape, episode_steps: 
         "termination": termination(x.failed, x.step, episode_steps),
         "capture_point": (~x.ordered & (~x.pushed | pushed_cp)) * capture_point(*x.balance, cp_sigma),
         "swing_load": swing_load(x.foot_force, x.phase, clocked, x.weight),
+        # touchdowns while the gait runs or a push allows steps: where the capture point asks
+        "foot_placement": (foot_placement(x.placement[0], x.first_contact, x.placement[1], x.ordered | x.pushed,
+                                          shape.foot_placement_sigma_m) if x.placement else jnp.zeros(())),
     }
     return {k: terms[k] * getattr(scales, k) for k in TERMS}
