@@ -102,10 +102,11 @@ CURRICULUM: dict[str, Stage] = {s.name: s for s in (
     # stage's large ones; at 0.5 x the kicks stage's best policy trained at survival 0.025 for 2.8M
     # steps, at 0.2 x it grew them (measured: docs/training.md, "The terrain stage's first kicks")
     Stage("terrain", StageGoal(max_steps=8_000_000, kick_scale_start=0.2)),
-    # ASSUMED: the kicks from half speed (not measured as the terrain stage's start was)
-    # ours: forward commands first, widened as the tracking shows (measured: docs/training.md, G7)
+    # ours: the kicks from 0.2 x as the terrain stage's (from the terrain stage's policy, 0.5 x
+    # trained at survival 0.03-0.05 for 1.8M steps, 0.2 x grew to 0.3 x at once: docs/training.md,
+    # "The walk stage's first kicks"); forward commands first, widened as the tracking shows (G7)
     Stage("walk", StageGoal(min_steps=5_000_000, max_steps=40_000_000, survival=0.9, tracking=0.6,
-                            kick_scale_start=0.5, command_scale_start=0.0)),
+                            kick_scale_start=0.2, command_scale_start=0.0)),
 )}
 if tuple(CURRICULUM) != STAGES:
     raise RuntimeError(f"the curriculum's goals ({', '.join(CURRICULUM)}) and env/config.py's stage environments "
