@@ -188,8 +188,7 @@ class LocomotionEnv:
         # foot_placement term's targets are the capture point plus these (rewards.placement_targets)
         sd0 = self.sensordata0
         rel = jnp.stack([self.sensor(sd0, f"foot_pos_{s}")[:2] for s in "rl"]) - self.sensor(sd0, "com_pos")[:2]
-        c, sn = observation.heading(self.sensor(sd0, "imu_quat"))
-        self.stance_offsets = rel @ jnp.array([[c, -sn], [sn, c]])
+        self.stance_offsets = rel @ rewards.heading_rotation(observation.heading(self.sensor(sd0, "imu_quat")))
         self.action_lpf = filters.Butterworth.design(config.filters.action_cutoff_hz, 1.0 / config.control_dt_s)
         self.obs_lpf = filters.Butterworth.design(config.filters.obs_cutoff_hz, 1.0 / config.control_dt_s)
         self._terrain(bm, data)
@@ -675,6 +674,7 @@ class LocomotionEnv:
         """What the reward terms read, from the sensors after the step."""
         def both(name):
             return jnp.stack([self.sensor(sd, f"{name}_{s}") for s in "rl"])
+        balance = self.balance_state(sd)
 
         return rewards.Inputs(
             command=state.command, tracked=tracked, base_linvel=self.sensor(sd, "imu_linvel"), base_angvel=self.sensor(sd, "imu_gyro"),
@@ -685,14 +685,13 @@ class LocomotionEnv:
             phase=phase, ordered=self._ordered(state), pushed=pushed, triggered=triggered,
             foot_force=jnp.stack([self.sensor(sd, f"foot_touch_{s}")[0] for s in "rl"]),
             weight=9.81 * jnp.sum(state.randomized.body_mass), failed=failed, step=step_count,
-            balance=self.balance_state(sd), placement=self._placement(sd))
+            balance=balance, placement=self._placement(sd, balance))
 
-    def _placement(self, sd):
+    def _placement(self, sd, balance):
         """``(foot_xy, target_xy)`` of the foot_placement term, or ``()`` where its weight is 0."""
         if self.cfg.reward_scales.foot_placement == 0.0:
             return ()
-        com_xy, com_vel_xy, com_height, _ = self.balance_state(sd)
-        xi = rewards.capture_point_xy(com_xy, com_vel_xy, com_height)
+        xi = rewards.capture_point_xy(*balance[:3])
         feet = jnp.stack([self.sensor(sd, f"foot_pos_{s}")[:2] for s in "rl"])
         return feet, rewards.placement_targets(xi, observation.heading(self.sensor(sd, "imu_quat")), self.stance_offsets)
 

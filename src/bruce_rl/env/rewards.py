@@ -153,9 +153,13 @@ def foot_placement(foot_xy: jnp.ndarray, first_contact: jnp.ndarray, target_xy: 
 def placement_targets(capture_xy: jnp.ndarray, forward_xy: jnp.ndarray, offsets: jnp.ndarray) -> jnp.ndarray:
     """``[2, 2]``: each foot's landing target, the capture point plus the foot's standing offset from
     the CoM (``offsets [2, 2]``, heading frame) turned to the heading ``forward_xy`` (a unit vector)."""
+    return capture_xy + offsets @ heading_rotation(forward_xy).T
+
+
+def heading_rotation(forward_xy: jnp.ndarray) -> jnp.ndarray:
+    """``[2, 2]``: the rotation from the heading frame to the world's, for the heading ``forward_xy``."""
     c, s = forward_xy[0], forward_xy[1]
-    rot = jnp.array([[c, -s], [s, c]])
-    return capture_xy + offsets @ rot.T
+    return jnp.array([[c, -s], [s, c]])
 
 
 def termination(done: jnp.ndarray, step: jnp.ndarray, max_steps: int) -> jnp.ndarray:
