@@ -22,6 +22,9 @@ WALK = Path(__file__).resolve().parents[1] / "policies" / "walk"
     (["eval", "--controller", "mpc", "--engine-gap", "mjx"], ["--engine-gap"]),
     (["eval", "--controller", "mpc", "--engine", "mjx"], ["--engine"]),
     (["eval", "--state", "estimated"], ["--state"]),
+    (["eval", "--controller", "sampling", "--state", "true", "--policy", "policies/walk"], ["--state", "--policy"]),
+    (["eval", "--population", "8"], ["--population"]),
+    (["eval", "--controller", "mpc", "--population", "8"], ["--population"]),
 ])
 def test_flags_that_do_not_apply_are_refused_by_name(tmp_path, monkeypatch, capsys, argv, needles):
     monkeypatch.chdir(tmp_path)
@@ -74,3 +77,11 @@ def test_play_stage_keeps_the_policys_observation_and_commands():
         assert (played.gyro, played.gait_clock, played.gait_reference, played.history) == (
             own.gyro, own.gait_clock, own.gait_reference, own.history)
         assert played.commands == own.commands and played.reward_scales == own.reward_scales
+
+
+def test_the_sampling_oracle_refuses_commanded_scenarios(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["eval", "--controller", "sampling", "--only", "push,walking", "--out", "e"]) == 2
+    err = capsys.readouterr().err
+    assert "walking" in err and "--only push,envelope,one_leg" in err, err
+    assert not Path("e/results.json").exists()

@@ -569,3 +569,43 @@ def test_floor_randomisation_refuses_a_contact_mujoco_would_stiffen():
         Randomization(floor_timeconst_s=(0.002, 0.05))
     with pytest.raises(ValueError, match="floor_probability"):
         Randomization(floor_probability=1.5)
+
+
+# ---------------------------------------------------------------------- start states (env.start_states)
+def test_episodes_start_from_the_recovery_states_file(tmp_path):
+    from bruce_rl.env.locomotion import robot
+    from bruce_rl.files import UserError
+
+    cfg = stage("kicks")
+    bm = robot(cfg)
+    m = bm.model
+    # one hand-made state: the keyframe moving forward at 0.3 m/s, the left hip pitched by its motors
+    qpos = m.key_qpos[m.key("home").id].copy()
+    qvel = np.zeros(m.nv)
+    qvel[m.joint("floating_base").dofadr[0]] = 0.3
+    ctrl = bm.q_nom.copy()
+    ctrl[m.actuator("knee_motor_l").id] += 0.2
+    path = tmp_path / "starts.npz"
+    np.savez(path, qpos=qpos[None], qvel=qvel[None], ctrl=ctrl[None], since_push_s=np.array([0.2]))
+    env = LocomotionEnv.from_config(dataclasses.replace(cfg, start_states=str(path), start_state_probability=1.0))
+    s = env.reset(jax.random.PRNGKey(3))
+    np.testing.assert_allclose(np.asarray(s.physics.qvel), qvel, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.last_target), ctrl, atol=1e-6)
+    # the first action is the one whose targets are the oracle's: q_nom + scale * a
+    a = np.zeros(m.nu)
+    a[m.actuator("knee_motor_l").id] = 0.2 / cfg.action_scale
+    np.testing.assert_allclose(np.asarray(s.last_action), a, atol=1e-6)
+    assert float(s.push_timer) == pytest.approx(cfg.gait.push_hold_s - 0.2)
+    # its sensors are the state's: the IMU's velocimeter reads the 0.3 m/s
+    assert float(env.base_velocity(s.physics.sensordata)[0]) == pytest.approx(0.3, abs=1e-3)
+    # probability 0 (the paper): the keyframe at rest, whatever the file
+    env0 = LocomotionEnv.from_config(cfg)
+    s0 = env0.reset(jax.random.PRNGKey(3))
+    assert float(np.abs(np.asarray(s0.physics.qvel)).max()) == 0.0 and float(s0.push_timer) == 0.0
+    # a file of another model, or none, is refused with the fix
+    np.savez(path, qpos=qpos[None, :-1], qvel=qvel[None], ctrl=ctrl[None], since_push_s=np.array([0.2]))
+    with pytest.raises(UserError, match="another model"):
+        LocomotionEnv.from_config(dataclasses.replace(cfg, start_states=str(path), start_state_probability=0.5))
+    with pytest.raises(UserError, match="recovery-starts"):
+        LocomotionEnv.from_config(dataclasses.replace(cfg, start_states=str(tmp_path / "none.npz"),
+                                                      start_state_probability=0.5))

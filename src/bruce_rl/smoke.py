@@ -79,6 +79,11 @@ def shrink(args: argparse.Namespace) -> argparse.Namespace:
         a.seconds = min(a.seconds, RECORD_SECONDS if a.record_reference else SECONDS)
     elif group == "eval":
         a.suite = eval_suite(a.suite, a.episodes)
+        if a.controller == "sampling":
+            a.population = min(a.population or 64, 4)
+    elif group == "recovery-starts":
+        a.speeds, a.directions = a.speeds.split(",")[0], 1
+        a.record, a.hold, a.population = min(a.record, 0.1), min(a.hold, 0.1), min(a.population, 4)
     elif group == "deploy-sim":
         a.episodes, a.seconds = min(a.episodes, 1), min(a.seconds, SECONDS)
     elif (group, command) == ("model", "parity"):

@@ -33,7 +33,52 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--hz", type=float, default=None,
                    help=f"gait frequency of --record-reference (the env's gait clock, default {RECORD_HZ})")
     p.set_defaults(func=run_cli)
+    r = subparsers.add_parser("recovery-starts", help="states of the sampling oracle's recoveries from standstill "
+                                                      "pushes, for training episodes that start inside one "
+                                                      "(env.start_states)")
+    r.add_argument("--out", required=True, help="the .npz to write (qpos, qvel, ctrl, since_push_s, push)")
+    r.add_argument("--speeds", default="0.3,0.45", help="comma list of push speeds (m/s)")
+    r.add_argument("--directions", type=int, default=8, help="push directions, evenly spaced from +x")
+    r.add_argument("--record", type=float, default=1.5, help="seconds after each push whose states are kept")
+    r.add_argument("--hold", type=float, default=1.5,
+                   help="seconds the robot must stay up after the recorded ones for its recovery to be kept")
+    r.add_argument("--population", type=int, default=64, help="the sampler's rollouts per decision")
+    r.set_defaults(func=run_recovery_cli)
     return p
+
+
+def run_recovery_cli(args) -> int:
+    """``bruce-rl recovery-starts``: the oracle's recoveries (control/sampling.py) written to one .npz."""
+    import io
+
+    import numpy as np
+
+    from bruce_rl.control.sampling import SamplingConfig, recovery_states
+    from bruce_rl.files import UserError, atomic_write
+    from bruce_rl.model import build
+
+    try:
+        speeds = [float(v) for v in args.speeds.split(",")]
+    except ValueError:
+        raise UserError(f"--speeds takes a comma list of numbers (m/s), got {args.speeds!r}") from None
+    if not args.out.endswith(".npz"):
+        raise UserError(f"--out must name a .npz file, got {args.out!r}")
+    if args.directions < 1 or not all(0 < v <= 1.5 for v in speeds) or args.record <= 0 or args.hold < 0:
+        raise UserError(f"need --directions >= 1, speeds in (0, 1.5] m/s, --record > 0 and --hold >= 0; got "
+                        f"{args.directions}, {args.speeds}, {args.record}, {args.hold}")
+    angles = 2 * np.pi * np.arange(args.directions) / args.directions
+    pushes = [np.array([v * np.cos(a), v * np.sin(a)]) for v in speeds for a in angles]
+    bm = build()
+    print(f"[recovery-starts] {len(pushes)} pushes on the all-closed model, sampling oracle "
+          f"(population {args.population})", flush=True)
+    res = recovery_states(bm.model, bm.q_nom, pushes, record_s=args.record, hold_s=args.hold,
+                          config=SamplingConfig(population=args.population), progress=lambda m: print(m, flush=True))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **res)
+    atomic_write(args.out, buf.getvalue())
+    print(f"[recovery-starts] wrote {args.out}: {len(res['qpos'])} states from {int(res['kept'].sum())} of "
+          f"{len(pushes)} recoveries", flush=True)
+    return 0
 
 
 def _record(args) -> int:

@@ -297,8 +297,24 @@ class EnvConfig:
     reward_scales: RewardScales = RewardScales()
     reward_shape: RewardShape = RewardShape()
     commands: Commands = Commands()
+    # ours (the paper: 0, every episode starts at rest in the standing keyframe): this share of
+    # the training episodes starts instead at a state drawn from ``start_states``, an .npz of the
+    # sampling oracle's recoveries from standstill pushes (``bruce-rl recovery-starts``,
+    # control/sampling.py): exploration that begins where a recovering step is under way
+    # (Salimans & Chen 2018 start from a demonstration's states). Only the start state: no
+    # reference enters the actions or the rewards. ``LocomotionEnv.start`` (evaluation) never does.
+    start_states: str = ""
+    start_state_probability: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.start_state_probability <= 1.0:
+            raise ValueError(f"start_state_probability must be in [0, 1], got {self.start_state_probability}")
+        if self.start_state_probability > 0 and not self.start_states:
+            raise ValueError("start_state_probability > 0 needs start_states: the .npz that bruce-rl "
+                             "recovery-starts writes (set env.start_states=PATH)")
+        if self.start_state_probability > 0 and self.action_space != "position":
+            raise ValueError(f"start_states give the oracle's motor targets as the first actions of "
+                             f"action_space=position, not {self.action_space!r}: use position")
         if self.action_space not in ("position", "residual", "residual_previous"):
             raise ValueError(f"action_space must be position, residual or residual_previous, got {self.action_space!r}")
         if not 0.0 <= self.assist_gain <= 1.0:

@@ -120,6 +120,16 @@ class EnvState:
     trigger_timer: jax.Array
 
 
+class _StartBank(NamedTuple):
+    """``EnvConfig.start_states`` on the device: ``[N, .]`` states and their sensor readings."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    ctrl: jax.Array
+    since_push_s: jax.Array
+    sensordata: jax.Array
+
+
 class LocomotionEnv:
     @classmethod
     def from_config(cls, config: EnvConfig = EnvConfig(), engine: str = "mujoco") -> "LocomotionEnv":
@@ -192,6 +202,32 @@ class LocomotionEnv:
         self.action_lpf = filters.Butterworth.design(config.filters.action_cutoff_hz, 1.0 / config.control_dt_s)
         self.obs_lpf = filters.Butterworth.design(config.filters.obs_cutoff_hz, 1.0 / config.control_dt_s)
         self._terrain(bm, data)
+        self.start_bank = self._start_bank(data) if config.start_state_probability > 0 else None
+
+    def _start_bank(self, data: mujoco.MjData) -> "_StartBank":
+        """``start_states``' states with their sensor readings (one forward pass each, here)."""
+        from bruce_rl.files import UserError
+
+        path = self.cfg.start_states
+        try:
+            z = np.load(path)
+            qpos, qvel, ctrl, since = (np.asarray(z[k], np.float64) for k in ("qpos", "qvel", "ctrl", "since_push_s"))
+        except (OSError, KeyError, ValueError) as e:
+            raise UserError(f"start_states {path!r} is not a recovery-states file ({e}): write one with "
+                            f"bruce-rl recovery-starts --out {path or 'FILE.npz'}") from None
+        m = self.model
+        if qpos.ndim != 2 or qpos.shape[1] != m.nq or qvel.shape != (len(qpos), m.nv) or ctrl.shape != (len(qpos), m.nu) \
+                or since.shape != (len(qpos),) or len(qpos) == 0:
+            raise UserError(f"start_states {path!r} holds states of another model (qpos {qpos.shape}, qvel "
+                            f"{qvel.shape}, ctrl {ctrl.shape}; this model has nq {m.nq}, nv {m.nv}, nu {m.nu}): "
+                            f"write it again with bruce-rl recovery-starts for this model")
+        sensordata = np.empty((len(qpos), m.nsensordata))
+        for i in range(len(qpos)):
+            data.qpos[:], data.qvel[:], data.ctrl[:] = qpos[i], qvel[i], ctrl[i]
+            mujoco.mj_forward(m, data)
+            sensordata[i] = data.sensordata
+        f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+        return _StartBank(f32(qpos), f32(qvel), f32(ctrl), f32(since), f32(sensordata))
 
     def _terrain(self, bm: BruceModel, data: mujoco.MjData) -> None:
         """Height field and foot sample points for the per-episode terrain (rough models only)."""
@@ -452,18 +488,37 @@ class LocomotionEnv:
         ``command_scale``, which the episode keeps)."""
         k_rnd, k_cmd, k_order, k_start = jax.random.split(key, 4)
         command = self._sample_command(k_cmd, command_scale)
-        state = self.start(k_start, self.randomize(k_rnd), command, self._sample_order(k_order, command))
+        from_bank = None
+        if self.start_bank is not None:
+            k_start, k_use, k_pick = jax.random.split(k_start, 3)
+            from_bank = (jax.random.uniform(k_use) < self.cfg.start_state_probability,
+                         jax.random.randint(k_pick, (), 0, len(self.start_bank.since_push_s)))
+        state = self.start(k_start, self.randomize(k_rnd), command, self._sample_order(k_order, command), from_bank)
         return dataclasses.replace(state, command_scale=jnp.asarray(command_scale, jnp.float32))
 
-    def start(self, key, rnd: Randomized, command, step_order=False) -> EnvState:
+    def start(self, key, rnd: Randomized, command, step_order=False, from_bank=None) -> EnvState:
         """A new episode of the robot ``rnd`` (``nominal_randomization``, ``with_floor``, or
         drawn) under ``command`` [vx, vy, yaw rate] (and ``step_order``: step in place): at rest in
         the standing keyframe, its observation, history, filters and privileged observation built
-        from them."""
+        from them. ``from_bank`` ``(use, i)`` (training's ``reset`` only): where ``use``, at
+        ``start_states``' state ``i`` instead, the oracle's targets as the first action and the push
+        allowance of a kick ``since_push_s`` ago."""
         cfg = self.cfg
         k_obs, k_next = jax.random.split(key)
         m = self.model
-        qpos, sensordata = self.qpos0, self.sensordata0
+        qpos, qvel, sensordata = self.qpos0, jnp.zeros(m.nv), self.sensordata0
+        target0, push_timer, contact = self.q_nom, jnp.zeros(()), jnp.ones(2)
+        if from_bank is not None:
+            use, i = from_bank
+            b = self.start_bank
+            qpos, qvel = jnp.where(use, b.qpos[i], qpos), jnp.where(use, b.qvel[i], qvel)
+            sensordata = jnp.where(use, b.sensordata[i], sensordata)
+            target0 = jnp.where(use, b.ctrl[i], target0)
+            push_timer = jnp.where(use, jnp.maximum(cfg.gait.push_hold_s - b.since_push_s[i], 0.0), 0.0)
+            touch = jnp.stack([self.sensor(b.sensordata[i], f"foot_touch_{s}")[0] > 1.0 for s in "rl"])
+            contact = jnp.where(use, touch.astype(jnp.float32), contact)
+        action0 = jnp.clip((target0 - self.q_nom) / cfg.action_scale, -1.0, 1.0) if from_bank is not None \
+            else jnp.zeros(self.nu)
         if self.rough:
             # Stand on the highest point under the soles: the robot settles by a few mm at most
             # instead of starting inside a bump.
@@ -471,28 +526,27 @@ class LocomotionEnv:
             lift = jnp.maximum(lift, 0.0)
             adr = self._sens["base_pos"][0] + 2
             qpos, sensordata = qpos.at[self.base_qadr + 2].add(lift), sensordata.at[adr].add(lift)
-        physics = PhysicsState(qpos, jnp.zeros(m.nv), jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
+        physics = PhysicsState(qpos, qvel, jnp.zeros(m.na), jnp.zeros(m.nv), jnp.zeros(()),
                                sensordata, jnp.zeros((), bool))
         command = jnp.asarray(command, jnp.float32)
         step_order = jnp.asarray(step_order, bool)
-        zeros = jnp.zeros(self.nu)
         false = jnp.zeros((), bool)
-        phase, contact = jnp.array([0.0, jnp.pi]), jnp.ones(2)
+        phase = jnp.array([0.0, jnp.pi])
         ordered = gait.ordered(command, step_order, cfg.reward_shape.cmd_epsilon, jnp)
         attitude_error = self.imu_estimate_reset(physics.sensordata, rnd)
         quat = _quat_mul(attitude_error, self.imu(physics.sensordata, rnd)[2])
-        frame = self._frame(physics.sensordata, rnd, command, zeros, k_obs, gait.shown(phase[0], ordered, jnp), quat)
+        frame = self._frame(physics.sensordata, rnd, command, action0, k_obs, gait.shown(phase[0], ordered, jnp), quat)
         history = jnp.broadcast_to(frame, (cfg.history, self.layout.size))
         metrics = {f"reward/{t}": jnp.zeros(()) for t in rewards.TERMS}
         metrics.update(diverged=jnp.zeros(()), episode_length=jnp.zeros(()), fell=jnp.zeros(()),
                        **{f"gait/{k}": jnp.zeros(()) for k in GAIT_METRICS}, **{"command/at_rest_tracking": jnp.ones(())})
         timer = jnp.zeros(())
         return EnvState(physics, history.reshape(-1),
-                        self._privileged(physics.sensordata, rnd, command, phase, contact, zeros, timer, step_order,
-                                         jnp.zeros(3), false),
+                        self._privileged(physics.sensordata, rnd, command, phase, contact, action0, push_timer,
+                                         step_order, jnp.zeros(3), false),
                         history, frame,
-                        zeros, self.q_nom, latency.action_buffer_init(zeros, cfg.latency.max_action_delay_steps),
-                        self.action_lpf.init(self.q_nom), self.obs_lpf.init(frame), command, phase, timer, step_order,
+                        action0, target0, latency.action_buffer_init(action0, cfg.latency.max_action_delay_steps),
+                        self.action_lpf.init(target0), self.obs_lpf.init(frame), command, phase, push_timer, step_order,
                         jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
                         attitude_error, jnp.ones(()), jnp.zeros(3), jnp.ones(()), jnp.ones(()), timer)

@@ -22,17 +22,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if only and any(o not in SCENARIOS for o in only):
         raise UserError(f"--only takes a comma list of {', '.join(SCENARIOS)}, got {args.only!r}")
-    if args.controller == "mpc":
-        refuse_flags({"--policy": args.policy, "--engine-gap": args.engine_gap,
-                      "--engine": args.engine if args.engine != "mujoco" else None},
-                     "--controller mpc runs the model-based baseline in its own MuJoCo C loop",
+    if args.controller != "rl":
+        flags = {"--policy": args.policy, "--engine-gap": args.engine_gap,
+                 "--engine": args.engine if args.engine != "mujoco" else None}
+        if args.controller == "sampling":
+            flags["--state"] = args.state
+        else:
+            flags["--population"] = args.population
+        who = "the model-based baseline" if args.controller == "mpc" else "the sampling oracle (true state)"
+        refuse_flags(flags, f"--controller {args.controller} runs {who} in its own MuJoCo C loop",
                      "or use --controller rl")
     else:
         refuse_flags({"--state": args.state}, "--state is what the model-based baseline reads (the policy always "
                      "reads its sensors)", "or use --controller mpc")
+        refuse_flags({"--population": args.population}, "--population is the sampling oracle's",
+                     "or use --controller sampling")
     run_suite(policy=args.policy or "zero", engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
               controller=args.controller, engine_gap_engine=args.engine_gap, only=only or DEFAULT_SCENARIOS,
-              videos=not args.no_video, mpc_state=args.state or "true")
+              videos=not args.no_video, mpc_state=args.state or "true", sampling_population=args.population or 64)
     return 0
 
 
@@ -69,14 +76,18 @@ def add_cli(subparsers) -> None:
     p = subparsers.add_parser("eval", help="sim-to-sim evaluation suite of a policy (the paper's §V experiments)")
     p.add_argument("--policy", default=None,
                    help="policy folder (policy.json + policy.msgpack) or 'zero' (the default for --controller rl)")
-    p.add_argument("--controller", default="rl", choices=["rl", "mpc"],
-                   help="rl: the policy; mpc: the model-based baseline through the same scenarios")
+    p.add_argument("--controller", default="rl", choices=["rl", "mpc", "sampling"],
+                   help="rl: the policy; mpc: the model-based baseline through the same scenarios; sampling: "
+                        "the predictive-sampling oracle on the exact model (can this body recover it at all? "
+                        "zero-command scenarios only: --only push,envelope,one_leg)")
     p.add_argument("--engine", default="mujoco", choices=list(EVAL_ENGINES), help="physics engine (default MuJoCo C)")
     # default None, so that --controller rl can refuse it
     p.add_argument("--state", default=None, choices=["true", "estimated"],
                    help="--controller mpc: what it reads, the simulator's state (true, the default) or the state "
                         "estimated from the IMU and motor encoders with the policy's sensor noise, IMU tilt and "
                         "observation delay (control/estimator.py)")
+    p.add_argument("--population", type=int, default=None,
+                   help="--controller sampling: rollouts per decision (default 64)")
     p.add_argument("--engine-gap", default=None, choices=list(EVAL_ENGINES),
                    help="also run the training-floor scenarios on this engine and tabulate the differences "
                         "(MJX compiles for minutes on a CPU)")

@@ -37,7 +37,7 @@ import numpy as np
 from bruce_rl.engines.base import write_fields
 from bruce_rl.env import termination
 from bruce_rl.env.config import EnvConfig
-from bruce_rl.env.locomotion import LocomotionEnv
+from bruce_rl.env.locomotion import LocomotionEnv, robot
 from bruce_rl.evaluation import metrics
 from bruce_rl.evaluation import surfaces as surf
 from bruce_rl.evaluation.scenarios import Job
@@ -78,6 +78,7 @@ class Trajectory:
     solver_fallbacks: int = 0    # the MPC's control ticks whose QP had no solution and fell back (control/wbc.py)
     state: str | None = None     # the MPC's: "true" (the simulator's state) or "estimated" (IMU + encoders)
     estimate: dict | None = None  # state "estimated": its error against the truth (estimator.EstimateError.summary)
+    wall_s: float = 0.0          # the plain MuJoCo C loops' wall time for the job
 
     @property
     def t(self) -> np.ndarray:
@@ -340,49 +341,120 @@ def run_mpc(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[s
             sensed = SensedState(model, data, EstimatorConfig(), mpc_sensor_model(j, cfg))
             errors = EstimateError(model)
         ctl = Controller(ControllerConfig()).reset(model, data if sensed is None else sensed.seen)
-        sub = int(round(cfg.control_dt_s / model.opt.timestep))
-        steps = min(j.steps(cfg.control_dt_s), int(round(max_s / cfg.control_dt_s)))
-        pushes = j.push_steps(cfg.control_dt_s)
-        touch = [model.sensor(f"foot_touch_{s}").id for s in "rl"]
-        root = model.joint("floating_base")
-        qa, da = int(root.qposadr[0]), int(root.dofadr[0])
-        qpos = np.zeros((steps + 1, model.nq), np.float32)
-        vel = np.zeros((steps + 1, 6), np.float32)
-        contact = np.zeros((steps + 1, 2), bool)
-        svel = np.zeros((steps + 1, 3), np.float32)
-        mujoco.mj_forward(model, data)
-        qpos[0], vel[0] = data.qpos, data.qvel[da:da + 6]
-        contact[0] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
-        fell, k, t0 = None, 0, time.time()
-        for k in range(1, steps + 1):
-            for _ in range(sub):
-                if sensed is None:
-                    data.ctrl[:] = ctl.control(model, data, j.command)
-                else:
-                    seen = sensed.update(data, ctl.stance_feet)
-                    data.ctrl[:] = ctl.control(model, seen, j.command, touch=sensed.touch())
-                    sensed.applied(ctl)
-                    errors.add(seen, data)
-                mujoco.mj_step(model, data)
-            svel[k] = data.sensor("base_linvel").data
-            if k in pushes:
-                data.qvel[da:da + 2] += pushes[k]
-            mujoco.mj_forward(model, data)
-            if termination.sim_fallen(data, cfg):   # the environment's fall test, at the policy's limits
-                fell = k * cfg.control_dt_s
-                break
-            qpos[k], vel[k] = data.qpos, data.qvel[da:da + 6]
-            contact[k] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
-        n = k + 1 if fell is None else k
+
+        def tick():
+            if sensed is None:
+                data.ctrl[:] = ctl.control(model, data, j.command)
+            else:
+                seen = sensed.update(data, ctl.stance_feet)
+                data.ctrl[:] = ctl.control(model, seen, j.command, touch=sensed.touch())
+                sensed.applied(ctl)
+                errors.add(seen, data)
+
+        rec = _sim_job(model, data, j, max_s, cfg, physics_tick=tick)
         fallbacks = ctl.fallbacks
         n_fallbacks = sum(sum(f.values()) for f in fallbacks.values())
         estimate = errors.summary() if errors is not None else None
-        out.append(Trajectory(dataclasses.replace(j, duration_s=steps * cfg.control_dt_s), cfg.control_dt_s,
-                              qpos[:n], vel[:n], contact[:n], svel[:n], fell, qa, "mpc", n_fallbacks, state, estimate))
-        end = "no fall" if fell is None else f"fell at {fell:.2f} s"
+        out.append(dataclasses.replace(rec, engine="mpc", solver_fallbacks=n_fallbacks, state=state, estimate=estimate))
+        end = "no fall" if rec.fell_at is None else f"fell at {rec.fell_at:.2f} s"
         solver = f", QP fallbacks {fallbacks}" if n_fallbacks else ""
         seen = "" if estimate is None else (f", estimate error tilt {estimate['estimate_tilt_deg_rms']:.2f} deg RMS, "
                                             f"velocity {estimate['estimate_velocity_rms']:.3f} m/s RMS")
         progress(f"  [eval mpc, {state} state] {j.label} #{j.episode}: {end}{solver}{seen} "
-                 f"({time.time() - t0:.0f} s wall)")
+                 f"({rec.wall_s:.0f} s wall)")
     return out
+
+
+def sampling_model(job: Job, cfg: EnvConfig) -> tuple[mujoco.MjModel, np.ndarray]:
+    """``(model, q_nom)`` for the sampling oracle's run of ``job``: the robot the policy's run of it
+    meets, position-actuated as the policy's (its backlash, and for a randomised job its seed's draw
+    of masses, CoM, servo gains, feet and constraints), on the job's floor."""
+    bm = robot(eval_config(cfg, 0))
+    model = copy.deepcopy(bm.model)
+    if job.randomized:
+        env, rnd = _policy_draw(job, cfg)
+        write_fields(model, env.model_fields(rnd))
+    surf.apply(model, job.surface)
+    return model, bm.q_nom
+
+
+def run_sampling(jobs: list[Job], max_s: float, cfg: EnvConfig, progress: Callable[[str], None] | None = None,
+                 config=None) -> list[Trajectory]:
+    """The predictive-sampling oracle (``control/sampling.py``: the exact model, the true state, no
+    latency) through zero-command jobs, one at a time, each capped at ``max_s``; episode e of a job
+    seeds the sampler with e (its only randomness on a nominal robot)."""
+    from bruce_rl.control.sampling import PredictiveSampler, SamplingConfig
+    from bruce_rl.files import UserError
+
+    moving = sorted({j.scenario for j in jobs if any(j.command) or j.step_in_place})
+    if moving:
+        raise UserError(f"the sampling oracle plans standing balance (zero command), but scenarios "
+                        f"{', '.join(moving)} command motion: run it with --only push,envelope,one_leg")
+    progress = progress or say
+    config = config or SamplingConfig()
+    out = []
+    for j in jobs:
+        model, q_nom = sampling_model(j, cfg)
+        data = mujoco.MjData(model)
+        mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+        sampler = PredictiveSampler(model, q_nom, cfg.control_dt_s, dataclasses.replace(config, seed=j.episode))
+        sampler.reset(data)
+
+        def tick():
+            data.ctrl[:] = sampler.act(data)
+
+        try:
+            rec = _sim_job(model, data, j, max_s, cfg, control_tick=tick)
+        finally:
+            sampler.close()
+        out.append(dataclasses.replace(rec, engine="sampling", state="true"))
+        end = "no fall" if rec.fell_at is None else f"fell at {rec.fell_at:.2f} s"
+        progress(f"  [eval sampling oracle] {j.label} #{j.episode}: {end} ({sampler.decisions} plans, "
+                 f"{rec.wall_s:.0f} s wall)")
+    return out
+
+
+def _sim_job(model: mujoco.MjModel, data: mujoco.MjData, j: Job, max_s: float, cfg: EnvConfig,
+             physics_tick: Callable[[], None] | None = None,
+             control_tick: Callable[[], None] | None = None) -> Trajectory:
+    """Job ``j`` (capped at ``max_s``) in a plain MuJoCo C loop from ``data``: ``control_tick`` sets
+    ``data.ctrl`` once per control step, ``physics_tick`` once per physics step; the job's pushes
+    after the control step that ends at their time; the environment's fall test at the policy's
+    limits; recorded at the control rate (``engine`` "mujoco": callers name their controller)."""
+    dt = cfg.control_dt_s
+    sub = int(round(dt / model.opt.timestep))
+    steps = min(j.steps(dt), int(round(max_s / dt)))
+    pushes = j.push_steps(dt)
+    touch = [model.sensor(f"foot_touch_{s}").id for s in "rl"]
+    root = model.joint("floating_base")
+    qa, da = int(root.qposadr[0]), int(root.dofadr[0])
+    qpos = np.zeros((steps + 1, model.nq), np.float32)
+    vel = np.zeros((steps + 1, 6), np.float32)
+    contact = np.zeros((steps + 1, 2), bool)
+    svel = np.zeros((steps + 1, 3), np.float32)
+
+    def record(k):
+        qpos[k], vel[k] = data.qpos, data.qvel[da:da + 6]
+        contact[k] = [data.sensordata[model.sensor_adr[i]] > metrics.CONTACT_N for i in touch]
+
+    mujoco.mj_forward(model, data)
+    record(0)
+    fell, k, t0 = None, 0, time.time()
+    for k in range(1, steps + 1):
+        if control_tick is not None:
+            control_tick()
+        for _ in range(sub):
+            if physics_tick is not None:
+                physics_tick()
+            mujoco.mj_step(model, data)
+        svel[k] = data.sensor("base_linvel").data
+        if k in pushes:
+            data.qvel[da:da + 2] += pushes[k]
+        mujoco.mj_forward(model, data)
+        if termination.sim_fallen(data, cfg):   # the environment's fall test, at the policy's limits
+            fell = k * dt
+            break
+        record(k)
+    n = k + 1 if fell is None else k
+    return Trajectory(dataclasses.replace(j, duration_s=steps * dt), dt, qpos[:n], vel[:n], contact[:n], svel[:n],
+                      fell, qa, wall_s=time.time() - t0)

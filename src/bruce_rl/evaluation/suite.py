@@ -472,16 +472,21 @@ def _videos(trajs, model, out: Path, progress, max_s: float = 10.0) -> list[str]
     return files
 
 
+#: Who acts in a suite: the policy, the model-based baseline, the predictive-sampling oracle.
+CONTROLLERS = ("rl", "mpc", "sampling")
+
+
 def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | scenarios.Suite = "quick",
              episodes: int | None = None,
              out: str | Path = "eval", controller: str = "rl", engine_gap_engine: str | None = None,
              only: tuple[str, ...] = scenarios.DEFAULT_SCENARIOS, videos: bool = True,
              progress: Callable[[str], None] | None = None, trajectories: list | None = None,
-             mpc_state: str = "true") -> dict:
+             mpc_state: str = "true", sampling_population: int = 64) -> dict:
     """Run suite ``suite_name`` (a name, or a ``scenarios.Suite`` as it stands: ``episodes`` is then
     ignored) and write everything into ``out``; return the results dict (``trajectories``: a list
     that receives every run's ``rollout.Trajectory``). ``mpc_state``: what the MPC reads, the
-    simulator's state ("true") or the estimator's ("estimated"; ``rollout.run_mpc``)."""
+    simulator's state ("true") or the estimator's ("estimated"; ``rollout.run_mpc``);
+    ``sampling_population``: the sampling oracle's rollouts per decision."""
     import platform
 
     from bruce_rl.evaluation import rollout
@@ -493,8 +498,8 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
     s = suite_name if isinstance(suite_name, scenarios.Suite) else scenarios.suite(suite_name, episodes)
     if not videos:
         s = dataclasses.replace(s, videos=False)
-    if controller not in ("rl", "mpc"):
-        raise UserError(f"--controller must be rl or mpc, got {controller!r}")
+    if controller not in CONTROLLERS:
+        raise UserError(f"--controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     if mpc_state not in rollout.MPC_STATES:
         raise UserError(f"--state must be one of {', '.join(rollout.MPC_STATES)}, got {mpc_state!r}")
     act, cfg, meta = load(policy) if controller == "rl" else (None, None, {"stage": "-"})
@@ -506,11 +511,13 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
     if not job_list:
         raise UserError(f"nothing to run: --only {','.join(only)} leaves no runs in suite {s.name}")
     progress(f"[eval] {controller} {policy} (stage {meta.get('stage')}), suite {s.name}, {s.episodes} episode(s), "
-             f"engine {engine if controller == 'rl' else 'mujoco (500 Hz loop)'}"
+             f"engine {engine if controller == 'rl' else 'mujoco (own loop)'}"
              + (f", {mpc_state} state" if controller == "mpc" else ""))
     gap, notes = None, []
     if controller == "rl":
         trajs, model, gap = _run_rl(act, cfg, job_list, engine, engine_gap_engine, progress)
+    elif controller == "sampling":
+        trajs, model, notes = _run_sampling(cfg, s, job_list, progress, sampling_population)
     else:
         trajs, model, notes = _run_mpc(cfg, s, job_list, progress, mpc_state)
     if trajectories is not None:
@@ -572,6 +579,23 @@ def _run_mpc(cfg, s: scenarios.Suite, job_list, progress, state: str = "true"):
                      f"clipped to {cfg.control_dt_s * 1e3:g} ms, drawn every {cfg.control_dt_s * 1e3:g} ms; "
                      f"contact from kinematics")
     return trajs, robot(rollout.eval_config(cfg, 0)).model, notes       # the flat-floor model, for the videos
+
+
+def _run_sampling(cfg, s: scenarios.Suite, job_list, progress, population: int = 64):
+    """The sampling oracle's trajectories, the model they ran on and the notes they need."""
+    from bruce_rl.control.sampling import SamplingConfig
+    from bruce_rl.env.locomotion import robot
+    from bruce_rl.evaluation import rollout
+
+    c = SamplingConfig(population=population)
+    trajs = rollout.run_sampling(job_list, s.mpc_max_s, cfg, progress, c)
+    notes = [f"sampling oracle (control/sampling.py): predictive sampling on the exact model from the true state, "
+             f"no sensor noise or delay; {c.population} rollouts of {c.horizon_s:g} s every "
+             f"{c.decide_steps * cfg.control_dt_s * 1e3:g} ms; motor targets held at {1 / cfg.control_dt_s:g} Hz "
+             f"as the policy's. What it recovers is recoverable on this model with these servos; what it does "
+             f"not may still be (it is a lower bound on the body's ability)",
+             f"oracle runs are capped at {s.mpc_max_s:g} s each; episode e seeds the sampler with e"]
+    return trajs, robot(rollout.eval_config(cfg, 0)).model, notes
 
 
 def _write_results(results: dict, trajs, s: scenarios.Suite, model, out: Path, progress, t0: float) -> None:
