@@ -96,12 +96,14 @@ def test_a_killed_run_resumes_from_its_checkpoint_with_identical_state(tmp_path)
 def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_path):
     run = tmp_path / "run"
     # the kicks stage's push curriculum grows at every iteration here (a window of 1, any survival),
-    # then the command curriculum, then the propelling assistant falls by half at every iteration
-    cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={4 * ITER}",
+    # then the randomisation curriculum, then the command curriculum, then the propelling assistant
+    # falls by half at every iteration
+    cfg = tiny("stages=[\"stand\", \"kicks\"]", f"stand.max_steps={ITER}", f"kicks.max_steps={5 * ITER}",
                "stand.min_steps=0", "kicks.min_steps=0", "eval_episodes=2", "video_seconds=0.1",
                "kicks.window=1", "kicks.kick_scale_survival=0", "kicks.kick_scale_step=0.5", "kicks.kick_scale_start=0.5",
                "kicks.command_scale_start=0.5", "kicks.command_scale_step=0.5", "kicks.command_scale_gain=-1",
                "kicks.assist_survival=0", "kicks.assist_step=0.5", "env.assist_gain=0.05",
+               "kicks.randomization_scale_start=0.5", "kicks.randomization_scale_step=0.5",
                "ppo.symmetry_weight=0.5")
     logs = []
     result = train(cfg, run, say=logs.append)
@@ -111,8 +113,8 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     template = _template(cfg)
     stand, _ = checkpoint.load(checkpoint.latest(run / "stand" / "checkpoints"), template)
     kicks, _ = checkpoint.load(checkpoint.latest(run / "kicks" / "checkpoints"), template)
-    # kicks continued stand's Adam (4 iterations x 2 epochs x 2 minibatches on top of stand's 4)
-    assert _adam_count(stand) == 4 and _adam_count(kicks) == 4 + 16
+    # kicks continued stand's Adam (5 iterations x 2 epochs x 2 minibatches on top of stand's 4)
+    assert _adam_count(stand) == 4 and _adam_count(kicks) == 4 + 20
     # and its normaliser: it has seen stand's samples too
     count = lambda s: int(np.asarray(s.normalizer_params.count.lo))  # noqa: E731 (a UInt64)
     assert count(kicks) > count(stand) > 0
@@ -128,11 +130,13 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
         ev = result["stages"][stage]["eval"]
         assert ev["policy"]["episodes"] == 2 and ev["zero_action"]["episodes"] == 2
     # the curriculums: the stand stage (none) at full scale; in kicks (a stage's first window is full
-    # after its first iteration) the kicks grow, then the commands widen, then the assist falls
-    scales = {st: [tuple(float(r[k]) for k in ("kick_scale", "command_scale", "assist_scale"))
+    # after its first iteration) the kicks grow, then (the kicks at full speed) the robots' randomisation,
+    # then the commands widen, then the assist falls
+    scales = {st: [tuple(float(r[k]) for k in ("kick_scale", "randomization_scale", "command_scale", "assist_scale"))
                    for r in curves.read_rows(run / st / "metrics.csv")] for st in ("stand", "kicks")}
-    assert scales == {"stand": [(1.0, 1.0, 1.0)],
-                      "kicks": [(0.5, 0.5, 1.0), (1.0, 0.5, 1.0), (1.0, 1.0, 1.0), (1.0, 1.0, 0.5)]}
+    assert scales == {"stand": [(1.0, 1.0, 1.0, 1.0)],
+                      "kicks": [(0.5, 0.5, 0.5, 1.0), (1.0, 0.5, 0.5, 1.0), (1.0, 1.0, 0.5, 1.0), (1.0, 1.0, 1.0, 1.0),
+                                (1.0, 1.0, 1.0, 0.5)]}
     assert "kicks at" not in result["stages"]["kicks"]["reason"] and "assistant at 50%" in result["stages"]["kicks"]["reason"]
     assert "kicks at" not in result["stages"]["stand"]["reason"]
     # servos holding the nominal pose stand through a 0.8 s episode without kicks
@@ -152,7 +156,7 @@ def test_two_stages_warm_start_with_optimiser_state_and_write_everything(tmp_pat
     assert "eval_pending" not in again["stages"]["stand"]
     assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
     meta = json.loads((run / "kicks" / "policy" / "policy.json").read_text())
-    assert meta["provenance"]["stage_steps"] == 4 * ITER and meta["actuators"][0] == "hip_yaw_r"
+    assert meta["provenance"]["stage_steps"] == 5 * ITER and meta["actuators"][0] == "hip_yaw_r"
     # the report of the run draws each stage's curves as the run did (training/curves.py)
     from bruce_rl.evaluation.report import build_html
 

@@ -64,6 +64,7 @@ class Randomized:
     timeconst_scale: jax.Array   # solref time-constant scale
     terrain_pos: jax.Array       # [3] position of the height field's body (rough terrain only)
     imu_offset: jax.Array        # [3] IMU displacement from the base site, m
+    noise_scale: jax.Array       # [] the observation noise's share of ``disturbances.obs_noise`` (1: the paper's)
     # The floor under the feet (evaluation surfaces; training keeps the model's floor): where
     # ``floor_custom``, the floor and the feet geoms take these contact parameters, so the
     # foot-floor contact has exactly them (MuJoCo takes the max of two frictions and mixes the rest).
@@ -118,6 +119,10 @@ class EnvState:
     command_scale: jax.Array
     # [] s the policy's own gait still runs (``gait.trigger_timer``; 0 without a gait trigger)
     trigger_timer: jax.Array
+    # [] how far each new episode's robot and sensor noise are drawn from the nominal robot towards
+    # the configured randomisation (1, the paper's; ``randomize``): a randomisation curriculum sets
+    # it between training iterations; a new episode keeps it
+    randomization_scale: jax.Array
 
 
 class _StartBank(NamedTuple):
@@ -296,19 +301,36 @@ class LocomotionEnv:
         return sensordata[self._act_frc]
 
     # ------------------------------------------------------------------ randomisation
-    def randomize(self, key) -> Randomized:
-        """A robot drawn from the configured randomisation (``config.Randomization``)."""
+    def randomize(self, key, scale=1.0) -> Randomized:
+        """A robot drawn from the configured randomisation (``config.Randomization``).
+
+        ``scale`` < 1 (a randomisation curriculum; 1 is the paper's): every draw of the robot and of
+        the IMU moves that share of the way from the nominal robot to its drawn value (masses, gains,
+        CoM, foot contacts, IMU tilt and displacement, constraint stiffness), the backlash is drawn
+        from the lowest ``scale`` of its range, and the observation noise is ``scale`` x its amplitude.
+        The latency, the terrain and the floors are drawn as configured."""
         r, lat, dist = self.cfg.randomization, self.cfg.latency, self.cfg.disturbances
+        scale = jnp.asarray(scale, jnp.float32)
+
+        def toward(nominal, drawn):   # exactly the draw at scale 1, so the paper's robots are unchanged
+            return jnp.where(scale >= 1.0, drawn, nominal + scale * (drawn - nominal))
+
         k = jax.random.split(key, 11)
         mass, kp = randomization.masses_and_gains(r, self.body_mass0, self.kp0, _uniform(k[:2]), jnp)
-        com = self.base_com0 + jax.random.uniform(k[2], (3,), minval=-r.com_offset_m, maxval=r.com_offset_m)
+        mass, kp = toward(self.body_mass0, mass), toward(self.kp0, kp)
+        com = toward(self.base_com0, self.base_com0 + jax.random.uniform(k[2], (3,), minval=-r.com_offset_m,
+                                                                         maxval=r.com_offset_m))
         span = jnp.asarray(r.foot_contact_offset_m)
-        feet = self.foot_pos0 + jax.random.uniform(k[3], (2, 3), minval=-1.0, maxval=1.0) * span
+        feet = toward(self.foot_pos0, self.foot_pos0 + jax.random.uniform(k[3], (2, 3), minval=-1.0, maxval=1.0) * span)
         delay = latency.sample_action_delay(k[4], lat.max_action_delay_steps)
-        tilt = jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0) * dist.imu_tilt_rad
-        imu_offset = jax.random.uniform(k[8], (3,), minval=-1.0, maxval=1.0) * dist.imu_displacement_m
-        row = jax.random.randint(k[6], (), 0, self.solimp_table.shape[0])
-        tc = jax.random.uniform(k[7], minval=r.constraint_timeconst_scale[0], maxval=r.constraint_timeconst_scale[1])
+        tilt = toward(0.0, jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0) * dist.imu_tilt_rad)
+        imu_offset = toward(0.0, jax.random.uniform(k[8], (3,), minval=-1.0, maxval=1.0) * dist.imu_displacement_m)
+        n_rows = self.solimp_table.shape[0]
+        # the table's rows span the backlash range evenly: below scale 1, the first scale x (n - 1) + 1
+        low_rows = jnp.floor(jax.random.uniform(k[6]) * (scale * (n_rows - 1) + 1.0)).astype(jnp.int32)
+        row = jnp.where(scale >= 1.0, jax.random.randint(k[6], (), 0, n_rows), jnp.minimum(low_rows, n_rows - 1))
+        lo_tc = r.constraint_timeconst_scale[0]
+        tc = toward(lo_tc, jax.random.uniform(k[7], minval=lo_tc, maxval=r.constraint_timeconst_scale[1]))
         solref = self.solref_table[row].at[:, 0].multiply(tc)
         terrain = self.terrain_pos0
         if self.rough:
@@ -320,7 +342,7 @@ class LocomotionEnv:
         floor = self._random_floor(jax.random.fold_in(key, 11)) if r.floor_probability > 0 else self._model_floor()
         return Randomized(mass, kp, com, feet, delay, tilt, solref,
                           self.solimp_table[row], jnp.asarray(self.backlash_grid, jnp.float32)[row], tc, terrain,
-                          imu_offset, *floor)
+                          imu_offset, scale, *floor)
 
     def _random_floor(self, key):
         """A foot-floor contact drawn from ``Randomization.floor_*`` in a share ``floor_probability``
@@ -350,7 +372,7 @@ class LocomotionEnv:
         return Randomized(self.body_mass0, self.kp0, self.base_com0, self.foot_pos0, jnp.asarray(delay, jnp.int32),
                           jnp.zeros(3), f.eq_solref, f.eq_solimp,
                           jnp.asarray(float(np.mean(list(backlash.values()))) if backlash else 0.0, jnp.float32),
-                          jnp.asarray(1.0), self.terrain_pos0, jnp.zeros(3), *self._model_floor())
+                          jnp.asarray(1.0), self.terrain_pos0, jnp.zeros(3), jnp.asarray(1.0), *self._model_floor())
 
     @staticmethod
     def with_floor(rnd: Randomized, friction, solref, solimp) -> Randomized:
@@ -432,7 +454,7 @@ class LocomotionEnv:
         f = self.layout.frame(gyro, quat, command, self._motor_positions(sensordata), self.q_nom, last_action,
                               phase=clock)
         n = self.cfg.disturbances.obs_noise
-        noise = jax.random.uniform(key, f.shape, minval=-n, maxval=n)
+        noise = jax.random.uniform(key, f.shape, minval=-n, maxval=n) * rnd.noise_scale
         return f + noise * self.sensor_mask  # the command, clock and last action are exact
 
     def _filter_frame(self, filter_state, previous, raw):
@@ -483,9 +505,9 @@ class LocomotionEnv:
         return jnp.concatenate(list(parts.values()))
 
     # ------------------------------------------------------------------ reset
-    def reset(self, key, command_scale=1.0) -> EnvState:
+    def reset(self, key, command_scale=1.0, randomization_scale=1.0) -> EnvState:
         """A new episode: the randomisation and the command drawn from ``key`` (from the ranges at
-        ``command_scale``, which the episode keeps)."""
+        ``command_scale``, the robot at ``randomization_scale``; the episode keeps both)."""
         k_rnd, k_cmd, k_order, k_start = jax.random.split(key, 4)
         command = self._sample_command(k_cmd, command_scale)
         from_bank = None
@@ -493,8 +515,10 @@ class LocomotionEnv:
             k_start, k_use, k_pick = jax.random.split(k_start, 3)
             from_bank = (jax.random.uniform(k_use) < self.cfg.start_state_probability,
                          jax.random.randint(k_pick, (), 0, len(self.start_bank.since_push_s)))
-        state = self.start(k_start, self.randomize(k_rnd), command, self._sample_order(k_order, command), from_bank)
-        return dataclasses.replace(state, command_scale=jnp.asarray(command_scale, jnp.float32))
+        state = self.start(k_start, self.randomize(k_rnd, randomization_scale), command,
+                           self._sample_order(k_order, command), from_bank)
+        return dataclasses.replace(state, command_scale=jnp.asarray(command_scale, jnp.float32),
+                                   randomization_scale=jnp.asarray(randomization_scale, jnp.float32))
 
     def start(self, key, rnd: Randomized, command, step_order=False, from_bank=None) -> EnvState:
         """A new episode of the robot ``rnd`` (``nominal_randomization``, ``with_floor``, or
@@ -549,7 +573,7 @@ class LocomotionEnv:
                         self.action_lpf.init(target0), self.obs_lpf.init(frame), command, phase, push_timer, step_order,
                         jnp.zeros(()), jnp.zeros(2),
                         contact, rnd, jnp.zeros((), jnp.int32), k_next, jnp.zeros(()), false, false, metrics,
-                        attitude_error, jnp.ones(()), jnp.zeros(3), jnp.ones(()), jnp.ones(()), timer)
+                        attitude_error, jnp.ones(()), jnp.zeros(3), jnp.ones(()), jnp.ones(()), timer, jnp.ones(()))
 
     # ------------------------------------------------------------------ step
     def _stride(self, state: EnvState):
@@ -642,7 +666,7 @@ class LocomotionEnv:
                        seen.frame_now, action, act.target, act.buffer, act.filter, seen.obs_filter, command, seen.phase,
                        push_timer, step_order, act.stride, feet.air_time * (1.0 - feet.contact), feet.contact, state.randomized, step_count,
                        key, reward, end.done, end.truncated, metrics, seen.attitude_error, kick_scale, tracked,
-                       state.assist_scale, state.command_scale, trigger_timer)
+                       state.assist_scale, state.command_scale, trigger_timer, state.randomization_scale)
         return self._reset_done(new, k_reset)
 
     def _act(self, state: EnvState, action) -> "_Act":
@@ -757,7 +781,7 @@ class LocomotionEnv:
             fell = new.done & ~new.truncated & ~new.physics.diverged
             kick_scale = jnp.where(fell, jnp.maximum(kick_scale - self.cfg.disturbances.kick_level_down, 0.0),
                                    kick_scale)
-        fresh = dataclasses.replace(self.reset(key, new.command_scale), reward=new.reward, done=new.done,
+        fresh = dataclasses.replace(self.reset(key, new.command_scale, new.randomization_scale), reward=new.reward, done=new.done,
                                     truncated=new.truncated, metrics=new.metrics, kick_scale=kick_scale,
                                     assist_scale=new.assist_scale)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(new.done, a, b), fresh, new)

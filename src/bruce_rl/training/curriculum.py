@@ -61,6 +61,14 @@ class StageGoal:
     command_scale_start: float = 1.0
     command_scale_step: float = 0.25
     command_scale_gain: float = 0.35
+    # Randomisation curriculum (ours; paper: the full randomisation from the first stage = 1.0):
+    # each new episode's robot and sensor noise are drawn ``randomization_scale`` of the way from
+    # the nominal robot (``LocomotionEnv.randomize``); the scale starts at
+    # ``randomization_scale_start`` and, once the kicks are at full speed, grows by
+    # ``randomization_scale_step`` each time a full window shows ``kick_scale_survival``; the
+    # criterion above counts only at 1
+    randomization_scale_start: float = 1.0
+    randomization_scale_step: float = 0.1
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.command_scale_start <= 1.0:
@@ -69,6 +77,12 @@ class StageGoal:
         if self.command_scale_start < 1.0 and self.command_scale_step <= 0:
             raise UserError(f"command_scale_step must be > 0 for the commands to widen from "
                             f"{self.command_scale_start}, got {self.command_scale_step}")
+        if not 0.0 <= self.randomization_scale_start <= 1.0:
+            raise UserError(f"randomization_scale_start must be in [0, 1] (1: the stage's randomisation, 0: the "
+                            f"nominal robot), got {self.randomization_scale_start}")
+        if self.randomization_scale_start < 1.0 and self.randomization_scale_step <= 0:
+            raise UserError(f"randomization_scale_step must be > 0 for the randomisation to grow from "
+                            f"{self.randomization_scale_start}, got {self.randomization_scale_step}")
         if not 0.0 <= self.kick_scale_start <= 1.0:
             raise UserError(f"kick_scale_start must be in [0, 1] (1: the stage's kicks at full speed), "
                             f"got {self.kick_scale_start}")

@@ -43,8 +43,10 @@ def draw(rows: list[dict], stage: str, target, **savefig) -> None:
     # apart for standing and for a gait ordered, where the stage has both
     if any(0.0 < r.get("gait/ordered", 0.0) < 1.0 for r in rows):
         plot(ax[0, 0], ["survival_standing", "survival_gait"])
-    # the push curriculum's kick speed, the assist curriculum's share of the assistant, the command curriculum's scale
-    shown = [k for k in ("kick_scale", "assist_scale", "command_scale") if any(r.get(k, 1.0) < 1.0 for r in rows)]
+    # the push curriculum's kick speed, the assist curriculum's share of the assistant, the command
+    # and randomisation curriculums' scales
+    shown = [k for k in ("kick_scale", "assist_scale", "command_scale", "randomization_scale")
+             if any(r.get(k, 1.0) < 1.0 for r in rows)]
     if shown:
         plot(ax[0, 0], shown)
     if len(ax[0, 0].lines) > 1:

@@ -391,6 +391,9 @@ class _StageLoop:
         # the command curriculum's scale (1: the stage's command ranges)
         self.command_scale = float(rows[-1].get("command_scale", self.goal.command_scale_start)) if rows \
             else self.goal.command_scale_start
+        # the randomisation curriculum's scale (1: the stage's randomisation, the paper's)
+        self.randomization_scale = float(rows[-1].get("randomization_scale", self.goal.randomization_scale_start)) \
+            if rows else self.goal.randomization_scale_start
         for r in rows[-self.goal.window:]:
             if all(float(r.get(k, now)) == now for k, now in self._scales(moving=False).items()):
                 self.window.append({"steps": cfg.ppo.steps_per_iteration, "falls": r["falls"],
@@ -415,7 +418,8 @@ class _StageLoop:
     def _scales(self, moving: bool = True) -> dict[str, float]:
         """The curriculums' current scales, as ``EnvState`` and ``metrics.csv`` name them; without
         ``moving``, only those set between iterations (not the kick levels' mean, which moves in them)."""
-        scales = {"kick_scale": self.kick_scale, "assist_scale": self.assist_scale, "command_scale": self.command_scale}
+        scales = {"kick_scale": self.kick_scale, "assist_scale": self.assist_scale, "command_scale": self.command_scale,
+                  "randomization_scale": self.randomization_scale}
         if self.kick_levels and not moving:
             del scales["kick_scale"]
         return scales
@@ -467,6 +471,18 @@ class _StageLoop:
         self.kick_scale = min(1.0, round(self.kick_scale + goal.kick_scale_step, 6))
         self._moved(f"survival {surv:.2f} >= {goal.kick_scale_survival}: kicks at {self.kick_scale:.0%} of their speed")
 
+    def _grow_randomization(self, surv: float) -> None:
+        """The randomisation curriculum (``StageGoal.randomization_scale_*``): once the kicks are at
+        full speed, a full window of iterations at the current scale with the survival asked for
+        draws the new episodes' robots one step further from the nominal one."""
+        goal = self.goal
+        if self.randomization_scale >= 1.0 or self.kick_scale < 1.0 or not self._window_full \
+                or surv < goal.kick_scale_survival:
+            return
+        self.randomization_scale = min(1.0, round(self.randomization_scale + goal.randomization_scale_step, 6))
+        self._moved(f"survival {surv:.2f} >= {goal.kick_scale_survival}: robots drawn at "
+                    f"{self.randomization_scale:.0%} of the randomisation")
+
     def _widen_commands(self, surv: float) -> None:
         """The command curriculum (``StageGoal.command_scale_*``): a full window of iterations at the
         current scale with the tracking and survival asked for widens the command ranges by one step.
@@ -503,6 +519,7 @@ class _StageLoop:
                                 sps=f"{row['steps_per_s']:.0f}", refresh=False)
                 reason = self.advanced(stats, surv, n_ep)
                 self._grow_kicks(surv)
+                self._grow_randomization(surv)
                 self._widen_commands(surv)
                 self._lower_assist(surv)
                 if reason is not None:
@@ -596,7 +613,8 @@ class _StageLoop:
         """Why the stage ends after this iteration (its criterion or its step budget), or None."""
         goal, steps = self.goal, self.steps
         tracking = self._tracking(stats)
-        if self.kick_scale >= 1.0 and self.command_scale >= 1.0 and not self.assisted and steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
+        if self.kick_scale >= 1.0 and self.command_scale >= 1.0 and self.randomization_scale >= 1.0 \
+                and not self.assisted and steps >= goal.min_steps and n_ep >= goal.min_episodes and surv >= goal.survival and \
                 (goal.tracking <= 0 or tracking >= goal.tracking):
             return (f"criterion: survival {surv:.3f} >= {goal.survival} over {n_ep:.0f} episodes' steps"
                     + (f", tracking {tracking:.2f} >= {goal.tracking}" if goal.tracking > 0 else ""))
@@ -604,6 +622,8 @@ class _StageLoop:
             kicks = f", kicks at {self.kick_scale:.0%} of their speed" if self.kick_scale < 1.0 else ""
             kicks += f", the assistant at {self.assist_scale:.0%}" if self.assisted else ""
             kicks += f", commands at {self.command_scale:.0%}" if self.command_scale < 1.0 else ""
+            kicks += f", robots at {self.randomization_scale:.0%} of the randomisation" \
+                if self.randomization_scale < 1.0 else ""
             return f"step budget: {steps:,} >= {goal.max_steps:,} (survival {surv:.3f}{kicks})"
         return None
 
