@@ -120,15 +120,15 @@ def test_curriculum_stages():
 
 
 def test_a_randomisation_scale_draws_the_robot_that_share_of_the_way_from_the_nominal_one(env):
-    """The randomisation curriculum's robots: at 0 the nominal robot (the latency still drawn), at 0.5
+    """The randomisation curriculum's robots: at 0 the nominal robot without action delay, at 0.5
     every continuous draw halfway between the nominal value and the full draw of the same key, the
-    backlash from the lower half of its range; at 0 the observation carries no noise."""
+    backlash and the delay from the lower half of their ranges; at 0 the observation carries no noise."""
     nominal = {"body_mass": env.body_mass0, "kp": env.kp0, "base_com": env.base_com0, "foot_pos": env.foot_pos0,
                "imu_tilt": np.zeros(3), "imu_offset": np.zeros(3), "timeconst_scale": 1.0, "backlash_deg": 0.0}
     for i in range(4):
         key = jax.random.PRNGKey(100 + i)
         full, half, zero = (env.randomize(key, s) for s in (1.0, 0.5, 0.0))
-        assert int(zero.action_delay) == int(full.action_delay)
+        assert int(zero.action_delay) == 0
         assert float(zero.noise_scale) == 0.0 and float(half.noise_scale) == 0.5 and float(full.noise_scale) == 1.0
         for name, value in nominal.items():
             np.testing.assert_allclose(np.asarray(getattr(zero, name)), value, atol=1e-7, err_msg=name)
@@ -140,6 +140,8 @@ def test_a_randomisation_scale_draws_the_robot_that_share_of_the_way_from_the_no
     hi = env.cfg.randomization.backlash_deg[1]
     half_play = [float(env.randomize(jax.random.PRNGKey(i), 0.5).backlash_deg) for i in range(40)]
     assert max(half_play) <= 0.5 * hi + 1e-6 and len(set(half_play)) > 2
+    # Uniform{0, 1, 2} steps at 1, its lower half {0, 1} at 0.5
+    assert {int(env.randomize(jax.random.PRNGKey(i), 0.5).action_delay) for i in range(40)} == {0, 1}
     # no observation noise at 0: two nominal robots at rest read exactly alike, at 1 they do not
     cmd = jnp.zeros(3)
     obs = {s: [np.asarray(env.start(jax.random.PRNGKey(7 + j), env.randomize(jax.random.PRNGKey(j), s), cmd).obs)

@@ -241,6 +241,10 @@ def test_observation_delay_interpolates_between_steps():
     assert 0.0070 < delays.mean() < 0.0082
     ints = np.asarray(jax.vmap(lambda k: latency.sample_action_delay(k, 2))(keys))
     assert set(np.unique(ints)) == {0, 1, 2}
+    # a randomisation curriculum's share: the delay's std halved (mean 3.99 ms), no action delay at 0
+    half = np.asarray(jax.vmap(lambda k: latency.sample_observation_delay(k, 0.010, 0.020, 0.5))(keys))
+    assert 0.0037 < half.mean() < 0.0042
+    assert set(np.unique(np.asarray(jax.vmap(lambda k: latency.sample_action_delay(k, 2, 0.0))(keys)))) == {0}
 
 
 # ---------------------------------------------------------------------- observation

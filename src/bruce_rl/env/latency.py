@@ -24,13 +24,22 @@ def action_buffer_push(buffer: jnp.ndarray, action: jnp.ndarray, delay: jnp.ndar
     return buffer, buffer[delay]
 
 
-def sample_action_delay(key: jax.Array, max_delay: int) -> jnp.ndarray:
-    return jax.random.randint(key, (), 0, max_delay + 1)
+def lowest_share(key: jax.Array, top: int, scale=1.0) -> jnp.ndarray:
+    """An integer uniform in ``{0, ..., top}``; below ``scale`` 1 (a randomisation curriculum),
+    uniform in its lowest ``scale x top + 1`` values instead (0 alone at scale 0)."""
+    scale = jnp.asarray(scale, jnp.float32)
+    low = jnp.minimum(jnp.floor(jax.random.uniform(key) * (scale * top + 1.0)).astype(jnp.int32), top)
+    return jnp.where(scale >= 1.0, jax.random.randint(key, (), 0, top + 1), low)
 
 
-def sample_observation_delay(key: jax.Array, std_s: float, step_s: float) -> jnp.ndarray:
-    """Delay in seconds: ``|N(0, std^2)|`` clipped to one control step."""
-    return jnp.minimum(jnp.abs(std_s * jax.random.normal(key, ())), step_s)
+def sample_action_delay(key: jax.Array, max_delay: int, scale=1.0) -> jnp.ndarray:
+    """Steps of action delay, Uniform{0, ..., max_delay} ([P] "Latency"; ``lowest_share``)."""
+    return lowest_share(key, max_delay, scale)
+
+
+def sample_observation_delay(key: jax.Array, std_s: float, step_s: float, scale=1.0) -> jnp.ndarray:
+    """Delay in seconds: ``|N(0, (scale x std)^2)|`` clipped to one control step."""
+    return jnp.minimum(jnp.abs(std_s * jax.random.normal(key, ())) * scale, step_s)
 
 
 def delayed_observation(obs_now: jnp.ndarray, obs_previous: jnp.ndarray, delay_s: jnp.ndarray,

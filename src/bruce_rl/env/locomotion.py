@@ -64,7 +64,9 @@ class Randomized:
     timeconst_scale: jax.Array   # solref time-constant scale
     terrain_pos: jax.Array       # [3] position of the height field's body (rough terrain only)
     imu_offset: jax.Array        # [3] IMU displacement from the base site, m
-    noise_scale: jax.Array       # [] the observation noise's share of ``disturbances.obs_noise`` (1: the paper's)
+    # [] the observation noise's and delay's share of ``disturbances.obs_noise`` and
+    # ``latency.obs_delay_std_s`` (1: the paper's; ``randomize``'s scale)
+    noise_scale: jax.Array
     # The floor under the feet (evaluation surfaces; training keeps the model's floor): where
     # ``floor_custom``, the floor and the feet geoms take these contact parameters, so the
     # foot-floor contact has exactly them (MuJoCo takes the max of two frictions and mixes the rest).
@@ -306,9 +308,9 @@ class LocomotionEnv:
 
         ``scale`` < 1 (a randomisation curriculum; 1 is the paper's): every draw of the robot and of
         the IMU moves that share of the way from the nominal robot to its drawn value (masses, gains,
-        CoM, foot contacts, IMU tilt and displacement, constraint stiffness), the backlash is drawn
-        from the lowest ``scale`` of its range, and the observation noise is ``scale`` x its amplitude.
-        The latency, the terrain and the floors are drawn as configured."""
+        CoM, foot contacts, IMU tilt and displacement, constraint stiffness), the backlash and the
+        action delay are drawn from the lowest ``scale`` of their ranges, and the observation's noise
+        and delay are ``scale`` x theirs. The terrain and the floors are drawn as configured."""
         r, lat, dist = self.cfg.randomization, self.cfg.latency, self.cfg.disturbances
         scale = jnp.asarray(scale, jnp.float32)
 
@@ -322,13 +324,11 @@ class LocomotionEnv:
                                                                          maxval=r.com_offset_m))
         span = jnp.asarray(r.foot_contact_offset_m)
         feet = toward(self.foot_pos0, self.foot_pos0 + jax.random.uniform(k[3], (2, 3), minval=-1.0, maxval=1.0) * span)
-        delay = latency.sample_action_delay(k[4], lat.max_action_delay_steps)
+        delay = latency.sample_action_delay(k[4], lat.max_action_delay_steps, scale)
         tilt = toward(0.0, jax.random.uniform(k[5], (3,), minval=-1.0, maxval=1.0) * dist.imu_tilt_rad)
         imu_offset = toward(0.0, jax.random.uniform(k[8], (3,), minval=-1.0, maxval=1.0) * dist.imu_displacement_m)
-        n_rows = self.solimp_table.shape[0]
         # the table's rows span the backlash range evenly: below scale 1, the first scale x (n - 1) + 1
-        low_rows = jnp.floor(jax.random.uniform(k[6]) * (scale * (n_rows - 1) + 1.0)).astype(jnp.int32)
-        row = jnp.where(scale >= 1.0, jax.random.randint(k[6], (), 0, n_rows), jnp.minimum(low_rows, n_rows - 1))
+        row = latency.lowest_share(k[6], self.solimp_table.shape[0] - 1, scale)
         lo_tc = r.constraint_timeconst_scale[0]
         tc = toward(lo_tc, jax.random.uniform(k[7], minval=lo_tc, maxval=r.constraint_timeconst_scale[1]))
         solref = self.solref_table[row].at[:, 0].multiply(tc)
@@ -721,7 +721,8 @@ class LocomotionEnv:
         raw = self._frame(sd, state.randomized, state.command, action, k_obs,
                           gait.shown(phase, self._ordered(state) | triggered, jnp), quat)
         obs_filter, frame_now = self._filter_frame(state.obs_filter, state.last_frame, raw)
-        delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s)
+        delay_s = latency.sample_observation_delay(k_delay, cfg.latency.obs_delay_std_s, cfg.control_dt_s,
+                                                   state.randomized.noise_scale)
         frame = latency.delayed_observation(frame_now, state.last_frame, delay_s, cfg.control_dt_s)
         # the sensor part only: the robot knows its command, clock and last action without delay
         frame = self.sensor_mask * frame + (1 - self.sensor_mask) * frame_now
