@@ -71,28 +71,22 @@ class StageGoal:
     randomization_scale_step: float = 0.1
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.command_scale_start <= 1.0:
-            raise UserError(f"command_scale_start must be in [0, 1] (1: the stage's command ranges, 0: "
-                            f"env.commands.start_*), got {self.command_scale_start}")
-        if self.command_scale_start < 1.0 and self.command_scale_step <= 0:
-            raise UserError(f"command_scale_step must be > 0 for the commands to widen from "
-                            f"{self.command_scale_start}, got {self.command_scale_step}")
-        if not 0.0 <= self.randomization_scale_start <= 1.0:
-            raise UserError(f"randomization_scale_start must be in [0, 1] (1: the stage's randomisation, 0: the "
-                            f"nominal robot), got {self.randomization_scale_start}")
-        if self.randomization_scale_start < 1.0 and self.randomization_scale_step <= 0:
-            raise UserError(f"randomization_scale_step must be > 0 for the randomisation to grow from "
-                            f"{self.randomization_scale_start}, got {self.randomization_scale_step}")
-        if not 0.0 <= self.kick_scale_start <= 1.0:
-            raise UserError(f"kick_scale_start must be in [0, 1] (1: the stage's kicks at full speed), "
-                            f"got {self.kick_scale_start}")
+        for name, meaning, grows in _SCALES:
+            begin, step = getattr(self, f"{name}_scale_start"), getattr(self, f"{name}_scale_step")
+            if not 0.0 <= begin <= 1.0:
+                raise UserError(f"{name}_scale_start must be in [0, 1] ({meaning}), got {begin}")
+            if begin < 1.0 and step <= 0:
+                raise UserError(f"{name}_scale_step must be > 0 for {grows} from {begin}, got {step}")
         if not 0.0 < self.assist_step <= 1.0:
             raise UserError(f"assist_step must be in (0, 1] (the share of env.assist_gain removed per step), "
                             f"got {self.assist_step}")
-        if self.kick_scale_start < 1.0 and self.kick_scale_step <= 0:
-            raise UserError(f"kick_scale_step must be > 0 for the kicks to grow from {self.kick_scale_start}, "
-                            f"got {self.kick_scale_step}")
 
+
+#: The curriculums whose scale starts at ``<name>_scale_start`` in [0, 1] and grows by ``<name>_scale_step``:
+#: what the start's ends mean, and what the step does
+_SCALES = (("command", "1: the stage's command ranges, 0: env.commands.start_*", "the commands to widen"),
+           ("randomization", "1: the stage's randomisation, 0: the nominal robot", "the randomisation to grow"),
+           ("kick", "1: the stage's kicks at full speed", "the kicks to grow"))
 
 @dataclasses.dataclass(frozen=True)
 class Stage:
