@@ -25,6 +25,8 @@ WALK = Path(__file__).resolve().parents[1] / "policies" / "walk"
     (["eval", "--controller", "sampling", "--state", "true", "--policy", "policies/walk"], ["--state", "--policy"]),
     (["eval", "--population", "8"], ["--population"]),
     (["eval", "--controller", "mpc", "--population", "8"], ["--population"]),
+    (["eval", "--controller", "mpc", "--push-stepping"], ["--push-stepping"]),
+    (["eval", "--controller", "sampling", "--push-stepping"], ["--push-stepping"]),
 ])
 def test_flags_that_do_not_apply_are_refused_by_name(tmp_path, monkeypatch, capsys, argv, needles):
     monkeypatch.chdir(tmp_path)

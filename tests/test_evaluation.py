@@ -178,6 +178,24 @@ def test_scenario_summaries_of_hand_made_runs():
     assert w["mean_forward_speed_mps"] == pytest.approx(0.15, abs=1e-3)
 
 
+def test_push_stepping_orders_only_the_push_and_one_leg_runs_to_step():
+    """``--push-stepping``: the same pushes (times, speeds, seeds) with the order to step in place;
+    the other scenarios as without it."""
+    from bruce_rl.env.config import stage
+    from bruce_rl.evaluation import scenarios
+
+    s, cfg = scenarios.suite("paper"), stage("kicks")
+    args = (s, 0.2, cfg.disturbances, cfg.control_dt_s, ("push", "one_leg", "walking", "surfaces"))
+    plain, ordered = scenarios.jobs(*args), scenarios.jobs(*args, push_stepping=True)
+    assert len(plain) == len(ordered)
+    for a, b in zip(plain, ordered):
+        assert (a.label, a.pushes, a.seed) == (b.label, b.pushes, b.seed)
+        pushed = a.scenario in ("push", "one_leg")
+        assert not a.step_in_place or a.scenario == "surfaces"
+        assert b.step_in_place == (pushed or a.step_in_place)
+    assert sum(b.scenario == "push" and b.step_in_place for b in ordered) == 5 * s.episodes
+
+
 def test_bad_policy_path_is_a_user_error(tmp_path):
     from bruce_rl.evaluation.suite import load
     from bruce_rl.files import UserError

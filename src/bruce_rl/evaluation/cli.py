@@ -30,6 +30,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         else:
             flags["--population"] = args.population
         who = "the model-based baseline" if args.controller == "mpc" else "the sampling oracle (true state)"
+        flags["--push-stepping"] = args.push_stepping
         refuse_flags(flags, f"--controller {args.controller} runs {who} in its own MuJoCo C loop",
                      "or use --controller rl")
     else:
@@ -39,7 +40,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                      "or use --controller sampling")
     run_suite(policy=args.policy or "zero", engine=args.engine, suite_name=args.suite, episodes=args.episodes, out=args.out,
               controller=args.controller, engine_gap_engine=args.engine_gap, only=only or DEFAULT_SCENARIOS,
-              videos=not args.no_video, mpc_state=args.state or "true", sampling_population=args.population or 64)
+              videos=not args.no_video, mpc_state=args.state or "true", sampling_population=args.population or 64,
+              push_stepping=args.push_stepping)
     return 0
 
 
@@ -95,6 +97,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--episodes", type=int, default=None, help="episodes per scenario (paper 10, quick 1)")
     p.add_argument("--only", default=None,
                    help=f"comma list of scenarios: {','.join(SCENARIOS)} (default: all but envelope)")
+    p.add_argument("--push-stepping", action="store_true",
+                   help="the push and one-leg scenarios with the order to step in place: how the policy's stepping "
+                        "gait recovers the same pushes (the paper's pushes find the robot standing)")
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--out", default="eval", help="output folder (results.json, results.md, runs.csv, PNG, MP4)")
     p.set_defaults(func=cmd_eval)

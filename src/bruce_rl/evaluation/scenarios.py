@@ -197,9 +197,11 @@ def training_kicks(dist: Disturbances, duration_s: float, dt: float, seed: int) 
 
 
 def jobs(s: Suite, walk_vx: float, disturbances: Disturbances, dt: float,
-         only: tuple[str, ...] = DEFAULT_SCENARIOS) -> list[Job]:
+         only: tuple[str, ...] = DEFAULT_SCENARIOS, push_stepping: bool = False) -> list[Job]:
     """Every run of suite ``s``; ``walk_vx`` is the walking command, ``disturbances`` the policy's
-    stage's (its kicks in the randomised robustness runs). Seeds differ per job and episode."""
+    stage's (its kicks in the randomised robustness runs). Seeds differ per job and episode.
+    ``push_stepping``: the push and one-leg runs with the order to step in place (the stepping
+    gait's recovery from the same pushes; the paper's pushes find the robot standing)."""
     out: list[Job] = []
     n = s.episodes
 
@@ -220,12 +222,12 @@ def jobs(s: Suite, walk_vx: float, disturbances: Disturbances, dt: float,
         for p in s.pushes:
             for e in range(n):
                 add(scenario="push", label=f"push/{p.name}", episode=e, duration_s=p.duration_s,
-                    pushes=((p.time_s, *p.velocity_mps),), video=s.videos and e == 0 and (p.name == "forward" or s.name == "paper"))
+                    pushes=((p.time_s, *p.velocity_mps),), step_in_place=push_stepping, video=s.videos and e == 0 and (p.name == "forward" or s.name == "paper"))
     if "one_leg" in only:
         o = s.one_leg
         for e in range(n):
             add(scenario="one_leg", label="one_leg", episode=e, duration_s=o.duration_s,
-                pushes=((o.time_s, *o.velocity_mps),), video=s.videos and e == 0 and s.name == "paper")
+                pushes=((o.time_s, *o.velocity_mps),), step_in_place=push_stepping, video=s.videos and e == 0 and s.name == "paper")
     if "walking" in only:
         w = s.walking
         vx = walk_vx if w.vx_mps is None else w.vx_mps

@@ -481,17 +481,21 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
              out: str | Path = "eval", controller: str = "rl", engine_gap_engine: str | None = None,
              only: tuple[str, ...] = scenarios.DEFAULT_SCENARIOS, videos: bool = True,
              progress: Callable[[str], None] | None = None, trajectories: list | None = None,
-             mpc_state: str = "true", sampling_population: int = 64) -> dict:
+             mpc_state: str = "true", sampling_population: int = 64, push_stepping: bool = False) -> dict:
     """Run suite ``suite_name`` (a name, or a ``scenarios.Suite`` as it stands: ``episodes`` is then
     ignored) and write everything into ``out``; return the results dict (``trajectories``: a list
     that receives every run's ``rollout.Trajectory``). ``mpc_state``: what the MPC reads, the
     simulator's state ("true") or the estimator's ("estimated"; ``rollout.run_mpc``);
-    ``sampling_population``: the sampling oracle's rollouts per decision."""
+    ``sampling_population``: the sampling oracle's rollouts per decision; ``push_stepping``: the push
+    and one-leg runs with the order to step in place (``scenarios.jobs``; the policy only)."""
     import platform
 
     from bruce_rl.evaluation import rollout
 
     progress = progress or rollout.say
+    if push_stepping and controller != "rl":
+        raise UserError(f"--push-stepping orders the policy to step in place; --controller {controller} has no "
+                        f"such order: drop --push-stepping or use --controller rl")
     t0 = time.time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -507,7 +511,7 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
         from bruce_rl.env.config import stage
 
         cfg = stage("stand")
-    job_list = scenarios.jobs(s, cfg.commands.vx_mps[1], cfg.disturbances, cfg.control_dt_s, only)
+    job_list = scenarios.jobs(s, cfg.commands.vx_mps[1], cfg.disturbances, cfg.control_dt_s, only, push_stepping)
     if not job_list:
         raise UserError(f"nothing to run: --only {','.join(only)} leaves no runs in suite {s.name}")
     progress(f"[eval] {controller} {policy} (stage {meta.get('stage')}), suite {s.name}, {s.episodes} episode(s), "
@@ -522,6 +526,9 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
         trajs, model, notes = _run_mpc(cfg, s, job_list, progress, mpc_state)
     if trajectories is not None:
         trajectories.extend(trajs)
+    if push_stepping:
+        notes.append("--push-stepping: the push and one-leg runs were ordered to step in place (the gait clock "
+                     "running at zero velocity); the paper's pushes find the robot standing")
     if act is None and controller == "rl":
         notes.append("policy 'zero': the servos hold the nominal pose (a fresh policy's behaviour)")
     if act is not None and meta.get("stage") in ("stand", "kicks", "terrain") and cfg.commands.step_probability == 0:
@@ -533,7 +540,7 @@ def run_suite(policy: str = "zero", engine: str = "mujoco", suite_name: str | sc
                "config": {"suite": dataclasses.asdict(s), "surfaces": {k: surf.as_dict(v) for k, v in surf.SURFACES.items()},
                           "nominal_action_delay_steps": min(1, cfg.latency.max_action_delay_steps)},
                "engine_gap": gap, "notes": notes, "policy_meta": {k: v for k, v in meta.items() if k in ("stage", "provenance")},
-               "mpc_state": mpc_state if controller == "mpc" else None,
+               "mpc_state": mpc_state if controller == "mpc" else None, "push_stepping": push_stepping,
                "estimator": estimator_errors(trajs) if controller == "mpc" and mpc_state == "estimated" else None}
     _write_results(results, trajs, s, model, out, progress, t0)
     return results
