@@ -463,6 +463,24 @@ def test_a_policy_without_the_gait_trigger_warm_starts_one_with_it_moving_the_mo
         _warm_state(checkpoint.save(tmp_path / "t", warm, {"stage": "stand"}), old.init(1), old)
 
 
+def test_a_held_trigger_std_stays_put_while_the_motors_std_is_learnt(tmp_path):
+    """``ppo.trigger_std`` > 0: the trigger's std is set to it at the start (over
+    ``ppo.trigger_init_std``) and no update moves it; the motors' stds are still learnt."""
+    from bruce_rl.training.checkpoint import load_policy
+
+    cfg = tiny('stages=["stand"]', f"stand.max_steps={2 * ITER}", "stand.min_steps=0", "eval_episodes=0",
+               "env.gait.trigger_hold_s=0.6",
+               "ppo.trigger_init_std=0.3", "ppo.trigger_std=0.2", "ppo.init_noise_std=0.05")
+    train(cfg, tmp_path / "run", say=lambda _m: None)
+    _, params, _ = load_policy(tmp_path / "run" / "stand" / "policy")
+    std = np.exp(np.asarray(params[1]["params"]["std_logparam"]["log_value"]))   # (normaliser, policy)
+    assert std.shape == (17,)
+    assert std[16] == pytest.approx(0.2, rel=1e-6)
+    assert np.max(np.abs(std[:16] - 0.05)) > 1e-4        # two updates moved the motors' stds
+    with pytest.raises(UserError, match="trigger_std must be >= 0"):
+        tiny("ppo.trigger_std=-0.1")
+
+
 def test_a_critic_without_the_tracked_velocity_resumes_with_it_valuing_as_before(tmp_path):
     """A checkpoint from before the critic's ``tracked_velocity`` (its input 3 entries shorter,
     saved by a learner of that size) resumes (``run._warm_state``) with the new entries' weights

@@ -75,6 +75,10 @@ class PPOConfig:
     # not always on
     trigger_init_mean: float = -0.7
     trigger_init_std: float = 0.3
+    # ours: 0 = the trigger's std is learned (from trigger_init_std); > 0 = held at this value from
+    # every start (fresh, warm start, resume). A learned std grew 0.3 -> 0.39 and fired the held
+    # clock on 98 % of the steps by noise alone, where the mode fired after no push (docs/training.md)
+    trigger_std: float = 0.0
     policy_hidden: tuple[int, ...] = (128, 128, 128)
     value_hidden: tuple[int, ...] = (256, 256, 256)
     seed: int = 0
@@ -92,6 +96,8 @@ class PPOConfig:
             raise UserError(f"ppo.exploration must be gaussian or sde, got {self.exploration!r}")
         if not self.trigger_init_std > 0:
             raise UserError(f"ppo.trigger_init_std must be > 0, got {self.trigger_init_std}")
+        if not self.trigger_std >= 0:
+            raise UserError(f"ppo.trigger_std must be >= 0 (0: learned, from ppo.trigger_init_std), got {self.trigger_std}")
         if self.exploration == "sde" and self.distribution != "normal":
             raise UserError("ppo.exploration=sde adds its noise before any squashing: set ppo.distribution=normal "
                             "(or ppo.exploration=gaussian for tanh_normal)")

@@ -250,6 +250,13 @@ def with_trigger(policy_params: dict, mean: float, std: float) -> dict:
     return {**policy_params, "params": {**p, "Dense_0": dense, "std_logparam": {"log_value": log_value}}}
 
 
+def with_trigger_std(policy_params: dict, std: float) -> dict:
+    """A Gaussian policy's parameters with its last action's (the gait trigger's) std set to ``std``."""
+    p = policy_params["params"]
+    log_value = jnp.asarray(p["std_logparam"]["log_value"]).at[-1].set(np.log(std))
+    return {**policy_params, "params": {**p, "std_logparam": {"log_value": log_value}}}
+
+
 def add_trigger(learner: "Learner", ts: TrainingState) -> TrainingState:
     """A state whose policy has one action fewer than ``learner``'s (a policy trained without the
     gait trigger) with the trigger added after its actions (``with_trigger``: the learner's initial
@@ -368,6 +375,8 @@ class Learner:
             (_, metrics), grads = self._loss_and_grad(params, normalizer_params, batch, key_loss)
             if not self.cfg.learn_noise_std:
                 grads = _frozen_std(grads)
+            elif self.cfg.trigger_std > 0 and getattr(self.env, "gait_trigger", False):
+                grads = _frozen_trigger_std(grads)
             if self.cfg.learning_rate_schedule == "ADAPTIVE_KL":
                 # Brax's schedule (as rsl_rl's): divide the rate by 1.5 when the update moved the
                 # policy by more than twice the desired KL, multiply when by less than half
@@ -501,6 +510,14 @@ def _frozen_std(grads: ppo_losses.PPONetworkParams) -> ppo_losses.PPONetworkPara
     noise = ("std_logparam", sde.PARAM)
     policy = jax.tree_util.tree_map_with_path(
         lambda path, g: jnp.zeros_like(g) if any(getattr(k, "key", None) in noise for k in path) else g, grads.policy)
+    return grads.replace(policy=policy)
+
+
+def _frozen_trigger_std(grads: ppo_losses.PPONetworkParams) -> ppo_losses.PPONetworkParams:
+    """The gradients with the gait trigger's (the last action's) log std zeroed (``ppo.trigger_std``)."""
+    p = grads.policy["params"]
+    log_value = p["std_logparam"]["log_value"].at[-1].set(0.0)
+    policy = {**grads.policy, "params": {**p, "std_logparam": {"log_value": log_value}}}
     return grads.replace(policy=policy)
 
 
