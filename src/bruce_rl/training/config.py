@@ -76,8 +76,8 @@ class PPOConfig:
     trigger_init_mean: float = -0.7
     trigger_init_std: float = 0.3
     # ours: 0 = the trigger's std is learned (from trigger_init_std); > 0 = held at this value from
-    # every start (fresh, warm start, resume). A learned std grew 0.3 -> 0.39 and fired the held
-    # clock on 98 % of the steps by noise alone, where the mode fired after no push (docs/training.md)
+    # every start (fresh, warm start, resume), so that a grown std cannot run the held clock by
+    # noise where the trigger's mean would not (measured: docs/training.md, BT / BT2)
     trigger_std: float = 0.0
     policy_hidden: tuple[int, ...] = (128, 128, 128)
     value_hidden: tuple[int, ...] = (256, 256, 256)
