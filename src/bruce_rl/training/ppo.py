@@ -246,15 +246,15 @@ def with_trigger(policy_params: dict, mean: float, std: float) -> dict:
     if sde.PARAM in p:
         raise UserError("the gait trigger (env.gait.trigger_hold_s > 0) has no gSDE form: set ppo.exploration=gaussian")
     dense = {"kernel": p["Dense_0"]["kernel"].at[:, -1].set(0.0), "bias": p["Dense_0"]["bias"].at[-1].set(mean)}
-    log_value = p["std_logparam"]["log_value"].at[-1].set(np.log(std))
-    return {**policy_params, "params": {**p, "Dense_0": dense, "std_logparam": {"log_value": log_value}}}
+    return _with_trigger_log_std({**policy_params, "params": {**p, "Dense_0": dense}}, np.log(std))
 
 
-def with_trigger_std(policy_params: dict, std: float) -> dict:
-    """A Gaussian policy's parameters with its last action's (the gait trigger's) std set to ``std``."""
-    p = policy_params["params"]
-    log_value = jnp.asarray(p["std_logparam"]["log_value"]).at[-1].set(np.log(std))
-    return {**policy_params, "params": {**p, "std_logparam": {"log_value": log_value}}}
+def _with_trigger_log_std(policy_tree: dict, value) -> dict:
+    """A Gaussian policy's parameter tree (or its gradients) with the last action's (the gait
+    trigger's) ``std_logparam`` entry set to ``value``."""
+    p = policy_tree["params"]
+    log_value = jnp.asarray(p["std_logparam"]["log_value"]).at[-1].set(value)
+    return {**policy_tree, "params": {**p, "std_logparam": {"log_value": log_value}}}
 
 
 def add_trigger(learner: "Learner", ts: TrainingState) -> TrainingState:
@@ -293,6 +293,8 @@ class Learner:
         self.network = make_networks(cfg, env.observation_size, env.privileged_size, env.action_size)
         self.make_policy = ppo_networks.make_inference_fn(self.network)
         self.optimizer = make_optimizer(cfg)
+        # ppo.trigger_std: the trigger's std set at every start (held_trigger_std) and never updated
+        self.holds_trigger_std = cfg.trigger_std > 0 and getattr(env, "gait_trigger", False)
         loss_fn = functools.partial(
             ppo_losses.compute_ppo_loss, ppo_network=self.network, entropy_cost=cfg.entropy_cost,
             discounting=cfg.discounting, reward_scaling=cfg.reward_scaling, gae_lambda=cfg.gae_lambda,
@@ -322,6 +324,13 @@ class Learner:
         spec = obs_spec(self.env.observation_size, self.env.privileged_size)
         return TrainingState(params, self.optimizer.init(params), running_statistics.init_state(spec), k_run,
                              jnp.zeros((), jnp.int32))
+
+    def held_trigger_std(self, ts: TrainingState) -> TrainingState:
+        """``ts`` with the trigger's std at ``ppo.trigger_std`` where the learner holds it (else as is)."""
+        if not self.holds_trigger_std:
+            return ts
+        policy = _with_trigger_log_std(ts.params.policy, np.log(self.cfg.trigger_std))
+        return ts.replace(params=ts.params.replace(policy=policy))
 
     def replicate(self, ts: TrainingState):
         """One copy per device, placed as the iteration's own outputs are (through a pmap of the same
@@ -375,8 +384,8 @@ class Learner:
             (_, metrics), grads = self._loss_and_grad(params, normalizer_params, batch, key_loss)
             if not self.cfg.learn_noise_std:
                 grads = _frozen_std(grads)
-            elif self.cfg.trigger_std > 0 and getattr(self.env, "gait_trigger", False):
-                grads = _frozen_trigger_std(grads)
+            elif self.holds_trigger_std:
+                grads = grads.replace(policy=_with_trigger_log_std(grads.policy, 0.0))
             if self.cfg.learning_rate_schedule == "ADAPTIVE_KL":
                 # Brax's schedule (as rsl_rl's): divide the rate by 1.5 when the update moved the
                 # policy by more than twice the desired KL, multiply when by less than half
@@ -510,14 +519,6 @@ def _frozen_std(grads: ppo_losses.PPONetworkParams) -> ppo_losses.PPONetworkPara
     noise = ("std_logparam", sde.PARAM)
     policy = jax.tree_util.tree_map_with_path(
         lambda path, g: jnp.zeros_like(g) if any(getattr(k, "key", None) in noise for k in path) else g, grads.policy)
-    return grads.replace(policy=policy)
-
-
-def _frozen_trigger_std(grads: ppo_losses.PPONetworkParams) -> ppo_losses.PPONetworkParams:
-    """The gradients with the gait trigger's (the last action's) log std zeroed (``ppo.trigger_std``)."""
-    p = grads.policy["params"]
-    log_value = p["std_logparam"]["log_value"].at[-1].set(0.0)
-    policy = {**grads.policy, "params": {**p, "std_logparam": {"log_value": log_value}}}
     return grads.replace(policy=policy)
 
 

@@ -251,10 +251,7 @@ def _train_stage(cfg, run_dir, stage, previous, rec, progress, budget, say) -> b
     learner = _learner(env, cfg.ppo)
     ts, warm_start, wall0 = _starting_state(cfg, run_dir, stage, previous, learner.init(cfg.ppo.seed), goal, say,
                                             learner)
-    if cfg.ppo.trigger_std > 0 and env.gait_trigger:
-        from bruce_rl.training.ppo import with_trigger_std
-
-        ts = ts.replace(params=ts.params.replace(policy=with_trigger_std(ts.params.policy, cfg.ppo.trigger_std)))
+    ts = learner.held_trigger_std(ts)
     rec["status"] = "running"
     if warm_start is not None or "warm_start" not in rec:
         rec["warm_start"] = warm_start
