@@ -482,6 +482,39 @@ def test_command_ranges_move_linearly_from_the_start_box_to_the_stage_ranges():
         Commands(start_vx_mps=(0.3, 0.2))
 
 
+def test_the_trigger_teacher_pulls_the_trigger_while_a_push_allows_steps_and_never_outside_training():
+    """``gait.trigger_teacher``: whatever the action's trigger entry, the clock runs from the step
+    after a large kick for as long as the push allowance lasts (+ ``trigger_hold_s``) and never
+    without a push; a trained policy's robot and the end-of-stage evaluation have no teacher."""
+    from bruce_rl.config_io import to_dict
+    from bruce_rl.env.gait import Gait
+    from bruce_rl.policy.trained import TrainedPolicy
+    from bruce_rl.training.run import unassisted
+
+    base = stage("kicks")
+    hold, push = 0.1, base.gait.push_hold_s
+    cfg = dataclasses.replace(base, disturbances=dataclasses.replace(base.disturbances, small_kicks=False),
+                              gait=dataclasses.replace(base.gait, trigger_hold_s=hold, trigger_teacher=True))
+    env = LocomotionEnv.from_config(cfg)
+    step = jax.jit(env.step)
+    s0 = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), command=jnp.zeros(3), step_order=jnp.array(False))
+    fire, never = jnp.r_[jnp.zeros(16), 1.0], jnp.r_[jnp.zeros(16), -1.0]
+    assert float(step(s0, fire).metrics["gait/triggered"]) == 0.0          # the action's entry is not read
+    s = step(dataclasses.replace(s0, step=jnp.asarray(cfg.disturbances.kick_interval_steps - 1)), never)
+    assert float(s.push_timer) == pytest.approx(push)
+    triggered = []
+    for _ in range(round((push + hold) / cfg.control_dt_s) + 5):
+        s = step(s, never)
+        triggered.append(float(s.metrics["gait/triggered"]))
+    runs = round(push / cfg.control_dt_s) + round(hold / cfg.control_dt_s)
+    assert all(t == 1.0 for t in triggered[:runs - 1]) and triggered[-4:] == [0.0] * 4
+    assert unassisted(env).cfg.gait.trigger_teacher is False
+    policy = TrainedPolicy(None, None, (), {"env": to_dict(cfg)})
+    assert policy.env_config.gait.trigger_teacher is False and policy.env_config.gait.trigger_hold_s == hold
+    with pytest.raises(ValueError, match="trigger_teacher"):
+        Gait(trigger_teacher=True, push_hold_s=0.6)
+
+
 def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
     """``gait.py``: at zero command with no order, the stand-still penalty (and the capture point)
     acts until a large kick; then it is off (the air-time reward on) for ``push_hold_s``; an order

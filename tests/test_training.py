@@ -481,6 +481,54 @@ def test_a_held_trigger_std_stays_put_while_the_motors_std_is_learnt(tmp_path):
         tiny("ppo.trigger_std=-0.1")
 
 
+def test_the_trigger_loss_is_its_formula_and_teaches_the_trigger_to_fire_on_what_marks_a_push():
+    """``ppo.trigger_supervision``'s loss: ``mean (mu_trigger - y)^2`` with y = +1 where the critic's
+    push allowance runs; a few Adam steps on it make the trigger's mean positive exactly where the
+    policy's observation carries the push's mark (here: its first entry above 1), also on unseen
+    observations. And it is refused without a trigger or a push allowance to learn from."""
+    import optax
+
+    from bruce_rl.env.locomotion import PRIVILEGED_SIZE, privileged_columns
+    from bruce_rl.training.config import PPOConfig
+    from bruce_rl.training.ppo import Learner, fresh_policy_tree, make_networks, trigger_loss, with_trigger
+
+    n_obs = 6
+    net = make_networks(PPOConfig(policy_hidden=(32, 32), value_hidden=(8,)), n_obs, PRIVILEGED_SIZE, 17)
+    tree = fresh_policy_tree(net, n_obs, PRIVILEGED_SIZE)
+    norm, params = tree["normalizer"], with_trigger(tree["policy"], -0.7, 0.3)   # mean -0.7 everywhere
+    push = privileged_columns("gait")[0]
+
+    def batch(seed, n=512):
+        obs = np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (n, n_obs)))
+        pushed = obs[:, 0] > 1.0
+        critic = np.zeros((n, PRIVILEGED_SIZE), np.float32)
+        critic[:, push] = np.where(pushed, 0.5, 0.0)         # the allowance's time left / push_hold_s
+        return {"state": jnp.asarray(obs), "privileged_state": jnp.asarray(critic)}, pushed
+
+    data, pushed = batch(1)
+    by_hand = np.mean(np.where(pushed, (-0.7 - 1.0) ** 2, (-0.7 + 1.0) ** 2))
+    assert float(trigger_loss(net, params, norm, data)) == pytest.approx(by_hand, rel=1e-5)
+    loss = jax.jit(lambda p: trigger_loss(net, p, norm, data))
+    opt = optax.adam(3e-3)
+
+    @jax.jit
+    def step(p, s):
+        updates, s = opt.update(jax.grad(loss)(p), s)
+        return optax.apply_updates(p, updates), s
+
+    p, s = params, opt.init(params)
+    for _ in range(400):
+        p, s = step(p, s)
+    fresh, fresh_pushed = batch(2)
+    mu = np.asarray(net.policy_network.apply(norm, p, {"state": fresh["state"]})[0][:, -1])
+    assert np.mean((mu > 0) == fresh_pushed) > 0.95 and fresh_pushed.mean() > 0.1
+    env = stage_env(tiny(), "stand")
+    with pytest.raises(UserError, match="trigger_supervision > 0 trains the gait trigger"):
+        Learner(env, dataclasses.replace(tiny().ppo, trigger_supervision=1.0))   # no trigger in this env
+    with pytest.raises(UserError, match="trigger_supervision must be >= 0"):
+        tiny("ppo.trigger_supervision=-1")
+
+
 def test_a_critic_without_the_tracked_velocity_resumes_with_it_valuing_as_before(tmp_path):
     """A checkpoint from before the critic's ``tracked_velocity`` (its input 3 entries shorter,
     saved by a learner of that size) resumes (``run._warm_state``) with the new entries' weights

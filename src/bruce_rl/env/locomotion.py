@@ -621,7 +621,8 @@ class LocomotionEnv:
         cfg = self.cfg
         action = jnp.clip(action, -1.0, 1.0)
         # the gait trigger (gait.py) after the motors' entries; ``action`` is the motors' from here
-        trigger_timer = (gait.trigger_timer(state.trigger_timer, action[self.nu], cfg.gait, cfg.control_dt_s, jnp)
+        trigger = jnp.where(state.push_timer > 0, 1.0, -1.0) if cfg.gait.trigger_teacher else action[self.nu]
+        trigger_timer = (gait.trigger_timer(state.trigger_timer, trigger, cfg.gait, cfg.control_dt_s, jnp)
                          if self.gait_trigger else state.trigger_timer)
         action = action[:self.nu]
         triggered = trigger_timer > 0

@@ -37,15 +37,17 @@ class TrainedPolicy:
         training wheels (``model.sole_extension_m``) come off wherever a trained policy runs
         (evaluation, play, deployment), so it is never judged on a robot with longer feet; and so
         does the propelling assistant (``assist_gain``), and the kicks are the stage's, without the
-        per-environment levels of their training curriculum (``disturbances.kick_level_*``); its
+        per-environment levels of their training curriculum (``disturbances.kick_level_*``), the
+        trigger its own (no ``gait.trigger_teacher``); its
         episodes start in the standing keyframe (no ``start_states``)."""
         from bruce_rl.config_io import from_dict
         from bruce_rl.env.config import EnvConfig
 
         cfg = from_dict(EnvConfig, self.meta["env"])
         return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, sole_extension_m=0.0), assist_gain=0.0,
-                                   start_states="", start_state_probability=0.0, disturbances=dataclasses.replace(cfg.disturbances, kick_level_up=0.0,
-                                                                    kick_level_down=0.0))
+                                   start_states="", start_state_probability=0.0,
+                                   gait=dataclasses.replace(cfg.gait, trigger_teacher=False),
+                                   disturbances=dataclasses.replace(cfg.disturbances, kick_level_up=0.0, kick_level_down=0.0))
 
     @functools.cached_property
     def act(self) -> Callable:

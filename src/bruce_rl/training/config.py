@@ -79,6 +79,11 @@ class PPOConfig:
     # every start (fresh, warm start, resume), so that a grown std cannot run the held clock by
     # noise where the trigger's mean would not (measured: docs/training.md, BT / BT2)
     trigger_std: float = 0.0
+    # ours: > 0 adds this weight x mean (trigger mean - target)^2 to the loss, the target +1 within
+    # env.gait.push_hold_s after a large kick (the critic's push allowance) and -1 otherwise: the
+    # trigger learns to detect a push from the policy's own observation (training/ppo.py,
+    # trigger_loss), where PPO's return alone did not teach when to fire (docs/training.md, BT2)
+    trigger_supervision: float = 0.0
     policy_hidden: tuple[int, ...] = (128, 128, 128)
     value_hidden: tuple[int, ...] = (256, 256, 256)
     seed: int = 0
@@ -98,6 +103,9 @@ class PPOConfig:
             raise UserError(f"ppo.trigger_init_std must be > 0, got {self.trigger_init_std}")
         if not self.trigger_std >= 0:
             raise UserError(f"ppo.trigger_std must be >= 0 (0: learned, from ppo.trigger_init_std), got {self.trigger_std}")
+        if not self.trigger_supervision >= 0:
+            raise UserError(f"ppo.trigger_supervision must be >= 0 (0: the trigger learnt from the return alone), "
+                            f"got {self.trigger_supervision}")
         if self.exploration == "sde" and self.distribution != "normal":
             raise UserError("ppo.exploration=sde adds its noise before any squashing: set ppo.distribution=normal "
                             "(or ppo.exploration=gaussian for tanh_normal)")

@@ -11,7 +11,8 @@ the observation normaliser (``running_statistics``). ``Learner.iteration`` is on
 step (rollout, normaliser update, ``num_updates_per_batch`` epochs of minibatch SGD), pmapped
 over the local devices like Brax's (``jax.distributed.initialize()`` before building the
 learner extends it over hosts). Beyond Brax (and the paper), ``ppo.symmetry_weight`` adds a
-mirror loss on the policy's mean (``symmetry_loss``), ``ppo.noise_hold_steps`` holds the
+mirror loss on the policy's mean (``symmetry_loss``), ``ppo.trigger_supervision`` a push
+detector's loss on the gait trigger's mean (``trigger_loss``), ``ppo.noise_hold_steps`` holds the
 exploration noise and ``ppo.exploration="sde"`` makes it state-dependent (``training/sde.py``).
 """
 
@@ -36,7 +37,7 @@ from brax.training.agents.ppo import optimizer as ppo_optimizer
 
 from bruce_rl.files import UserError
 from bruce_rl.env import symmetry
-from bruce_rl.env.locomotion import LocomotionEnv
+from bruce_rl.env.locomotion import LocomotionEnv, privileged_columns
 from bruce_rl.model import ACTUATORS
 from bruce_rl.training import sde
 from bruce_rl.training.config import PPOConfig
@@ -301,6 +302,12 @@ class Learner:
             clipping_epsilon=cfg.clipping_epsilon, normalize_advantage=cfg.normalize_advantage)
         if cfg.symmetry_weight > 0:
             loss_fn = _with_symmetry_loss(loss_fn, self.network, mirror_of(env), cfg.symmetry_weight)
+        if cfg.trigger_supervision > 0:
+            if not getattr(env, "gait_trigger", False) or not env.cfg.gait.push_hold_s > 0:
+                raise UserError("ppo.trigger_supervision > 0 trains the gait trigger to detect pushes: it needs "
+                                "env.gait.trigger_hold_s > 0 (the trigger) and env.gait.push_hold_s > 0 (the push "
+                                "allowance it learns to detect); set them, or ppo.trigger_supervision=0")
+            loss_fn = _with_trigger_loss(loss_fn, self.network, cfg.trigger_supervision)
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         # devices=None: JAX's own placement, whose axis spans every host's devices
         pmap = functools.partial(jax.pmap, axis_name=AXIS, devices=None if devices is None else self.devices)
@@ -489,6 +496,26 @@ def _with_symmetry_loss(loss_fn, network, mirror: symmetry.Mirror, weight: float
         total, metrics = loss_fn(params, normalizer_params, data, rng)
         sym = symmetry_loss(network, params.policy, normalizer_params, data.observation[POLICY_KEY], mirror)
         return total + weight * sym, {**metrics, "symmetry_loss": sym}
+    return loss
+
+
+def trigger_loss(network, policy_params, normalizer_params, observation: dict):
+    """``mean (mu_trigger(o) - y)^2`` over the batch, ``mu_trigger`` the gait trigger's mean (the
+    Gaussian's loc; the trigger fires where the sampled action is > 0, the mode where ``mu`` is) and
+    ``y`` +1 where the critic's observation of the same step shows the push allowance running (a
+    large kick within ``env.gait.push_hold_s``), -1 elsewhere: a push detector on the policy's own
+    observation, supervised by what only the simulation knows."""
+    mu = network.policy_network.apply(normalizer_params, policy_params, {POLICY_KEY: observation[POLICY_KEY]})[0]
+    pushed = observation[CRITIC_KEY][..., privileged_columns("gait")[0]] > 0
+    return jnp.mean((mu[..., -1] - jnp.where(pushed, 1.0, -1.0)) ** 2)
+
+
+def _with_trigger_loss(loss_fn, network, weight: float):
+    """``loss_fn`` plus ``weight`` x ``trigger_loss`` (reported as ``trigger_loss``)."""
+    def loss(params, normalizer_params, data, rng):
+        total, metrics = loss_fn(params, normalizer_params, data, rng)
+        trig = trigger_loss(network, params.policy, normalizer_params, data.observation)
+        return total + weight * trig, {**metrics, "trigger_loss": trig}
     return loss
 
 

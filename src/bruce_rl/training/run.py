@@ -683,16 +683,18 @@ def _actuators():
 
 def unassisted(env, engine: str = "mujoco"):
     """``env`` without the training aids that move during training, the propelling assistant
-    (``env.assist_gain``) and the per-environment kick levels (``disturbances.kick_level_up``),
-    every episode from the standing keyframe (no ``start_states``): what the policy does alone,
+    (``env.assist_gain``), the per-environment kick levels (``disturbances.kick_level_up``) and
+    the trigger's teacher (``gait.trigger_teacher``), every episode from the standing keyframe (no ``start_states``): what the policy does alone,
     under the kicks it is given (``env`` itself where it has none of them)."""
     from bruce_rl.env.locomotion import LocomotionEnv
 
     d = env.cfg.disturbances
-    if env.cfg.assist_gain == 0.0 and not d.kick_levels and env.cfg.start_state_probability == 0.0:
+    if (env.cfg.assist_gain == 0.0 and not d.kick_levels and env.cfg.start_state_probability == 0.0
+            and not env.cfg.gait.trigger_teacher):
         return env
     return LocomotionEnv.from_config(dataclasses.replace(
         env.cfg, assist_gain=0.0, start_states="", start_state_probability=0.0,
+        gait=dataclasses.replace(env.cfg.gait, trigger_teacher=False),
         disturbances=dataclasses.replace(d, kick_level_up=0.0, kick_level_down=0.0)), engine)
 
 
