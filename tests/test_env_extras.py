@@ -482,37 +482,26 @@ def test_command_ranges_move_linearly_from_the_start_box_to_the_stage_ranges():
         Commands(start_vx_mps=(0.3, 0.2))
 
 
-def test_the_trigger_teacher_pulls_the_trigger_while_a_push_allows_steps_and_never_outside_training():
-    """``gait.trigger_teacher``: whatever the action's trigger entry, the clock runs from the step
-    after a large kick for as long as the push allowance lasts (+ ``trigger_hold_s``) and never
-    without a push; a trained policy's robot and the end-of-stage evaluation have no teacher."""
+def test_the_trigger_teacher_is_a_share_of_episodes_and_never_outside_training():
+    """``gait.trigger_teacher``: the share of episodes drawn with the teacher; a trained policy's
+    robot and the end-of-stage evaluation have none."""
     from bruce_rl.config_io import to_dict
     from bruce_rl.env.gait import Gait
     from bruce_rl.policy.trained import TrainedPolicy
     from bruce_rl.training.run import unassisted
 
     base = stage("kicks")
-    hold, push = 0.1, base.gait.push_hold_s
-    cfg = dataclasses.replace(base, disturbances=dataclasses.replace(base.disturbances, small_kicks=False),
-                              gait=dataclasses.replace(base.gait, trigger_hold_s=hold, trigger_teacher=True))
+    cfg = dataclasses.replace(base, gait=dataclasses.replace(base.gait, trigger_hold_s=0.1, trigger_teacher=0.5))
     env = LocomotionEnv.from_config(cfg)
-    step = jax.jit(env.step)
-    s0 = dataclasses.replace(env.reset(jax.random.PRNGKey(0)), command=jnp.zeros(3), step_order=jnp.array(False))
-    fire, never = jnp.r_[jnp.zeros(16), 1.0], jnp.r_[jnp.zeros(16), -1.0]
-    assert float(step(s0, fire).metrics["gait/triggered"]) == 0.0          # the action's entry is not read
-    s = step(dataclasses.replace(s0, step=jnp.asarray(cfg.disturbances.kick_interval_steps - 1)), never)
-    assert float(s.push_timer) == pytest.approx(push)
-    triggered = []
-    for _ in range(round((push + hold) / cfg.control_dt_s) + 5):
-        s = step(s, never)
-        triggered.append(float(s.metrics["gait/triggered"]))
-    runs = round(push / cfg.control_dt_s) + round(hold / cfg.control_dt_s)
-    assert all(t == 1.0 for t in triggered[:runs - 1]) and triggered[-4:] == [0.0] * 4
-    assert unassisted(env).cfg.gait.trigger_teacher is False
+    drawn = jax.vmap(lambda k: env.randomize(k, 1.0).trigger_teacher)(jax.random.split(jax.random.PRNGKey(3), 400))
+    assert 0.4 < float(np.mean(drawn)) < 0.6 and not bool(env.nominal_randomization().trigger_teacher)
+    assert unassisted(env).cfg.gait.trigger_teacher == 0.0
     policy = TrainedPolicy(None, None, (), {"env": to_dict(cfg)})
-    assert policy.env_config.gait.trigger_teacher is False and policy.env_config.gait.trigger_hold_s == hold
+    assert policy.env_config.gait.trigger_teacher == 0.0 and policy.env_config.gait.trigger_hold_s == 0.1
     with pytest.raises(ValueError, match="trigger_teacher"):
-        Gait(trigger_teacher=True, push_hold_s=0.6)
+        Gait(trigger_teacher=1.0, push_hold_s=0.6)
+    with pytest.raises(ValueError, match="share of the episodes"):
+        Gait(trigger_teacher=1.5, push_hold_s=0.6, trigger_hold_s=0.6)
 
 
 def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
@@ -520,7 +509,8 @@ def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
     acts until a large kick; then it is off (the air-time reward on) for ``push_hold_s``; an order
     to step in place turns on the feet-phase and swing-load terms instead. The gait trigger
     (``trigger_hold_s`` 0.1 s: 5 control steps, the action's 17th entry) runs the clock without
-    an order; it pays the feet-phase term only while a push allows steps."""
+    an order; it pays the feet-phase term only while a push allows steps, and in an episode of
+    the trigger's teacher the push allowance pulls it."""
     from bruce_rl.env.gait import Gait
 
     base = stage("kicks")
@@ -560,6 +550,16 @@ def test_a_large_kick_allows_steps_for_push_hold_s_and_an_order_asks_for_them():
     assert float(pushed_triggered.metrics["reward/swing_load"]) < 0.0
     later = step(kicked, a)
     assert float(later.push_timer) == pytest.approx(cfg.gait.push_hold_s - cfg.control_dt_s)
+    # gait.trigger_teacher: an episode it draws has its clock run from the step after a large kick for
+    # the push allowance (+ trigger_hold_s) whatever the action's entry says, and never without a push
+    taught = dataclasses.replace(s0, randomized=dataclasses.replace(s0.randomized, trigger_teacher=jnp.array(True)))
+    assert float(step(taught, a.at[16].set(1.0)).metrics["gait/triggered"]) == 0.0
+    s = step(dataclasses.replace(taught, step=jnp.asarray(cfg.disturbances.kick_interval_steps - 1)), a)
+    run = []
+    for _ in range(round((cfg.gait.push_hold_s + 0.1) / cfg.control_dt_s) + 5):
+        s = step(s, a)
+        run.append(float(s.metrics["gait/triggered"]))
+    assert all(t == 1.0 for t in run[:round(cfg.gait.push_hold_s / cfg.control_dt_s) + 4]) and run[-4:] == [0.0] * 4
     ordered = step(dataclasses.replace(s0, step_order=jnp.array(True)), a)
     assert float(ordered.metrics["reward/stand_still"]) == 0.0 and float(ordered.metrics["gait/ordered"]) == 1.0
     assert float(ordered.metrics["reward/feet_phase"]) > 0.0 and float(ordered.metrics["reward/swing_load"]) < 0.0

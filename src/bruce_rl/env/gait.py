@@ -17,9 +17,10 @@ docs/training.md). Two additions, each a setting whose default is the paper's:
   ``trigger_hold_s``, so the policy can call up, when it feels a push, the stepping in place it
   learnt on order. Triggered and pushed, the feet-phase and swing-load terms pay as when ordered;
   triggered without a push changes no reward (the stand-still penalty still applies).
-  ``Gait.trigger_teacher`` (training only): the environment pulls the trigger itself, exactly while
-  the push allowance runs, whatever the action's entry; the policy's motors then learn to use the
-  stepping on a push while its trigger learns to detect one (``ppo.trigger_supervision``).
+  ``Gait.trigger_teacher`` (training only): in this share of the episodes the environment pulls
+  the trigger itself, exactly while the push allowance runs, whatever the action's entry; the
+  policy's motors then learn to use the stepping on a push there, while in the other episodes its
+  trigger learns to detect one on its own (``ppo.trigger_supervision``).
 
 No JAX at import: ``xp`` is numpy (the runtime) or ``jax.numpy`` (the environment).
 """
@@ -39,16 +40,18 @@ class Gait:
     # s the clock runs after the policy's trigger fires (the runs in docs/training.md: 0.6, about
     # one gait cycle at 1.9 Hz); 0 = no trigger, the paper's action (the motors only)
     trigger_hold_s: float = 0.0
-    # ours, training only (off wherever a trained policy runs): the trigger pulled by the push
-    # allowance (push_timer > 0) instead of the action's entry
-    trigger_teacher: bool = False
+    # ours, training only (0 wherever a trained policy runs): the share of episodes whose trigger
+    # the push allowance pulls (push_timer > 0) instead of the action's entry
+    trigger_teacher: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.push_hold_s >= 0:
             raise ValueError(f"gait.push_hold_s must be >= 0, got {self.push_hold_s}")
         if not self.trigger_hold_s >= 0:
             raise ValueError(f"gait.trigger_hold_s must be >= 0 (0: no gait trigger), got {self.trigger_hold_s}")
-        if self.trigger_teacher and not (self.trigger_hold_s > 0 and self.push_hold_s > 0):
+        if not 0.0 <= self.trigger_teacher <= 1.0:
+            raise ValueError(f"gait.trigger_teacher is a share of the episodes, in [0, 1]; got {self.trigger_teacher}")
+        if self.trigger_teacher > 0 and not (self.trigger_hold_s > 0 and self.push_hold_s > 0):
             raise ValueError("gait.trigger_teacher pulls the gait trigger while the push allowance runs: it needs "
                              f"gait.trigger_hold_s > 0 and gait.push_hold_s > 0, got {self.trigger_hold_s}, {self.push_hold_s}")
 

@@ -74,6 +74,9 @@ class Randomized:
     floor_solref: jax.Array      # [2]
     floor_solimp: jax.Array      # [5]
     floor_custom: jax.Array      # bool
+    # the environment pulls the gait trigger while a push allows steps (training only: a share
+    # ``gait.trigger_teacher`` of the episodes)
+    trigger_teacher: jax.Array   # bool
 
 
 @jax.tree_util.register_dataclass
@@ -340,9 +343,10 @@ class LocomotionEnv:
             terrain = jnp.concatenate([shift, (height - top)[None]])
         # its own stream (fold_in), so the draws above stay those of the paper's randomisation
         floor = self._random_floor(jax.random.fold_in(key, 11)) if r.floor_probability > 0 else self._model_floor()
+        teacher = jax.random.uniform(jax.random.fold_in(key, 12)) < self.cfg.gait.trigger_teacher
         return Randomized(mass, kp, com, feet, delay, tilt, solref,
                           self.solimp_table[row], jnp.asarray(self.backlash_grid, jnp.float32)[row], tc, terrain,
-                          imu_offset, scale, *floor)
+                          imu_offset, scale, *floor, teacher)
 
     def _random_floor(self, key):
         """A foot-floor contact drawn from ``Randomization.floor_*`` in a share ``floor_probability``
@@ -372,7 +376,8 @@ class LocomotionEnv:
         return Randomized(self.body_mass0, self.kp0, self.base_com0, self.foot_pos0, jnp.asarray(delay, jnp.int32),
                           jnp.zeros(3), f.eq_solref, f.eq_solimp,
                           jnp.asarray(float(np.mean(list(backlash.values()))) if backlash else 0.0, jnp.float32),
-                          jnp.asarray(1.0), self.terrain_pos0, jnp.zeros(3), jnp.asarray(1.0), *self._model_floor())
+                          jnp.asarray(1.0), self.terrain_pos0, jnp.zeros(3), jnp.asarray(1.0), *self._model_floor(),
+                          jnp.zeros((), bool))
 
     @staticmethod
     def with_floor(rnd: Randomized, friction, solref, solimp) -> Randomized:
@@ -621,9 +626,11 @@ class LocomotionEnv:
         cfg = self.cfg
         action = jnp.clip(action, -1.0, 1.0)
         # the gait trigger (gait.py) after the motors' entries; ``action`` is the motors' from here
-        trigger = jnp.where(state.push_timer > 0, 1.0, -1.0) if cfg.gait.trigger_teacher else action[self.nu]
-        trigger_timer = (gait.trigger_timer(state.trigger_timer, trigger, cfg.gait, cfg.control_dt_s, jnp)
-                         if self.gait_trigger else state.trigger_timer)
+        if self.gait_trigger:   # the episode's teacher (gait.trigger_teacher) pulls it while a push allows steps
+            trigger = jnp.where(state.randomized.trigger_teacher, jnp.where(state.push_timer > 0, 1.0, -1.0), action[self.nu])
+            trigger_timer = gait.trigger_timer(state.trigger_timer, trigger, cfg.gait, cfg.control_dt_s, jnp)
+        else:
+            trigger_timer = state.trigger_timer
         action = action[:self.nu]
         triggered = trigger_timer > 0
         key, k_kick, k_small, k_obs, k_delay, k_reset, k_cmd, k_order = jax.random.split(state.key, 8)

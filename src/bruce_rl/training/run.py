@@ -690,11 +690,11 @@ def unassisted(env, engine: str = "mujoco"):
 
     d = env.cfg.disturbances
     if (env.cfg.assist_gain == 0.0 and not d.kick_levels and env.cfg.start_state_probability == 0.0
-            and not env.cfg.gait.trigger_teacher):
+            and env.cfg.gait.trigger_teacher == 0.0):
         return env
     return LocomotionEnv.from_config(dataclasses.replace(
         env.cfg, assist_gain=0.0, start_states="", start_state_probability=0.0,
-        gait=dataclasses.replace(env.cfg.gait, trigger_teacher=False),
+        gait=dataclasses.replace(env.cfg.gait, trigger_teacher=0.0),
         disturbances=dataclasses.replace(d, kick_level_up=0.0, kick_level_down=0.0)), engine)
 
 
