@@ -100,6 +100,21 @@ def test_the_observation_of_the_mirrored_robot_is_the_mirrored_observation(robot
         np.testing.assert_allclose(mirror.observation(mirror.observation(o)), o, atol=1e-12)
 
 
+def adam_minimise(loss, params, learning_rate: float, steps: int):
+    """``params`` after ``steps`` Adam steps on the scalar ``loss(params)``."""
+    opt = optax.adam(learning_rate)
+
+    @jax.jit
+    def step(p, s):
+        updates, s = opt.update(jax.grad(loss)(p), s)
+        return optax.apply_updates(p, updates), s
+
+    p, s = params, opt.init(params)
+    for _ in range(steps):
+        p, s = step(p, s)
+    return p
+
+
 def test_the_mirror_loss_is_its_formula_and_training_on_it_makes_the_policy_symmetric():
     from bruce_rl.training.config import PPOConfig
     from bruce_rl.training.ppo import fresh_policy_tree, make_networks, symmetry_loss
@@ -120,16 +135,7 @@ def test_the_mirror_loss_is_its_formula_and_training_on_it_makes_the_policy_symm
     first = float(loss(params))
     by_hand = np.mean((np.asarray(mean(obs, params)) - np.asarray(mean(mirror.observation(obs, jnp), params))[:, mirror.perm]) ** 2)
     assert first > 1e-4 and first == pytest.approx(float(by_hand), rel=1e-5)
-    opt = optax.adam(1e-3)
-
-    @jax.jit
-    def step(p, s):
-        updates, s = opt.update(jax.grad(loss)(p), s)
-        return optax.apply_updates(p, updates), s
-
-    p, s = params, opt.init(params)
-    for _ in range(300):
-        p, s = step(p, s)
+    p = adam_minimise(loss, params, 1e-3, 300)
     assert float(loss(p)) < 0.05 * first
     # ... and on observations it never saw
     fresh = jax.random.normal(jax.random.PRNGKey(2), (256, 3 * layout.size))

@@ -486,7 +486,7 @@ def test_the_trigger_loss_is_its_formula_and_teaches_the_trigger_to_fire_on_what
     push allowance runs; a few Adam steps on it make the trigger's mean positive exactly where the
     policy's observation carries the push's mark (here: its first entry above 1), also on unseen
     observations. And it is refused without a trigger or a push allowance to learn from."""
-    import optax
+    from test_symmetry import adam_minimise
 
     from bruce_rl.env.locomotion import PRIVILEGED_SIZE, privileged_columns
     from bruce_rl.training.config import PPOConfig
@@ -509,16 +509,7 @@ def test_the_trigger_loss_is_its_formula_and_teaches_the_trigger_to_fire_on_what
     by_hand = np.mean(np.where(pushed, (-0.7 - 1.0) ** 2, (-0.7 + 1.0) ** 2))
     assert float(trigger_loss(net, params, norm, data)) == pytest.approx(by_hand, rel=1e-5)
     loss = jax.jit(lambda p: trigger_loss(net, p, norm, data))
-    opt = optax.adam(3e-3)
-
-    @jax.jit
-    def step(p, s):
-        updates, s = opt.update(jax.grad(loss)(p), s)
-        return optax.apply_updates(p, updates), s
-
-    p, s = params, opt.init(params)
-    for _ in range(400):
-        p, s = step(p, s)
+    p = adam_minimise(loss, params, 3e-3, 400)
     fresh, fresh_pushed = batch(2)
     mu = np.asarray(net.policy_network.apply(norm, p, {"state": fresh["state"]})[0][:, -1])
     assert np.mean((mu > 0) == fresh_pushed) > 0.95 and fresh_pushed.mean() > 0.1

@@ -306,6 +306,15 @@ class EnvConfig:
     start_states: str = ""
     start_state_probability: float = 0.0
 
+    def without_training_aids(self) -> "EnvConfig":
+        """This environment without the aids that only training has: the propelling assistant
+        (``assist_gain``), the start states, the per-environment kick levels and the trigger's
+        teacher; the stage's kicks, randomisation and robot stay."""
+        return dataclasses.replace(
+            self, assist_gain=0.0, start_states="", start_state_probability=0.0,
+            gait=dataclasses.replace(self.gait, trigger_teacher=0.0),
+            disturbances=dataclasses.replace(self.disturbances, kick_level_up=0.0, kick_level_down=0.0))
+
     def __post_init__(self) -> None:
         if not 0.0 <= self.start_state_probability <= 1.0:
             raise ValueError(f"start_state_probability must be in [0, 1], got {self.start_state_probability}")

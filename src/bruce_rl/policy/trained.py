@@ -44,10 +44,7 @@ class TrainedPolicy:
         from bruce_rl.env.config import EnvConfig
 
         cfg = from_dict(EnvConfig, self.meta["env"])
-        return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, sole_extension_m=0.0), assist_gain=0.0,
-                                   start_states="", start_state_probability=0.0,
-                                   gait=dataclasses.replace(cfg.gait, trigger_teacher=0.0),
-                                   disturbances=dataclasses.replace(cfg.disturbances, kick_level_up=0.0, kick_level_down=0.0))
+        return dataclasses.replace(cfg.without_training_aids(), model=dataclasses.replace(cfg.model, sole_extension_m=0.0))
 
     @functools.cached_property
     def act(self) -> Callable:

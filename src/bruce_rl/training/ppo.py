@@ -301,13 +301,16 @@ class Learner:
             discounting=cfg.discounting, reward_scaling=cfg.reward_scaling, gae_lambda=cfg.gae_lambda,
             clipping_epsilon=cfg.clipping_epsilon, normalize_advantage=cfg.normalize_advantage)
         if cfg.symmetry_weight > 0:
-            loss_fn = _with_symmetry_loss(loss_fn, self.network, mirror_of(env), cfg.symmetry_weight)
+            mirror = mirror_of(env)
+            loss_fn = _with_extra_loss(loss_fn, "symmetry_loss", cfg.symmetry_weight, lambda p, norm, obs: symmetry_loss(
+                self.network, p, norm, obs[POLICY_KEY], mirror))
         if cfg.trigger_supervision > 0:
             if not getattr(env, "gait_trigger", False) or not env.cfg.gait.push_hold_s > 0:
                 raise UserError("ppo.trigger_supervision > 0 trains the gait trigger to detect pushes: it needs "
                                 "env.gait.trigger_hold_s > 0 (the trigger) and env.gait.push_hold_s > 0 (the push "
                                 "allowance it learns to detect); set them, or ppo.trigger_supervision=0")
-            loss_fn = _with_trigger_loss(loss_fn, self.network, cfg.trigger_supervision)
+            loss_fn = _with_extra_loss(loss_fn, "trigger_loss", cfg.trigger_supervision,
+                                       functools.partial(trigger_loss, self.network))
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         # devices=None: JAX's own placement, whose axis spans every host's devices
         pmap = functools.partial(jax.pmap, axis_name=AXIS, devices=None if devices is None else self.devices)
@@ -490,12 +493,13 @@ def symmetry_loss(network, policy_params, normalizer_params, obs, mirror: symmet
     return jnp.mean((mean(obs) - mirror.action(mean(mirror.observation(obs, jnp)))) ** 2)
 
 
-def _with_symmetry_loss(loss_fn, network, mirror: symmetry.Mirror, weight: float):
-    """Brax's PPO loss plus ``weight`` x the mirror loss (reported as ``symmetry_loss``)."""
+def _with_extra_loss(loss_fn, name: str, weight: float, term):
+    """``loss_fn`` (Brax's PPO loss) plus ``weight`` x ``term(policy_params, normalizer_params,
+    observation)``, reported as ``name``."""
     def loss(params, normalizer_params, data, rng):
         total, metrics = loss_fn(params, normalizer_params, data, rng)
-        sym = symmetry_loss(network, params.policy, normalizer_params, data.observation[POLICY_KEY], mirror)
-        return total + weight * sym, {**metrics, "symmetry_loss": sym}
+        extra = term(params.policy, normalizer_params, data.observation)
+        return total + weight * extra, {**metrics, name: extra}
     return loss
 
 
@@ -508,15 +512,6 @@ def trigger_loss(network, policy_params, normalizer_params, observation: dict):
     mu = network.policy_network.apply(normalizer_params, policy_params, {POLICY_KEY: observation[POLICY_KEY]})[0]
     pushed = observation[CRITIC_KEY][..., privileged_columns("gait")[0]] > 0
     return jnp.mean((mu[..., -1] - jnp.where(pushed, 1.0, -1.0)) ** 2)
-
-
-def _with_trigger_loss(loss_fn, network, weight: float):
-    """``loss_fn`` plus ``weight`` x ``trigger_loss`` (reported as ``trigger_loss``)."""
-    def loss(params, normalizer_params, data, rng):
-        total, metrics = loss_fn(params, normalizer_params, data, rng)
-        trig = trigger_loss(network, params.policy, normalizer_params, data.observation)
-        return total + weight * trig, {**metrics, "trigger_loss": trig}
-    return loss
 
 
 def _per_env_sampling(policy, envs_per_device: int, hold: int = 1, rollout_key=None):

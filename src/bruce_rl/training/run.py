@@ -688,14 +688,8 @@ def unassisted(env, engine: str = "mujoco"):
     under the kicks it is given (``env`` itself where it has none of them)."""
     from bruce_rl.env.locomotion import LocomotionEnv
 
-    d = env.cfg.disturbances
-    if (env.cfg.assist_gain == 0.0 and not d.kick_levels and env.cfg.start_state_probability == 0.0
-            and env.cfg.gait.trigger_teacher == 0.0):
-        return env
-    return LocomotionEnv.from_config(dataclasses.replace(
-        env.cfg, assist_gain=0.0, start_states="", start_state_probability=0.0,
-        gait=dataclasses.replace(env.cfg.gait, trigger_teacher=0.0),
-        disturbances=dataclasses.replace(d, kick_level_up=0.0, kick_level_down=0.0)), engine)
+    alone = env.cfg.without_training_aids()
+    return env if alone == env.cfg else LocomotionEnv.from_config(alone, engine)
 
 
 def _end_of_stage(cfg, stage, stage_dir, rec, progress, say, env) -> None:
