@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import flax.serialization
 import jax
@@ -520,6 +521,62 @@ def test_the_trigger_loss_is_its_formula_and_teaches_the_trigger_to_fire_on_what
         tiny("ppo.trigger_supervision=-1")
 
 
+def test_the_teacher_loss_pulls_the_zero_command_means_to_the_teachers_and_nothing_else(tmp_path):
+    """``ppo.teacher_weight``'s loss: ``mean |mu(o) - mu_teacher(o')|^2`` over the zero-command
+    samples only, ``o'`` the observation without the command x clock products for a teacher
+    trained without them (computed here by deleting those columns by hand); Adam on it brings the
+    student's means to the teacher's there; commanded samples do not count. Bad teachers are refused."""
+    from test_symmetry import adam_minimise
+
+    from bruce_rl.config_io import to_dict
+    from bruce_rl.env.locomotion import PRIVILEGED_SIZE
+    from bruce_rl.training.checkpoint import save_policy
+    from bruce_rl.training.config import PPOConfig
+    from bruce_rl.training.ppo import Teacher, fresh_policy_tree, make_networks, teacher_loss
+
+    env = stage_env(tiny("env.clock_command=2"), "stand")
+    n, h = env.observation_size, env.cfg.history
+    products = env.layout.columns("clock_command", h)
+    command = env.layout.columns("command", h)
+    small = PPOConfig(policy_hidden=(32, 32), value_hidden=(8,))
+
+    def policy_folder(path, n_obs, n_act, seed):
+        net = make_networks(small, n_obs, PRIVILEGED_SIZE, n_act)
+        tree = fresh_policy_tree(net, n_obs, PRIVILEGED_SIZE)
+        params = net.policy_network.init(jax.random.PRNGKey(seed))
+        save_policy(path, tree["normalizer"], params, {"ppo": to_dict(small), "observation_size": n_obs,
+                                                      "privileged_size": PRIVILEGED_SIZE, "action_size": n_act})
+        return net, tree["normalizer"], params
+
+    t_net, t_norm, t_params = policy_folder(tmp_path / "teacher", n - len(products), env.action_size, 1)
+    teacher = Teacher.load(str(tmp_path / "teacher"), env)
+    net = make_networks(small, n, PRIVILEGED_SIZE, env.action_size)
+    norm = fresh_policy_tree(net, n, PRIVILEGED_SIZE)["normalizer"]
+    params = net.policy_network.init(jax.random.PRNGKey(2))
+
+    obs = np.array(jax.random.normal(jax.random.PRNGKey(3), (256, n)))
+    zero = np.arange(256) < 96
+    obs[np.ix_(zero, command)] = 0.0
+    data = {"state": jnp.asarray(obs)}
+    mean = lambda nt, nm, p, o: np.asarray(nt.policy_network.apply(nm, p, {"state": jnp.asarray(o)})[0])  # noqa: E731
+    gap = (mean(net, norm, params, obs) - mean(t_net, t_norm, t_params, np.delete(obs, products, axis=1))) ** 2
+    by_hand = gap[zero].mean()
+    assert float(teacher_loss(net, teacher, params, norm, data)) == pytest.approx(by_hand, rel=1e-5)
+    moved = obs.copy()
+    moved[~zero] += 5.0          # the commanded samples do not count
+    assert float(teacher_loss(net, teacher, params, norm, {"state": jnp.asarray(moved)})) == pytest.approx(by_hand, rel=1e-5)
+    p = adam_minimise(jax.jit(lambda q: teacher_loss(net, teacher, q, norm, data)), params, 3e-3, 300)
+    assert float(teacher_loss(net, teacher, p, norm, data)) < 0.05 * by_hand
+
+    policy_folder(tmp_path / "wrong", n - len(products), env.action_size + 1, 1)
+    with pytest.raises(UserError, match="actions"):
+        Teacher.load(str(tmp_path / "wrong"), env)
+    with pytest.raises(UserError, match="no policy folder there"):
+        Teacher.load(str(tmp_path / "nowhere"), env)
+    with pytest.raises(UserError, match="teacher_weight > 0 needs ppo.teacher_policy"):
+        tiny("ppo.teacher_weight=1")
+
+
 def test_a_critic_without_the_tracked_velocity_resumes_with_it_valuing_as_before(tmp_path):
     """A checkpoint from before the critic's ``tracked_velocity`` (its input 3 entries shorter,
     saved by a learner of that size) resumes (``run._warm_state``) with the new entries' weights
@@ -722,3 +779,14 @@ def test_the_probe_reads_standing_as_standing_and_counts_falls():
         ["vx+0.2", "vy-0.1", "yaw+0.5", "zero"]
     with pytest.raises(ValueError, match="resample_steps"):
         command_response(env, policy, steps=env.cfg.commands.resample_steps + 1)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (Path(__file__).parents[1] / "configs").glob("*.json")))
+def test_every_committed_config_file_loads(name):
+    """The files under ``configs/`` that docs/training.md's commands name are valid settings (a
+    renamed or removed setting would make ``--config`` refuse them)."""
+    from bruce_rl.training.config import load
+
+    cfg = load(Path(__file__).parents[1] / "configs" / name, [])
+    for stage in cfg.stages:
+        assert env_config(cfg, stage).control_dt_s == pytest.approx(0.02)   # the paper's 50 Hz policy

@@ -84,6 +84,12 @@ class PPOConfig:
     # trigger learns to detect a push from the policy's own observation (training/ppo.py,
     # trigger_loss), where PPO's return alone did not teach when to fire (docs/training.md, BT2)
     trigger_supervision: float = 0.0
+    # Not in the paper: > 0 adds ``teacher_weight x mean |mu(o) - mu_teacher(o)|^2`` over the batch's
+    # zero-command steps (standing, stepping in place, pushed), ``mu_teacher`` the mean of the
+    # policy folder ``teacher_policy`` on the same observation: a stage that learns new commands
+    # keeps what an earlier policy did at zero command (training/ppo.py, teacher_loss)
+    teacher_policy: str = ""
+    teacher_weight: float = 0.0
     policy_hidden: tuple[int, ...] = (128, 128, 128)
     value_hidden: tuple[int, ...] = (256, 256, 256)
     seed: int = 0
@@ -106,6 +112,11 @@ class PPOConfig:
         if not self.trigger_supervision >= 0:
             raise UserError(f"ppo.trigger_supervision must be >= 0 (0: the trigger learnt from the return alone), "
                             f"got {self.trigger_supervision}")
+        if not self.teacher_weight >= 0:
+            raise UserError(f"ppo.teacher_weight must be >= 0 (0: no teacher), got {self.teacher_weight}")
+        if self.teacher_weight > 0 and not self.teacher_policy:
+            raise UserError("ppo.teacher_weight > 0 needs ppo.teacher_policy: a policy folder (policy.json + "
+                            "policy.msgpack) whose zero-command actions the policy is to keep")
         if self.exploration == "sde" and self.distribution != "normal":
             raise UserError("ppo.exploration=sde adds its noise before any squashing: set ppo.distribution=normal "
                             "(or ppo.exploration=gaussian for tanh_normal)")

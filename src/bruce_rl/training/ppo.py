@@ -12,7 +12,8 @@ step (rollout, normaliser update, ``num_updates_per_batch`` epochs of minibatch 
 over the local devices like Brax's (``jax.distributed.initialize()`` before building the
 learner extends it over hosts). Beyond Brax (and the paper), ``ppo.symmetry_weight`` adds a
 mirror loss on the policy's mean (``symmetry_loss``), ``ppo.trigger_supervision`` a push
-detector's loss on the gait trigger's mean (``trigger_loss``), ``ppo.noise_hold_steps`` holds the
+detector's loss on the gait trigger's mean (``trigger_loss``), ``ppo.teacher_weight`` an earlier
+policy's zero-command means as targets (``teacher_loss``), ``ppo.noise_hold_steps`` holds the
 exploration noise and ``ppo.exploration="sde"`` makes it state-dependent (``training/sde.py``).
 """
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from pathlib import Path
 
 import bruce_rl.engines.base  # noqa: F401, I001  (imports mjx, which brax imports too, without its warp notes)
 import flax
@@ -311,6 +313,9 @@ class Learner:
                                 "allowance it learns to detect); set them, or ppo.trigger_supervision=0")
             loss_fn = _with_extra_loss(loss_fn, "trigger_loss", cfg.trigger_supervision,
                                        functools.partial(trigger_loss, self.network))
+        if cfg.teacher_weight > 0:
+            loss_fn = _with_extra_loss(loss_fn, "teacher_loss", cfg.teacher_weight,
+                                       functools.partial(teacher_loss, self.network, Teacher.load(cfg.teacher_policy, env)))
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         # devices=None: JAX's own placement, whose axis spans every host's devices
         pmap = functools.partial(jax.pmap, axis_name=AXIS, devices=None if devices is None else self.devices)
@@ -512,6 +517,56 @@ def trigger_loss(network, policy_params, normalizer_params, observation: dict):
     mu = network.policy_network.apply(normalizer_params, policy_params, {POLICY_KEY: observation[POLICY_KEY]})[0]
     pushed = observation[CRITIC_KEY][..., privileged_columns("gait")[0]] > 0
     return jnp.mean((mu[..., -1] - jnp.where(pushed, 1.0, -1.0)) ** 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class Teacher:
+    """A trained policy's mean on this environment's observations (``ppo.teacher_policy``): its
+    network and parameters, the observation columns it reads (a policy trained without the walk
+    stage's command x clock products reads all but those, which are 0 at zero command) and the
+    command's columns, which pick the zero-command steps."""
+
+    network: object
+    params: tuple
+    columns: np.ndarray
+    command: np.ndarray
+
+    @classmethod
+    def load(cls, path: str, env) -> "Teacher":
+        from bruce_rl.training.checkpoint import load_policy   # checkpoint imports this module
+
+        if not (Path(path) / "policy.msgpack").is_file() and not str(path).endswith(".msgpack"):
+            raise UserError(f"ppo.teacher_policy {path}: no policy folder there (policy.json + policy.msgpack); "
+                            "export one with bruce-rl train --export, or name another")
+        network, params, meta = load_policy(path)
+        n, layout, history = env.observation_size, env.layout, env.cfg.history
+        columns = np.arange(n)
+        if meta["observation_size"] != n:
+            products = layout.columns("clock_command", history) if layout.clock_command else np.zeros(0, int)
+            columns = np.setdiff1d(columns, products)
+            if meta["observation_size"] != len(columns):
+                raise UserError(f"ppo.teacher_policy {path} reads {meta['observation_size']} observation entries, "
+                                f"this environment {n} ({len(columns)} without its command x clock products): "
+                                "use a teacher trained with this environment's observation settings")
+        if meta["action_size"] != env.action_size:
+            raise UserError(f"ppo.teacher_policy {path} has {meta['action_size']} actions, this environment "
+                            f"{env.action_size}: use a teacher with the same gait trigger setting "
+                            "(env.gait.trigger_hold_s)")
+        return cls(network, params, columns, layout.columns("command", history))
+
+
+def teacher_loss(network, teacher: Teacher, policy_params, normalizer_params, observation: dict):
+    """``mean |mu(o) - mu_teacher(o)|^2`` over the batch's zero-command steps and the actions (0
+    where the batch has none), both means the Gaussians' locs: the student's on its observation
+    and normaliser, the teacher's on the columns it reads and its own normaliser. The states are the
+    student's own (PPO's rollout), so the teacher answers where the student goes (DAgger's data)."""
+    obs = observation[POLICY_KEY]
+    mu = network.policy_network.apply(normalizer_params, policy_params, {POLICY_KEY: obs})[0]
+    t_norm, t_params = teacher.params
+    target = teacher.network.policy_network.apply(t_norm, t_params, {POLICY_KEY: obs[..., teacher.columns]})[0]
+    zero = jnp.all(obs[..., teacher.command] == 0.0, axis=-1)
+    per_step = jnp.mean((mu - jax.lax.stop_gradient(target)) ** 2, axis=-1)
+    return jnp.sum(jnp.where(zero, per_step, 0.0)) / jnp.maximum(jnp.sum(zero), 1)
 
 
 def _per_env_sampling(policy, envs_per_device: int, hold: int = 1, rollout_key=None):
