@@ -535,7 +535,8 @@ class Teacher:
     def load(cls, path: str, env) -> "Teacher":
         from bruce_rl.training.checkpoint import load_policy   # checkpoint imports this module
 
-        if not (Path(path) / "policy.msgpack").is_file() and not str(path).endswith(".msgpack"):
+        where = Path(path)
+        if not ((where / "policy.msgpack").is_file() or (where.suffix == ".msgpack" and where.is_file())):
             raise UserError(f"ppo.teacher_policy {path}: no policy folder there (policy.json + policy.msgpack); "
                             "export one with bruce-rl train --export, or name another")
         network, params, meta = load_policy(path)
