@@ -81,6 +81,10 @@ def shrink(args: argparse.Namespace) -> argparse.Namespace:
         a.suite = eval_suite(a.suite, a.episodes)
         if a.controller == "sampling":
             a.population = min(a.population or 64, 4)
+    elif group == "randomization":
+        # one row (each builds and compiles its own environment)
+        a.episodes, a.seconds = min(a.episodes, 2), min(a.seconds, SECONDS)
+        a.components = (a.components or "nominal").split(",")[0]
     elif group == "recovery-starts":
         a.speeds, a.directions = a.speeds.split(",")[0], 1
         a.record, a.hold, a.population = min(a.record, 0.1), min(a.hold, 0.1), min(a.population, 4)

@@ -64,6 +64,15 @@ def cmd_ablation(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_randomization(args: argparse.Namespace) -> int:
+    from bruce_rl.evaluation import randomization
+
+    rows = randomization.parse_rows(args.components)
+    randomization.run(args.policy, args.out, rows, episodes=args.episodes, seconds=args.seconds,
+                      kick_scale=args.kick_scale, seed=args.seed, say=lambda m: print(m, flush=True))
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -125,6 +134,19 @@ def add_cli(subparsers) -> None:
                    help="runs trained at once, each in its own process on its share of the cores, its output in "
                         "RUN/train.log (default 1: one run at a time on every core)")
     a.set_defaults(func=cmd_ablation)
+    d = subparsers.add_parser("randomization", help="survival of a policy on the nominal robot, with each component "
+                                                    "of the paper's randomisation alone, with all, and as trained")
+    d.add_argument("--policy", required=True, help="policy folder (policy.json + policy.msgpack)")
+    d.add_argument("--components", default=None,
+                   help="comma list of nominal, mass, kp, com, feet, backlash, constraint_stiffness, action_delay, "
+                        "obs_delay, sensor_noise, imu, all, trained (default: every one)")
+    d.add_argument("--episodes", type=int, default=100, help="episodes per row (default 100)")
+    d.add_argument("--seconds", type=float, default=20.0, help="length of an episode (default 20, one training episode)")
+    d.add_argument("--kick-scale", type=float, default=1.0,
+                   help="the policy's stage's kicks at this fraction of their speed (default 1)")
+    d.add_argument("--seed", type=int, default=1234)
+    d.add_argument("--out", default="eval/randomization", help="output folder (randomization.json, .csv, .md, .png)")
+    d.set_defaults(func=cmd_randomization)
     r = subparsers.add_parser("report", help="one self-contained HTML page of an evaluation or a training run")
     r.add_argument("dir", help="an eval folder (results.json) or a run folder (runs/NAME)")
     r.add_argument("--output", default=None, help="HTML file (default DIR/report.html)")
