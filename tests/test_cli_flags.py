@@ -10,7 +10,7 @@ import pytest
 
 from bruce_rl.cli.main import main
 
-WALK = Path(__file__).resolve().parents[1] / "policies" / "walk"
+WALK_REFERENCE = Path(__file__).resolve().parents[1] / "policies" / "walk_reference"   # observes the gait reference
 
 
 @pytest.mark.parametrize("argv,needles", [
@@ -68,8 +68,8 @@ def test_play_stage_keeps_the_policys_observation_and_commands():
     from bruce_rl.env.config import EnvConfig, stage
     from bruce_rl.policy.play import with_stage_disturbances
 
-    own = from_dict(EnvConfig, json.loads((WALK / "policy.json").read_text())["env"])
-    assert own.gyro == "xyz" and own.gait_clock and own.gait_reference     # what the walking policy observes
+    own = from_dict(EnvConfig, json.loads((WALK_REFERENCE / "policy.json").read_text())["env"])
+    assert own.gyro == "xyz" and own.gait_clock and own.gait_reference     # what the reference-based walking policy observes
     for name in ("stand", "kicks", "terrain"):
         played = with_stage_disturbances(own, name)
         other = stage(name)

@@ -448,8 +448,9 @@ def test_runtime_stands_the_simulated_robot(tmp_path):
 
 
 def test_committed_walking_policy_walks_through_the_runtime(tmp_path):
-    """``policies/walk`` exported to ONNX and run by the runtime (Madgwick, gait clock, gait
-    reference) on the randomised simulated robot: forward at a forward command, in place at zero."""
+    """``policies/walk`` exported to ONNX and run by the runtime (Madgwick, gait clock, the policy's
+    own gait trigger) on the randomised simulated robot: forward at a forward command, standing still
+    at zero."""
     from pathlib import Path
 
     from bruce_rl.deploy.sim_eval import sim_survival

@@ -132,15 +132,15 @@ def plot(results: list[dict], path: Path, policy: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 3.2))
+    fig, ax = plt.subplots(figsize=(8, 3.6))
     names = [r["row"] for r in results]
     s = [r["survival"] for r in results]
     err = [[v - r["ci95"][0] for v, r in zip(s, results)], [r["ci95"][1] - v for v, r in zip(s, results)]]
     ax.bar(names, s, yerr=err, capsize=3, color=["0.6" if n in ("nominal", "all", "trained") else "C0" for n in names])
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("survival")
-    ax.set_title(f"{Path(policy).name}: one randomisation component at a time", fontsize=10)
-    ax.tick_params(axis="x", rotation=35)
+    ax.set_title(f"{policy}: one randomisation component at a time", fontsize=9)
+    ax.tick_params(axis="x", rotation=40)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
