@@ -75,7 +75,7 @@ def run(policy: str | Path, out: str | Path, rows=ROWS, episodes: int = 100, sec
     (the kicks at ``kick_scale`` x the policy's stage's); writes ``out``/randomization.json, .csv,
     .md and .png and returns the rows."""
     from bruce_rl.env.locomotion import LocomotionEnv
-    from bruce_rl.evaluation.ablation import wilson
+    from bruce_rl.evaluation.ablation import test_config, wilson
     from bruce_rl.policy import load
     from bruce_rl.training.survival import survival
 
@@ -86,8 +86,7 @@ def run(policy: str | Path, out: str | Path, rows=ROWS, episodes: int = 100, sec
     out = Path(out)
     results = []
     for row in rows:
-        cfg = row_config(trained.env_config, row)
-        cfg = dataclasses.replace(cfg, episode_steps=max(1, round(seconds / cfg.control_dt_s)))
+        cfg = test_config(row_config(trained.env_config, row), None, seconds)   # episodes of ``seconds``
         t0 = time.time()
         say(f"[randomization] {row}: building the environment ({len(results) + 1}/{len(rows)})")
         r = survival(LocomotionEnv.from_config(cfg), trained.act, episodes, seed=seed, kick_scale=kick_scale)
